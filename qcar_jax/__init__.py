@@ -1,0 +1,27 @@
+"""qcar_jax: differentiable quarter-car active suspension with GPI disturbance observers.
+
+Importing the package switches JAX to float64 (see :mod:`qcar_jax._x64`).
+"""
+
+from ._x64 import enable_x64, require_x64
+
+enable_x64()
+
+from . import gains, roads  # noqa: E402
+from .closed_loop import SCHEMES, closed_loop  # noqa: E402
+from .model import Poles, QuarterCar  # noqa: E402
+from .simulate import Trajectory, simulate  # noqa: E402
+
+__all__ = [
+    "Poles",
+    "QuarterCar",
+    "SCHEMES",
+    "Trajectory",
+    "closed_loop",
+    "enable_x64",
+    "gains",
+    "require_x64",
+    "roads",
+    "simulate",
+]
+__version__ = "0.1.0"

@@ -1,0 +1,157 @@
+"""The closed loop as a linear system plus one scalar nonlinearity.
+
+State ``X = [zs, zs', zu, zu', z_1..z_n]`` with z the observer state
+``[eta1..eta4, xi1..xi_r]`` (n = 2 m + 1). Everything the controller and the
+observer do is linear, and so is the plant apart from the cubic spring and
+the quadratic damper, which both act along one direction:
+
+    X' = A X + b_nl * nl(X) + b_road * zr(t)
+    nl(X) = kns d^3 + cns d' |d'|,    d = zs - zu,  d' = zs' - zu'
+
+with ``b_nl = [0, -1/ms, 0, 1/mu, 0...]`` and ``b_road = [0, 0, 0, kt/mu, 0...]``.
+The integrator (see :mod:`qcar_jax.integrators`) treats the stiff linear part
+exactly and only the scalar ``nl`` and the road by polynomials in time.
+
+The plant uses ``car``; the controller and observer use ``nominal``,
+including the measured flat output y = ms_nom zs + mu_nom zu.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from .gains import controller_alpha, design_coefficients, n_disturbance_states, observer_gains
+from .model import Poles, QuarterCar
+
+__all__ = ["SCHEMES", "ClosedLoop", "closed_loop", "check_scheme"]
+
+SCHEMES = ("model", "lumped", "passive")
+N_PLANT = 4
+
+
+def check_scheme(scheme: Any) -> str:
+    """Return ``scheme`` if it is known, else raise ``ValueError``."""
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme = {scheme!r}; allowed: one of {', '.join(SCHEMES)}")
+    return scheme
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ClosedLoop:
+    """Matrices of the closed loop (original, unscaled coordinates)."""
+
+    A: jax.Array  # linear part, (N, N), N = 4 + 2 m + 1
+    b_nl: jax.Array  # direction of the plant nonlinearity, (N,)
+    b_road: jax.Array  # direction of the road input, (N,)
+    F: jax.Array  # control law u = F @ X, (N,) (zero for the passive car)
+    kns: jax.Array  # cubic stiffness of the plant [N/m^3]
+    cns: jax.Array  # quadratic damping of the plant [N s^2/m^2]
+    a_nom: jax.Array  # nominal a_i of eq. (5), (4,)
+    b_nom: jax.Array  # nominal b = kt / mu [1/kg]
+    c_y: jax.Array  # y = c_y @ X with the nominal masses, (N,)
+    S: jax.Array  # (n_obs, 4): linear part of the true observer state, z_true ~ S @ x_plant
+
+    def error_coordinates(self) -> tuple[jax.Array, jax.Array]:
+        """``(Tm, Ti)`` with ``Y = Tm @ X = [x; z - S x]`` and ``X = Ti @ Y``.
+
+        In Y the observer part is the estimation error (for the plant's linear
+        part and without the road), which is small, and the loop matrix is
+        nearly block-triangular: e^{hA} of the balanced loop in X had a norm
+        of 5.6e4 for h = 1e-3 (a transient "hump" that costs six digits in
+        every matrix exponential), in Y about 1.1. Exact similarity: nothing
+        else changes.
+        """
+        N = self.A.shape[0]
+        Tm = jnp.eye(N).at[N_PLANT:, :N_PLANT].set(-self.S)
+        Ti = jnp.eye(N).at[N_PLANT:, :N_PLANT].set(self.S)
+        return Tm, Ti
+
+    def nl(self, X: jax.Array) -> jax.Array:
+        """kns d^3 + cns d' |d'| [N] (scalar per state; ``X`` shape (..., N))."""
+        d = X[..., 0] - X[..., 2]
+        dv = X[..., 1] - X[..., 3]
+        return self.kns * d**3 + self.cns * dv * jnp.abs(dv)
+
+    def rhs(self, X: jax.Array, zr: jax.Array) -> jax.Array:
+        """X' for a single state ``X`` (N,) and road height ``zr`` [m]."""
+        return self.A @ X + self.b_nl * self.nl(X) + self.b_road * zr
+
+
+def closed_loop(
+    car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, m: int = 4
+) -> ClosedLoop:
+    """Assemble the closed loop of ``scheme`` for plant ``car`` and model ``nominal``."""
+    check_scheme(scheme)
+    r = n_disturbance_states(m)
+    n_obs = 4 + r
+    N = N_PLANT + n_obs
+    ms, mu, ks, cs, kt = car.ms, car.mu, car.ks, car.cs, car.kt
+
+    a_nom, b_nom = nominal.flat_coefficients()
+    alpha = controller_alpha(poles.wc, poles.zc)
+    c = design_coefficients(poles.wo, poles.zo, poles.po, m)
+    model_based = scheme in ("model", "passive")
+    K = observer_gains(c, a_nom if model_based else None)
+
+    # Control law on the observer state: u = F_obs @ z.
+    if scheme == "passive":
+        F_obs = jnp.zeros(n_obs)
+    else:
+        eta_part = (a_nom - alpha) if scheme == "model" else -alpha
+        F_obs = jnp.concatenate([eta_part, jnp.array([-1.0]), jnp.zeros(r - 1)]) / b_nom
+    F = jnp.concatenate([jnp.zeros(N_PLANT), F_obs])
+
+    A = jnp.zeros((N, N))
+    # Plant, linear part.
+    A = A.at[0, 1].set(1.0)
+    A = A.at[1, 0].set(-ks / ms).at[1, 2].set(ks / ms)
+    A = A.at[1, 1].set(-cs / ms).at[1, 3].set(cs / ms)
+    A = A.at[2, 3].set(1.0)
+    A = A.at[3, 0].set(ks / mu).at[3, 2].set(-(ks + kt) / mu)
+    A = A.at[3, 1].set(cs / mu).at[3, 3].set(-cs / mu)
+    A = A.at[1, :].add(F / ms)
+    A = A.at[3, :].add(-F / mu)
+
+    # Observer: z' = A_o z + b_nom u e_eta4 + K (y - eta1).
+    o = N_PLANT
+    idx = jnp.arange(n_obs - 1)
+    A = A.at[o + idx, o + idx + 1].add(1.0)  # chain eta1 -> ... -> eta4 -> xi1 -> ... -> xi_r
+    if model_based:
+        A = A.at[o + 3, o : o + 4].add(-a_nom)
+    A = A.at[o + 3, :].add(b_nom * F)
+    c_y = jnp.zeros(N).at[0].set(nominal.ms).at[2].set(nominal.mu)
+    A = A + jnp.outer(jnp.concatenate([jnp.zeros(N_PLANT), K]), c_y)
+    A = A.at[o:, o].add(-K)
+
+    # True observer state, linear part (nominal model, road left out):
+    # eta = (y, y', -kt zu, -kt zu'); xi has no part linear in x; the lumped
+    # term eps1 = -a . eta has one.
+    kt_n = nominal.kt
+    S_eta = jnp.zeros((4, N_PLANT))
+    S_eta = S_eta.at[0, 0].set(nominal.ms).at[0, 2].set(nominal.mu)
+    S_eta = S_eta.at[1, 1].set(nominal.ms).at[1, 3].set(nominal.mu)
+    S_eta = S_eta.at[2, 2].set(-kt_n).at[3, 3].set(-kt_n)
+    S_xi = jnp.zeros((r, N_PLANT))
+    if scheme == "lumped":
+        S_xi = S_xi.at[0].set(-a_nom @ S_eta)
+    S = jnp.concatenate([S_eta, S_xi])
+
+    b_nl = jnp.zeros(N).at[1].set(-1.0 / ms).at[3].set(1.0 / mu)
+    b_road = jnp.zeros(N).at[3].set(kt / mu)
+    return ClosedLoop(
+        A=A,
+        b_nl=b_nl,
+        b_road=b_road,
+        F=F,
+        kns=jnp.asarray(car.kns),
+        cns=jnp.asarray(car.cns),
+        a_nom=a_nom,
+        b_nom=b_nom,
+        c_y=c_y,
+        S=S,
+    )

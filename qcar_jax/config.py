@@ -1,0 +1,192 @@
+"""TOML run configurations, validated strictly.
+
+A configuration (see ``configs/paper.toml``) has the tables
+
+- ``[car]``: the plant, every field of :class:`~qcar_jax.QuarterCar`;
+- ``[nominal]`` (optional): what the controller and observer assume; any
+  subset of the car's fields, the rest copied from ``[car]``;
+- ``[poles]``: every field of :class:`~qcar_jax.Poles`;
+- ``[road]``: ``kind`` = "paper" | "sine" | "bump" | "iso8608" | "samples"
+  and that kind's parameters;
+- ``[simulation]``: ``schemes`` (list), ``T``, and optionally ``save_dt``,
+  ``dt``, ``m``.
+
+Unknown, misspelt or missing keys raise ``ValueError`` naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from . import roads as roads_mod
+from .closed_loop import check_scheme
+from .model import Poles, QuarterCar
+
+__all__ = ["RunConfig", "load_config", "parse_config", "build_road", "PAPER_CONFIG"]
+
+_CAR_FIELDS = tuple(f.name for f in dataclasses.fields(QuarterCar))
+_POLE_FIELDS = tuple(f.name for f in dataclasses.fields(Poles))
+_ROAD_KEYS = {
+    "paper": ({"kind"}, {"scale"}),
+    "sine": ({"kind", "amplitude", "frequency"}, {"phase"}),
+    "bump": ({"kind", "height", "start", "length"}, set()),
+    "iso8608": ({"kind", "road_class", "speed", "seed"}, {"dt", "waviness", "n_min", "n_max", "fade_in"}),
+    "samples": ({"kind", "file"}, set()),
+}
+_SIM_REQUIRED = {"schemes", "T"}
+_SIM_OPTIONAL = {"save_dt", "dt", "m"}
+_TOP = {"car", "poles", "road", "simulation"}
+_TOP_OPTIONAL = {"nominal", "meta"}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """A validated configuration."""
+
+    car: QuarterCar
+    nominal: QuarterCar
+    poles: Poles
+    road_spec: dict[str, Any]
+    schemes: tuple[str, ...]
+    T: float
+    save_dt: float
+    dt: float | None
+    m: int
+    raw: dict[str, Any]  # the parsed TOML, for provenance
+    base_dir: Path  # where relative paths (road files) are resolved
+
+    def road(self) -> Any:
+        return build_road(self.road_spec, self.T, self.base_dir)
+
+
+def _check_keys(table: dict[str, Any], where: str, required: set[str], optional: set[str]) -> None:
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}: must be a table")
+    unknown = sorted(set(table) - required - optional)
+    if unknown:
+        allowed = ", ".join(sorted(required | optional))
+        raise ValueError(f"{where}.{unknown[0]}: unknown key (allowed: {allowed})")
+    missing = sorted(required - set(table))
+    if missing:
+        raise ValueError(f"{where}.{missing[0]}: missing key")
+
+
+def _number(table: dict[str, Any], key: str, where: str) -> float:
+    v = table[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"{where}.{key} = {v!r}: must be a number")
+    return float(v)
+
+
+def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
+    """Validate a parsed TOML dictionary into a :class:`RunConfig`."""
+    _check_keys(data, "config", _TOP, _TOP_OPTIONAL)
+    car_t = data["car"]
+    _check_keys(car_t, "car", set(_CAR_FIELDS), set())
+    car = QuarterCar(**{k: _number(car_t, k, "car") for k in _CAR_FIELDS})
+    nom_t = data.get("nominal", {})
+    _check_keys(nom_t, "nominal", set(), set(_CAR_FIELDS))
+    nominal = car.replace(**{k: _number(nom_t, k, "nominal") for k in nom_t}) if nom_t else car
+    pol_t = data["poles"]
+    _check_keys(pol_t, "poles", set(_POLE_FIELDS), set())
+    poles = Poles(**{k: _number(pol_t, k, "poles") for k in _POLE_FIELDS})
+
+    road_t = data["road"]
+    if not isinstance(road_t, dict) or "kind" not in road_t:
+        raise ValueError("road.kind: missing key (one of " + ", ".join(_ROAD_KEYS) + ")")
+    kind = road_t["kind"]
+    if kind not in _ROAD_KEYS:
+        raise ValueError(f"road.kind = {kind!r}: allowed one of " + ", ".join(_ROAD_KEYS))
+    _check_keys(road_t, "road", *_ROAD_KEYS[kind])
+
+    sim = data["simulation"]
+    _check_keys(sim, "simulation", _SIM_REQUIRED, _SIM_OPTIONAL)
+    schemes = sim["schemes"]
+    if isinstance(schemes, str):
+        schemes = [schemes]
+    if not isinstance(schemes, list) or not schemes:
+        raise ValueError("simulation.schemes: must be a non-empty list of scheme names")
+    for s in schemes:
+        try:
+            check_scheme(s)
+        except ValueError as e:
+            raise ValueError(f"simulation.schemes: {e}") from None
+    T = _number(sim, "T", "simulation")
+    if T <= 0:
+        raise ValueError(f"simulation.T = {T:g}: allowed range is (0, inf) s")
+    save_dt = _number(sim, "save_dt", "simulation") if "save_dt" in sim else 1e-3
+    dt = _number(sim, "dt", "simulation") if "dt" in sim else None
+    m = sim.get("m", 4)
+    if isinstance(m, bool) or not isinstance(m, int) or m < 2:
+        raise ValueError(f"simulation.m = {m!r}: allowed: integer >= 2")
+    cfg = RunConfig(
+        car=car,
+        nominal=nominal,
+        poles=poles,
+        road_spec=dict(road_t),
+        schemes=tuple(schemes),
+        T=T,
+        save_dt=save_dt,
+        dt=dt,
+        m=m,
+        raw=data,
+        base_dir=Path(base_dir),
+    )
+    road = cfg.road()  # validates the road parameters
+    if road.duration < T:
+        raise ValueError(f"road: defined up to t = {road.duration:g} s, shorter than simulation.T = {T:g} s")
+    return cfg
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Read and validate a TOML configuration file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"config: no such file {str(path)!r}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"config: {path}: not valid TOML ({e})") from None
+    return parse_config(data, base_dir=path.parent)
+
+
+def build_road(spec: dict[str, Any], T: float, base_dir: Path | str = ".") -> Any:
+    """Construct the road of a ``[road]`` table (validated by the road itself)."""
+    kind = spec["kind"]
+    params = {k: v for k, v in spec.items() if k != "kind"}
+    if kind == "paper":
+        return roads_mod.paper(**params)
+    if kind == "sine":
+        return roads_mod.sine(**params)
+    if kind == "bump":
+        return roads_mod.bump(**params)
+    if kind == "iso8608":
+        seed = params.pop("seed")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"road.seed = {seed!r}: must be a non-negative integer")
+        road_class = params.pop("road_class")
+        speed = params.pop("speed")
+        return roads_mod.iso8608(jax.random.PRNGKey(seed), road_class, speed, T, **params)
+    if kind == "samples":
+        file = Path(base_dir) / params["file"]
+        if not file.is_file():
+            raise ValueError(f"road.file: no such file {str(file)!r}")
+        arr = np.loadtxt(file, delimiter=",", comments="#", ndmin=2)
+        if arr.shape[1] != 2:
+            raise ValueError(f"road.file: {file} must have two columns t [s], zr [m]")
+        return roads_mod.from_samples(arr[:, 0], arr[:, 1])
+    raise ValueError(f"road.kind = {kind!r}: allowed one of " + ", ".join(_ROAD_KEYS))
+
+
+PAPER_CONFIG: dict[str, Any] = {
+    "car": {"ms": 216.75, "mu": 28.85, "ks": 21700.0, "cs": 1200.0, "kt": 184000.0, "kns": 2170.0, "cns": 120.0},
+    "poles": {"wc": 10.0, "zc": 0.7071, "wo": 300.0, "zo": 20.0, "po": 300.0},
+    "road": {"kind": "paper"},
+    "simulation": {"schemes": ["model", "lumped", "passive"], "T": 15.0, "save_dt": 1e-3},
+}

@@ -1,0 +1,127 @@
+"""Figures of the chapter (Figs. 3-16) and of any configured run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["scheme_figures", "summary_rows", "summary_markdown", "SIGNALS"]
+
+SCHEME_LABEL = {
+    "model": "controller (7) + observer (14)",
+    "lumped": "controller (20) + observer (23)",
+    "passive": "passive",
+}
+# (key, label, unit, function of a trajectory)
+SIGNALS = (
+    ("zs", "sprung mass displacement", "m", lambda tr: tr.zs),
+    ("zs_ddot", "sprung mass acceleration", "m/s^2", lambda tr: tr.zs_ddot),
+    ("travel", "suspension deflection zs - zu", "m", lambda tr: tr.zs - tr.zu),
+    ("tyre", "tyre deflection zu - zr", "m", lambda tr: tr.zu - tr.zr),
+    ("u", "control force", "N", lambda tr: tr.u),
+)
+_DIST_NAME = {"model": "perturbation xi(t)", "lumped": "lumped perturbation eps(t)"}
+
+
+def _np(tr: Any) -> Any:
+    class _T:
+        pass
+
+    out = _T()
+    for k, v in vars(tr).items():
+        setattr(out, k, np.asarray(v))
+    return out
+
+
+def _save(fig: Any, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def scheme_figures(active: Any, passive: Any | None, scheme: str, out: Path, first_fig: int) -> list[Path]:
+    """The seven figures of one scheme (chapter: Figs. 3-9 or 10-16); returns their paths."""
+    a = _np(active)
+    p = _np(passive) if passive is not None else None
+    out = Path(out)
+    paths = []
+    n = first_fig
+    label = SCHEME_LABEL[scheme]
+    for key, title, unit, f in SIGNALS[:4]:
+        fig, ax = plt.subplots(figsize=(8, 3.6))
+        if p is not None:
+            ax.plot(p.t, f(p), color="0.55", lw=1.0, label="passive")
+        ax.plot(a.t, f(a), color="C0", lw=1.2, label="active")
+        ax.set(xlabel="t [s]", ylabel=f"[{unit}]", title=f"Fig. {n}: {title}, {label}")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right")
+        path = out / f"fig{n:02d}_{scheme}_{key}.png"
+        _save(fig, path)
+        paths.append(path)
+        n += 1
+
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    ax.plot(a.t, a.disturbance, color="0.3", lw=2.0, label="actual")
+    ax.plot(a.t, a.disturbance_hat, "--", color="C3", lw=1.2, label="estimated")
+    ax.set(xlabel="t [s]", ylabel="[kg m/s^4]", title=f"Fig. {n}: {_DIST_NAME.get(scheme, 'perturbation')}, {label}")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right")
+    path = out / f"fig{n:02d}_{scheme}_disturbance.png"
+    _save(fig, path)
+    paths.append(path)
+    n += 1
+
+    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    names = ["L", "L'", "L''", "L'''"]
+    units = ["kg m", "kg m/s", "kg m/s^2", "kg m/s^3"]
+    for k, ax in enumerate(axes):
+        ax.plot(a.t, a.flat[:, k], color="0.3", lw=2.0, label="actual")
+        ax.plot(a.t, a.flat_hat[:, k], "--", color="C3", lw=1.2, label="estimated")
+        ax.set_ylabel(f"{names[k]} [{units[k]}]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right")
+    axes[0].set_title(f"Fig. {n}: flat output and its derivatives, {label}")
+    axes[-1].set_xlabel("t [s]")
+    path = out / f"fig{n:02d}_{scheme}_flat_output.png"
+    _save(fig, path)
+    paths.append(path)
+    n += 1
+
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    ax.plot(a.t, a.u, color="C2", lw=1.2)
+    ax.set(xlabel="t [s]", ylabel="u [N]", title=f"Fig. {n}: control force, {label}")
+    ax.grid(alpha=0.3)
+    path = out / f"fig{n:02d}_{scheme}_force.png"
+    _save(fig, path)
+    paths.append(path)
+    return paths
+
+
+def summary_rows(results: dict[str, Any], t_start: float = 0.0) -> list[dict[str, Any]]:
+    """Peak and RMS of each signal for each scheme (samples with t >= t_start)."""
+    rows = []
+    for key, title, unit, f in SIGNALS:
+        row: dict[str, Any] = {"signal": key, "description": title, "unit": unit}
+        for scheme, tr in results.items():
+            a = _np(tr)
+            x = np.asarray(f(a))[a.t >= t_start]
+            row[f"{scheme}_peak"] = float(np.max(np.abs(x)))
+            row[f"{scheme}_rms"] = float(np.sqrt(np.mean(x**2)))
+        rows.append(row)
+    return rows
+
+
+def summary_markdown(rows: list[dict[str, Any]], schemes: list[str]) -> str:
+    head = "| signal | unit | " + " | ".join(f"{s} peak | {s} RMS" for s in schemes) + " |"
+    sep = "|---|---|" + "---|---|" * len(schemes)
+    lines = [head, sep]
+    for r in rows:
+        vals = " | ".join(f"{r[f'{s}_peak']:.4g} | {r[f'{s}_rms']:.4g}" for s in schemes)
+        lines.append(f"| {r['description']} | {r['unit']} | {vals} |")
+    return "\n".join(lines) + "\n"

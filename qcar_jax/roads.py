@@ -1,0 +1,322 @@
+"""Road profiles zr(t) seen by the tyre, as pytrees.
+
+Every road has ``evaluate(t) -> (zr, zr_d, zr_dd)`` (height [m], vertical
+velocity [m/s], vertical acceleration [m/s^2]) for an array ``t`` [s], a
+``duration`` (the last time it is defined at, ``inf`` for analytic roads) and
+``knots`` (times where a derivative jumps, used by reference solvers).
+Fields are JAX arrays, so a batch of roads of the same kind and length (stack
+the fields with ``jax.tree.map(lambda *x: jnp.stack(x), *roads)``) maps under
+``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .model import _as_leaf, _concrete, check_range
+
+__all__ = [
+    "PaperRoad",
+    "SampledRoad",
+    "SineRoad",
+    "BumpRoad",
+    "paper",
+    "from_samples",
+    "sine",
+    "bump",
+    "iso8608",
+    "ISO8608_CLASSES",
+    "on_grid",
+]
+
+# Geometric-mean displacement PSD Gd(n0) [m^3] at n0 = 0.1 cycles/m, ISO 8608.
+ISO8608_CLASSES = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
+
+
+def _leaves(obj: Any) -> None:
+    for f in dataclasses.fields(obj):
+        if not f.metadata.get("static", False):
+            object.__setattr__(obj, f.name, _as_leaf(getattr(obj, f.name)))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PaperRoad:
+    """The chapter's profile (Chen & Huang 2005): two sines plus a 0.1 m bump and dip.
+
+    f(t) = 0.002 sin(2 pi t) + 0.002 sin(7.5 pi t), with cubic pieces on
+    [3.5, 5), [5, 6.5) (bump) and [8.5, 10), [10, 11.5) (dip); zr and zr' are
+    continuous, zr'' jumps at the knots. ``scale`` multiplies the whole profile.
+    """
+
+    scale: Any = 1.0  # amplitude factor [-]
+
+    def __post_init__(self) -> None:
+        _leaves(self)
+
+    duration = float("inf")
+    knots = (3.5, 5.0, 6.5, 8.5, 10.0, 11.5)
+
+    def evaluate(self, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        t = jnp.asarray(t, dtype=jnp.float64)
+        w1, w2, a = 2 * jnp.pi, 7.5 * jnp.pi, 0.002
+        z = a * (jnp.sin(w1 * t) + jnp.sin(w2 * t))
+        zd = a * (w1 * jnp.cos(w1 * t) + w2 * jnp.cos(w2 * t))
+        zdd = -a * (w1**2 * jnp.sin(w1 * t) + w2**2 * jnp.sin(w2 * t))
+        # (start, end, t_ref, cubic coefficient, quadratic coefficient)
+        pieces = (
+            (3.5, 5.0, 3.5, -0.0592, 0.1332),
+            (5.0, 6.5, 6.5, 0.0592, 0.1332),
+            (8.5, 10.0, 8.5, 0.0592, -0.1332),
+            (10.0, 11.5, 11.5, -0.0592, -0.1332),
+        )
+        for t0, t1, tr, c3, c2 in pieces:
+            inside = (t >= t0) & (t < t1)
+            s = t - tr
+            z = z + jnp.where(inside, c3 * s**3 + c2 * s**2, 0.0)
+            zd = zd + jnp.where(inside, 3 * c3 * s**2 + 2 * c2 * s, 0.0)
+            zdd = zdd + jnp.where(inside, 6 * c3 * s + 2 * c2, 0.0)
+        return self.scale * z, self.scale * zd, self.scale * zdd
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SampledRoad:
+    """Piecewise-linear road through samples ``(t[i], zr[i])`` (zr'' = 0 between them).
+
+    For measured or generated profiles. ``t`` must be strictly increasing and
+    finite; ``duration`` is ``t[-1]``. The simulator is exact for such a road
+    when the samples fall on its step grid (as :func:`iso8608` arranges).
+    """
+
+    t: Any  # sample times [s], shape (N,), strictly increasing
+    zr: Any  # heights [m], shape (N,)
+    # Sample spacing [s] if the samples are uniform (found automatically for
+    # concrete t): evaluation is then an index computation, not a search.
+    spacing: float | None = dataclasses.field(default=None, metadata=dict(static=True))
+    start: float | None = dataclasses.field(default=None, metadata=dict(static=True))  # t[0] [s]
+
+    def __post_init__(self) -> None:
+        _leaves(self)
+        t, z = _concrete(self.t), _concrete(self.zr)
+        if t is not None:
+            if t.ndim < 1 or t.shape[-1] < 2:
+                raise ValueError("road t: need at least 2 samples (1-D array of times [s])")
+            if not np.all(np.isfinite(t)):
+                raise ValueError("road t: sample times must be finite")
+            dts = np.diff(t, axis=-1)
+            if np.any(dts <= 0):
+                raise ValueError("road t: sample times must be strictly increasing")
+            if self.spacing is None and np.allclose(dts, dts.ravel()[0], rtol=1e-9, atol=0):
+                object.__setattr__(self, "spacing", float(dts.ravel()[0]))
+            if self.start is None and np.all(t[..., 0] == t.ravel()[0]):
+                object.__setattr__(self, "start", float(t.ravel()[0]))
+        if z is not None:
+            if not np.all(np.isfinite(z)):
+                raise ValueError("road zr: heights must be finite")
+            if t is not None and z.shape != t.shape:
+                raise ValueError(f"road zr: shape {z.shape} must equal the shape of t {t.shape}")
+
+    @property
+    def duration(self) -> float:
+        t = _concrete(self.t)
+        return float(np.min(t[..., -1])) if t is not None else float("inf")
+
+    @property
+    def knots(self) -> tuple[float, ...]:
+        t = _concrete(self.t)
+        return tuple(np.asarray(t).ravel()) if t is not None and t.ndim == 1 else ()
+
+    def evaluate(self, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        t = jnp.asarray(t, dtype=jnp.float64)
+        ts, zs = self.t, self.zr
+        if self.spacing is not None:
+            i = jnp.floor((t - ts[0]) / self.spacing).astype(jnp.int32)
+        else:
+            i = jnp.searchsorted(ts, t, side="right") - 1
+        i = jnp.clip(i, 0, ts.shape[-1] - 2)
+        t0, t1 = ts[i], ts[i + 1]
+        slope = (zs[i + 1] - zs[i]) / (t1 - t0)
+        z = zs[i] + slope * (t - t0)
+        return z, slope, jnp.zeros_like(z)
+
+
+    def grid(self, dt: float, n: int, offsets: tuple[float, ...] = (0.0,)):
+        """:func:`on_grid` for this road: strided slices when the samples lie on the grid."""
+        j = None if self.spacing is None else dt / self.spacing
+        if self.start != 0.0 or j is None or abs(j - round(j)) > 1e-9 or round(j) < 1:
+            return _generic_grid(self, dt, n, offsets)
+        j = round(j)
+        # One extrapolated sample at the end: the last segment continues, as in evaluate.
+        z = jnp.concatenate([self.zr, 2 * self.zr[-1:] - self.zr[-2:-1]])
+        heights, slopes = [], []
+        for off in offsets:
+            pos = off * j
+            s = int(np.floor(pos + 1e-9))
+            frac = pos - s
+            lo = z[s : s + (n - 1) * j + 1 : j]
+            hi = z[s + 1 : s + (n - 1) * j + 2 : j]
+            slope = (hi - lo) / self.spacing
+            heights.append(lo + frac * (hi - lo))
+            slopes.append(slope)
+        zr = jnp.stack(heights, axis=-1)
+        return zr, jnp.stack(slopes, axis=-1), jnp.zeros_like(zr)
+
+
+def _generic_grid(road: Any, dt: float, n: int, offsets: tuple[float, ...]):
+    t = (jnp.arange(n)[:, None] + jnp.asarray(offsets)[None, :]) * dt
+    return road.evaluate(t)
+
+
+def on_grid(road: Any, dt: float, n: int, offsets: tuple[float, ...] = (0.0,)):
+    """``road.evaluate`` at t = (k + offset) dt, k = 0..n-1: arrays of shape (n, len(offsets)).
+
+    Sampled roads whose samples fall on the grid are sliced, not searched.
+    """
+    if hasattr(road, "grid"):
+        return road.grid(dt, n, offsets)
+    return _generic_grid(road, dt, n, offsets)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SineRoad:
+    """zr = amplitude sin(2 pi frequency t + phase)."""
+
+    amplitude: Any  # [m]
+    frequency: Any  # [Hz], > 0
+    phase: Any = 0.0  # [rad]
+
+    def __post_init__(self) -> None:
+        _leaves(self)
+        check_range("sine frequency", self.frequency, low=0.0, unit="Hz")
+        check_range("sine amplitude", self.amplitude, unit="m")
+
+    duration = float("inf")
+    knots = ()
+
+    def evaluate(self, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        t = jnp.asarray(t, dtype=jnp.float64)
+        w = 2 * jnp.pi * self.frequency
+        arg = w * t + self.phase
+        a = self.amplitude
+        return a * jnp.sin(arg), a * w * jnp.cos(arg), -a * w**2 * jnp.sin(arg)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class BumpRoad:
+    """Half-cosine bump (height > 0) or pothole (height < 0) on [start, start + length].
+
+    zr = height/2 (1 - cos(2 pi (t - start) / length)) there, 0 elsewhere.
+    """
+
+    height: Any  # [m]
+    start: Any  # [s], >= 0
+    length: Any  # time the tyre spends on it [s], > 0
+
+    def __post_init__(self) -> None:
+        _leaves(self)
+        check_range("bump height", self.height, unit="m")
+        check_range("bump start", self.start, low=0.0, low_inclusive=True, unit="s")
+        check_range("bump length", self.length, low=0.0, unit="s")
+
+    duration = float("inf")
+
+    @property
+    def knots(self) -> tuple[float, ...]:
+        s, d = _concrete(self.start), _concrete(self.length)
+        if s is None or d is None or s.ndim:
+            return ()
+        return (float(s), float(s + d))
+
+    def evaluate(self, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        t = jnp.asarray(t, dtype=jnp.float64)
+        w = 2 * jnp.pi / self.length
+        s = t - self.start
+        inside = (s >= 0) & (s < self.length)
+        h = 0.5 * self.height
+        z = jnp.where(inside, h * (1 - jnp.cos(w * s)), 0.0)
+        zd = jnp.where(inside, h * w * jnp.sin(w * s), 0.0)
+        zdd = jnp.where(inside, h * w**2 * jnp.cos(w * s), 0.0)
+        return z, zd, zdd
+
+
+def paper(scale: float = 1.0) -> PaperRoad:
+    """The chapter's bump-and-dip profile (exact, analytic derivatives)."""
+    return PaperRoad(scale=scale)
+
+
+def from_samples(t: Any, zr: Any) -> SampledRoad:
+    """Piecewise-linear road through the samples (measured or generated)."""
+    return SampledRoad(t=t, zr=zr)
+
+
+def sine(amplitude: float, frequency: float, phase: float = 0.0) -> SineRoad:
+    """A sinusoidal road, ``frequency`` in Hz (temporal, as the tyre sees it)."""
+    return SineRoad(amplitude=amplitude, frequency=frequency, phase=phase)
+
+
+def bump(height: float = 0.05, start: float = 1.0, length: float = 0.2) -> BumpRoad:
+    """A half-cosine bump (negative ``height``: a pothole)."""
+    return BumpRoad(height=height, start=start, length=length)
+
+
+def iso8608(
+    key: jax.Array,
+    road_class: str,
+    speed: float,
+    duration: float,
+    *,
+    dt: float = 1e-3,
+    waviness: float = 2.0,
+    n_min: float = 0.011,
+    n_max: float = 2.83,
+    fade_in: float = 0.5,
+    gd_n0: float | None = None,
+) -> SampledRoad:
+    """Random road of ISO 8608 class A-H, driven at ``speed`` [m/s] for ``duration`` [s].
+
+    Displacement PSD Gd(n) = Gd(n0) (n / n0)^-waviness, n0 = 0.1 cycles/m,
+    Gd(n0) the class's geometric mean (A: 16e-6 m^3, each class 4x the last;
+    ``gd_n0`` overrides it), on spatial frequencies [n_min, n_max] cycles/m.
+    Generated by harmonic superposition with uniform random phases (seeded by
+    ``key``) on the frequency grid of an FFT, then sampled every ``dt`` seconds
+    (``speed * dt`` metres): a :class:`SampledRoad` whose samples fall on the
+    simulator's default step grid. The first ``fade_in`` seconds are faded in
+    with a sin^2 ramp so the car starts at rest on a level road.
+    """
+    if not isinstance(road_class, str) or road_class.upper() not in ISO8608_CLASSES:
+        raise ValueError(f"road_class = {road_class!r}; allowed: one of A, B, C, D, E, F, G, H")
+    check_range("iso8608 speed", speed, low=0.0, unit="m/s")
+    check_range("iso8608 duration", duration, low=0.0, unit="s")
+    check_range("iso8608 dt", dt, low=0.0, unit="s")
+    check_range("iso8608 waviness", waviness, low=0.0, unit="")
+    check_range("iso8608 n_min", n_min, low=0.0, unit="cycles/m")
+    check_range("iso8608 n_max", n_max, low=float(n_min), unit="cycles/m")
+    check_range("iso8608 fade_in", fade_in, low=0.0, low_inclusive=True, unit="s")
+    gd0 = ISO8608_CLASSES[road_class.upper()] if gd_n0 is None else gd_n0
+    check_range("iso8608 gd_n0", gd0, low=0.0, unit="m^3")
+
+    n_samples = int(np.ceil(duration / dt - 1e-9)) + 1
+    n_fft = int(2 ** np.ceil(np.log2(max(2 * n_samples, 16))))
+    dx = speed * dt  # spatial sample spacing [m]
+    dn = 1.0 / (n_fft * dx)  # frequency resolution [cycles/m]
+    k = jnp.arange(n_fft // 2 + 1)
+    n = k * dn
+    band = (n >= n_min) & (n <= n_max) & (k > 0) & (k < n_fft // 2)
+    psd = gd0 * (jnp.where(band, n, 0.1) / 0.1) ** (-waviness)
+    amp = jnp.where(band, jnp.sqrt(2.0 * psd * dn), 0.0)
+    phase = jax.random.uniform(key, (k.shape[0],), maxval=2 * jnp.pi, dtype=jnp.float64)
+    spectrum = 0.5 * n_fft * amp * jnp.exp(1j * phase)
+    z = jnp.fft.irfft(spectrum, n=n_fft)[:n_samples]
+    t = jnp.arange(n_samples) * dt
+    if fade_in > 0:
+        ramp = jnp.sin(0.5 * jnp.pi * jnp.clip(t / fade_in, 0.0, 1.0)) ** 2
+        z = z * ramp
+    return SampledRoad(t=t, zr=z, spacing=float(dt), start=0.0)
