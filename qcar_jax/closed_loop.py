@@ -82,9 +82,7 @@ class ClosedLoop:
         return self.A @ X + self.b_nl * self.nl(X) + self.b_road * zr
 
 
-def closed_loop(
-    car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, m: int = 4
-) -> ClosedLoop:
+def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, m: int = 4) -> ClosedLoop:
     """Assemble the closed loop of ``scheme`` for plant ``car`` and model ``nominal``."""
     check_scheme(scheme)
     r = n_disturbance_states(m)

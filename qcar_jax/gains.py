@@ -53,9 +53,7 @@ def design_coefficients(wo: jax.Array, zo: jax.Array, po: jax.Array, m: int = 4)
     return poly[:-1]
 
 
-def observer_gains(
-    c: jax.Array, a: jax.Array | None = None
-) -> jax.Array:
+def observer_gains(c: jax.Array, a: jax.Array | None = None) -> jax.Array:
     """Output-injection gains K for the extended-state observer.
 
     Args:

@@ -10,7 +10,7 @@ import platform
 import shutil
 import tempfile
 from collections.abc import Iterator
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -124,7 +124,7 @@ def provenance(config: Any = None, seed: Any = None) -> dict[str, Any]:
 
         versions["optax"] = optax.__version__
     return {
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": f"{platform.machine()} {platform.system()} ({os.cpu_count()} cpus)",
         "jax_backend": jax.default_backend(),
         "versions": versions,

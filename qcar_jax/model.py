@@ -20,7 +20,39 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["QuarterCar", "Poles", "check_range"]
+__all__ = ["QuarterCar", "Poles", "check_range", "pytree_dataclass"]
+
+
+def pytree_dataclass(cls: type) -> type:
+    """A frozen dataclass registered as a pytree whose unflattening skips ``__init__``.
+
+    JAX rebuilds pytrees when it transforms functions (``grad`` returns one
+    holding derivatives, which may be negative); only user construction, and
+    ``dataclasses.replace``, run the validating ``__post_init__``. Fields with
+    ``metadata=dict(static=True)`` are auxiliary data, not leaves.
+    """
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    fields = dataclasses.fields(cls)
+    data = tuple(f.name for f in fields if not f.metadata.get("static", False))
+    meta = tuple(f.name for f in fields if f.metadata.get("static", False))
+
+    def flatten_with_keys(obj):
+        children = [(jax.tree_util.GetAttrKey(n), getattr(obj, n)) for n in data]
+        return children, tuple(getattr(obj, n) for n in meta)
+
+    def flatten(obj):
+        return [getattr(obj, n) for n in data], tuple(getattr(obj, n) for n in meta)
+
+    def unflatten(aux, children):
+        obj = object.__new__(cls)
+        for n, v in zip(data, children, strict=True):
+            object.__setattr__(obj, n, v)
+        for n, v in zip(meta, aux, strict=True):
+            object.__setattr__(obj, n, v)
+        return obj
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
+    return cls
 
 
 def _concrete(value: Any) -> np.ndarray | None:
@@ -82,8 +114,7 @@ def _nonnegative(name: str, value: Any, unit: str) -> None:
     check_range(name, value, low=0.0, low_inclusive=True, unit=unit)
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class QuarterCar:
     """Nonlinear quarter car, eqs. (1)-(2) of the chapter.
 
@@ -138,8 +169,7 @@ class QuarterCar:
         return a, kt / mu
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Poles:
     """Pole placement of the flatness-based controller and the GPI observer.
 

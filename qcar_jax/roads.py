@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .model import _as_leaf, _concrete, check_range
+from .model import _as_leaf, _concrete, check_range, pytree_dataclass
 
 __all__ = [
     "PaperRoad",
@@ -44,8 +44,7 @@ def _leaves(obj: Any) -> None:
             object.__setattr__(obj, f.name, _as_leaf(getattr(obj, f.name)))
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class PaperRoad:
     """The chapter's profile (Chen & Huang 2005): two sines plus a 0.1 m bump and dip.
 
@@ -84,8 +83,7 @@ class PaperRoad:
         return self.scale * z, self.scale * zd, self.scale * zdd
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class SampledRoad:
     """Piecewise-linear road through samples ``(t[i], zr[i])`` (zr'' = 0 between them).
 
@@ -145,7 +143,6 @@ class SampledRoad:
         z = zs[i] + slope * (t - t0)
         return z, slope, jnp.zeros_like(z)
 
-
     def grid(self, dt: float, n: int, offsets: tuple[float, ...] = (0.0,)):
         """:func:`on_grid` for this road: strided slices when the samples lie on the grid."""
         j = None if self.spacing is None else dt / self.spacing
@@ -183,8 +180,7 @@ def on_grid(road: Any, dt: float, n: int, offsets: tuple[float, ...] = (0.0,)):
     return _generic_grid(road, dt, n, offsets)
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class SineRoad:
     """zr = amplitude sin(2 pi frequency t + phase)."""
 
@@ -208,8 +204,7 @@ class SineRoad:
         return a * jnp.sin(arg), a * w * jnp.cos(arg), -a * w**2 * jnp.sin(arg)
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class BumpRoad:
     """Half-cosine bump (height > 0) or pothole (height < 0) on [start, start + length].
 

@@ -37,14 +37,23 @@ def run_config(cfg: RunConfig, out: str | Path, *, log: Any = print) -> dict[str
     for scheme in schemes:
         t0 = time.perf_counter()
         tr = simulate(
-            cfg.car, cfg.poles, road, scheme=scheme, T=cfg.T, nominal=cfg.nominal,
-            save_dt=cfg.save_dt, dt=cfg.dt, m=cfg.m,
+            cfg.car,
+            cfg.poles,
+            road,
+            scheme=scheme,
+            T=cfg.T,
+            nominal=cfg.nominal,
+            save_dt=cfg.save_dt,
+            dt=cfg.dt,
+            m=cfg.m,
         )
         jax.block_until_ready(tr)
         timings[scheme] = time.perf_counter() - t0
         stable = bool(tr.stable)
-        log(f"  {scheme:8s} simulated {cfg.T:g} s in {timings[scheme]:.2f} s (incl. compile)"
-            + ("" if stable else "  DIVERGED (ok = False): values frozen at the last good state"))
+        log(
+            f"  {scheme:8s} simulated {cfg.T:g} s in {timings[scheme]:.2f} s (incl. compile)"
+            + ("" if stable else "  DIVERGED (ok = False): values frozen at the last good state")
+        )
         results[scheme] = tr
 
     with atomic_dir(out) as tmp:

@@ -21,7 +21,7 @@ def charpoly_exact(M: np.ndarray) -> list[Fraction]:
     Mk = [[Fraction(int(i == j)) for j in range(n)] for i in range(n)]  # M_0 = I
     c = Fraction(1)
     for k in range(1, n + 1):
-        AM = [[sum(A[i][l] * Mk[l][j] for l in range(n)) for j in range(n)] for i in range(n)]
+        AM = [[sum(A[i][p] * Mk[p][j] for p in range(n)) for j in range(n)] for i in range(n)]
         c = -sum(AM[i][i] for i in range(n)) / k
         coeffs.append(c)
         Mk = [[AM[i][j] + (c if i == j else 0) for j in range(n)] for i in range(n)]

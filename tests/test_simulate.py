@@ -64,7 +64,8 @@ def test_true_disturbance_is_the_closed_form_xi():
     zr, zr_d, zr_dd = (np.asarray(v) for v in road.evaluate(tr["t"]))
     d = tr["zs"] - tr["zu"]
     dv = tr["zs_dot"] - tr["zu_dot"]
-    xi = -(kt / mu) * (kns * d**3 + cns * dv**2 * np.sign(dv)) + kt * zr_dd + (kt / ms + kt / mu) * (cs * zr_d + ks * zr)
+    xi = -(kt / mu) * (kns * d**3 + cns * dv**2 * np.sign(dv))
+    xi = xi + kt * zr_dd + (kt / ms + kt / mu) * (cs * zr_d + ks * zr)
     assert np.max(np.abs(tr["disturbance"] - xi)) <= 1e-8 * np.max(np.abs(xi))
 
 
