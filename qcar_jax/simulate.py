@@ -171,65 +171,91 @@ def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m) -> Traj
         new_hist = jnp.concatenate([hist[1:], nl(zs - zu, zs_d - zu_d)[None]])
         return (jnp.where(good, Xc, Xb), jnp.where(good, new_hist, hist), good), None
 
-    def save_step(carry, zr_sub):
-        carry, _ = jax.lax.scan(step, carry, zr_sub)
-        return carry, (carry[0], carry[2])
+    # Outputs are formed inside the scan, one sample at a time: JAX's scan DCE
+    # then drops every signal the caller does not use (a cost needs a few),
+    # and no (n, N) state history is materialised.
+    TiD = Ti * d[None, :]  # X = TiD @ Xb
+    zr_save = on_grid(road, n_sub * h, n_save + 1)
+    zr_save = jnp.stack([v[:, 0] for v in zr_save], axis=1)  # (n_save + 1, 3)
+
+    def outputs(Xb, zr3, ok):
+        X = TiD @ Xb
+        out = _outputs(cl, scheme, X[None], zr3[0:1], zr3[1:2], zr3[2:3])
+        return {k: v[0] for k, v in out.items()} | {"ok": ok}
 
     X0 = jnp.zeros(N)
     carry0 = (X0, jnp.zeros(len(ROAD_NODES)), jnp.array(True))
-    _, (Xs, oks) = jax.lax.scan(save_step, carry0, zr_nodes)
-    Xb_all = jnp.concatenate([X0[None], Xs])
-    ok = jnp.concatenate([jnp.array([True]), oks])
-    X = (Xb_all * d[None, :]) @ Ti.T
+    if n_sub == 1:
+
+        def save_step(carry, xs):
+            zr4, zr3 = xs
+            carry, _ = step(carry, zr4)
+            return carry, outputs(carry[0], zr3, carry[2])
+
+        _, outs = jax.lax.scan(save_step, carry0, (zr_nodes[:, 0], zr_save[1:]))
+    else:
+
+        def save_step(carry, xs):
+            zr_sub, zr3 = xs
+            carry, _ = jax.lax.scan(step, carry, zr_sub)
+            return carry, outputs(carry[0], zr3, carry[2])
+
+        _, outs = jax.lax.scan(save_step, carry0, (zr_nodes, zr_save[1:]))
+    first = outputs(X0, zr_save[0], jnp.array(True))
+    outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
     t = jnp.arange(n_save + 1) * (n_sub * h)
-    zr, zr_d, zr_dd = (v[:, 0] for v in on_grid(road, n_sub * h, n_save + 1))
-    out = jax.vmap(partial(_outputs, cl, scheme))(X, zr, zr_d, zr_dd)
-    return Trajectory(t=t, zr=zr, zr_dot=zr_d, ok=ok, **out)
+    return Trajectory(t=t, zr=zr_save[:, 0], zr_dot=zr_save[:, 1], **outs)
 
 
 def _outputs(cl: ClosedLoop, scheme: str, X, zr, zr_d, zr_dd) -> dict[str, jax.Array]:
-    """Signals at one saved state (vmapped over time)."""
+    """Signals from the saved states ``X`` (n, N) and the road (n,).
 
-    def G(X, zr):
-        return cl.rhs(X, zr)
-
-    X1 = G(X, zr)
-    _, X2 = jax.jvp(G, (X, zr), (X1, zr_d))
-
-    def along(tau):
-        return G(X + tau * X1 + 0.5 * tau**2 * X2, zr + tau * zr_d + 0.5 * tau**2 * zr_dd)
-
-    def d_along(tau):
-        return jax.jvp(along, (tau,), (jnp.ones_like(tau),))[1]
-
-    _, X3 = jax.jvp(d_along, (jnp.zeros(()),), (jnp.ones(()),))
+    Time derivatives of the state along the trajectory, from X' = G(X, t):
+    X1 = X', X2 = X'' and the velocity rows of X''' (for y''''), with the
+    nonlinearity's derivatives written out (nl = kns d^3 + cns v |v|).
+    """
+    A_T = cl.A.T
+    d0 = X[:, 0] - X[:, 2]
+    v0 = X[:, 1] - X[:, 3]
+    nl0 = cl.kns * d0**3 + cl.cns * v0 * jnp.abs(v0)
+    X1 = X @ A_T + nl0[:, None] * cl.b_nl[None, :] + zr[:, None] * cl.b_road[None, :]
+    d1 = X1[:, 0] - X1[:, 2]
+    v1 = X1[:, 1] - X1[:, 3]
+    nl1 = 3 * cl.kns * d0**2 * d1 + 2 * cl.cns * jnp.abs(v0) * v1
+    X2 = X1 @ A_T + nl1[:, None] * cl.b_nl[None, :] + zr_d[:, None] * cl.b_road[None, :]
+    d2 = X2[:, 0] - X2[:, 2]
+    v2 = X2[:, 1] - X2[:, 3]
+    nl2 = 6 * cl.kns * d0 * d1**2 + 3 * cl.kns * d0**2 * d2 + 2 * cl.cns * (jnp.sign(v0) * v1**2 + jnp.abs(v0) * v2)
+    vel = jnp.array([1, 3])
+    X3v = X2 @ A_T[:, vel] + nl2[:, None] * cl.b_nl[vel][None, :] + zr_dd[:, None] * cl.b_road[vel][None, :]
     ms_n, mu_n = cl.c_y[0], cl.c_y[2]
     y = jnp.stack(
         [
-            ms_n * X[0] + mu_n * X[2],
-            ms_n * X[1] + mu_n * X[3],
-            ms_n * X1[1] + mu_n * X1[3],
-            ms_n * X2[1] + mu_n * X2[3],
-        ]
+            ms_n * X[:, 0] + mu_n * X[:, 2],
+            ms_n * X[:, 1] + mu_n * X[:, 3],
+            ms_n * X1[:, 1] + mu_n * X1[:, 3],
+            ms_n * X2[:, 1] + mu_n * X2[:, 3],
+        ],
+        axis=1,
     )
-    y4 = ms_n * X3[1] + mu_n * X3[3]
-    u = cl.F @ X
+    y4 = ms_n * X3v[:, 0] + mu_n * X3v[:, 1]
+    u = X @ cl.F
     # The observer's own input: "passive" feeds it u = 0 (which F already is).
     if scheme == "lumped":
         disturbance = y4 - cl.b_nom * u
     else:
-        disturbance = y4 + cl.a_nom @ y - cl.b_nom * u
+        disturbance = y4 + y @ cl.a_nom - cl.b_nom * u
     o = N_PLANT
     return dict(
-        zs=X[0],
-        zs_dot=X[1],
-        zu=X[2],
-        zu_dot=X[3],
+        zs=X[:, 0],
+        zs_dot=X[:, 1],
+        zu=X[:, 2],
+        zu_dot=X[:, 3],
         u=u,
-        zs_ddot=X1[1],
-        zu_ddot=X1[3],
+        zs_ddot=X1[:, 1],
+        zu_ddot=X1[:, 3],
         disturbance=disturbance,
-        disturbance_hat=X[o + 4],
+        disturbance_hat=X[:, o + 4],
         flat=y,
-        flat_hat=X[o : o + 4],
+        flat_hat=X[:, o : o + 4],
     )
