@@ -1,9 +1,8 @@
 """Independent NumPy/SciPy reference for the closed-loop quarter-car simulation.
 
-This module re-implements, from ``shared/design/model.md`` only, the nonlinear
-quarter car (1)-(2) under the chapter's flatness-based controllers with
-disturbance observers, so that tests can validate the JAX simulator against
-something written separately. It must never import ``qcar_jax``.
+Written from ``shared/design/model.md`` alone, so that tests can validate the
+JAX simulator against something made separately. It must never import
+``qcar_jax``. Run it as a script for the paper-case accuracy/timing study.
 
 Schemes
 -------
@@ -16,28 +15,38 @@ Units are SI throughout: m, m/s, m/s^2, N, kg, N/m, N s/m, N/m^3, N s^2/m^2.
 Numerics
 --------
 The observer state spans L ~ 20 up to xi'''' ~ 1e20 and its gains span 5e4 to
-2e22, so it is integrated in balanced coordinates ``w``:
+2e22. It is integrated in balanced *error* coordinates w (n = 2m + 1 states):
 
-* diagonal balancing ``z_k = S_k w_k`` with ``S_k`` proportional to the design
-  polynomial coefficient ``c_{n-k+1}`` (``c_n = 1``); then every
-  super-diagonal entry and every gain entry of row k of the scaled error
-  matrix equals ``c_{n-k}/c_{n-k+1}``;
-* the first ``n_diff`` observer states are replaced by estimation errors
-  against the measurement: ``w_1 = (y - eta_1)/S_1`` and
-  ``w_2 = (y' - eta_2)/S_2`` with ``y = ms_nom zs + mu_nom zu`` and
-  ``y' = ms_nom zs' + mu_nom zu'`` (plant-state functions). The estimate
-  ``eta_1`` sits ~1e-9 (relative) from y, and that tiny gap drives the
-  1e22-gain chain, so it has to be a state of its own to be integrated to a
-  meaningful relative accuracy;
-* the overall scale is fixed so that one unit of ``w_5`` (xi_1) is worth one
-  force unit ``F`` of actuator command (``S_5 = b_nom F``).
+    eta1 = y - S1 w1,                 y  = ms_nom zs  + mu_nom zu   (measured)
+    eta2 = y' - S2 w2,                y' = ms_nom zs' + mu_nom zu'
+    eta3 = kt_nom (zr - zu) - S3 w3,  eta4 = kt_nom (zr' - zu') - S4 w4,
+    xi_j = S_{4+j} w_{4+j}            (j = 1..r),
 
-The similarity transform of the linear part is computed in exact rational
-arithmetic (``fractions.Fraction``) and rounded once, so that no cancellation
-of 1e22-sized products leaks into the scaled matrix. The closed loop is
-``Y' = M Y + F_nl(x) g + zr(t) h`` with ``F_nl = kns d^3 + cns v|v|``, so the
-analytic Jacobian is ``M + g dF_nl/dY``. SciPy's Radau is restarted at every
-road knot (zr'' jumps there) and, for sampled roads, at every sample time.
+* ``S_k`` proportional to the design coefficient ``c_{n-k+1}`` (``c_n = 1``)
+  balances the error dynamics: row k of the scaled lumped error matrix is
+  ``rho_k (w_{k+1} - w_1)`` with ``rho_k = c_{n-k}/c_{n-k+1}`` (7.5 to 5e4
+  rad/s for the paper poles, instead of entries from 1 to 2e22);
+* the overall factor makes one unit of ``w5`` (xi1) worth one force unit
+  ``F = ks_nom max|zr|`` of actuator command (``S5 = b_nom F``);
+* the references y, y', kt(zr - zu), kt(zr' - zu') are the flat output's
+  derivatives when plant == nominal, so w1..w4 are the estimation errors.
+  This matters: eta1 sits ~1e-9 (relative) from y and that gap drives the
+  1e22-gain chain. Integrated as eta1 itself, Radau's relative error control
+  cannot resolve it (Newton stalls on round-off, ~100x more work, and rtol
+  1e-9 becomes impractical); as a state of its own it is well resolved.
+
+The similarity transform is computed in exact rational arithmetic
+(``fractions.Fraction``) and rounded once, so no cancellation of 1e22-sized
+products leaks into the scaled matrix. The closed loop reads
+
+    Y' = M Y + F_nl(zs - zu, zs' - zu') g + H @ (zr, zr', zr''),
+    F_nl = kns d^3 + cns v |v|,
+
+with the analytic Jacobian ``M + g dF_nl/dY``. SciPy's Radau is restarted at
+each road knot (zr'' jumps there) and, for sampled roads, at every sample;
+the state is carried across restarts in Y (never round-tripped through the
+original coordinates: rounding eta1 to double precision alone would move w1
+by ~3e-6 units, i.e. kick u by ~1e-2 N).
 """
 
 from __future__ import annotations
@@ -66,13 +75,14 @@ __all__ = [
     "observer_scaling",
     "paper_road",
     "reference_simulate",
+    "self_check",
     "true_disturbance_model",
 ]
 
 #: Times [s] where the paper road's second derivative jumps.
 PAPER_KNOTS = (3.5, 5.0, 6.5, 8.5, 10.0, 11.5)
 
-#: Table 1 (Tahboub 2005) quarter car, SI units.
+#: Table 1 (Tahboub 2005) quarter car, SI units (read-only mapping).
 TABLE1_CAR = MappingProxyType(
     {
         "ms": 216.75,  # sprung mass [kg]
@@ -85,16 +95,17 @@ TABLE1_CAR = MappingProxyType(
     }
 )
 
-#: Section 5 poles: controller (wc [rad/s], zc) and observer (wo [rad/s], zo, po [rad/s]).
+#: Section 5 poles: controller wc [rad/s], zc; observer wo [rad/s], zo, po [rad/s].
 PAPER_POLES = MappingProxyType(
     {"wc": 10.0, "zc": 0.7071, "wo": 300.0, "zo": 20.0, "po": 300.0}
 )
 
 _CAR_KEYS = ("ms", "mu", "ks", "cs", "kt", "kns", "cns")
+_POLE_KEYS = ("wc", "zc", "wo", "zo", "po")
 _SCHEMES = ("model", "lumped", "passive")
 
-# Paper road bump/dip pieces: (start, end, centre, cubic coeff, quadratic coeff),
-# piece = a3 (t - centre)^3 + a2 (t - centre)^2 on [start, end).
+# Bump/dip pieces of the paper road: (start, end, centre, a3, a2) meaning
+# a3 (t - centre)^3 + a2 (t - centre)^2 on [start, end).
 _PAPER_PIECES = (
     (3.5, 5.0, 3.5, -0.0592, 0.1332),
     (5.0, 6.5, 6.5, 0.0592, 0.1332),
@@ -105,7 +116,7 @@ _W1 = 2.0 * math.pi  # [rad/s]
 _W2 = 7.5 * math.pi  # [rad/s]
 _AMP = 0.002  # [m]
 
-Road = Callable[[np.ndarray | float], tuple]
+RoadFn = Callable[..., tuple]
 
 
 # ----------------------------------------------------------------------------
@@ -131,13 +142,16 @@ def _paper_road_scalar(t: float) -> tuple[float, float, float]:
 def paper_road(t):
     """The chapter's bump-and-dip road and its analytic time derivatives.
 
+    f(t) = 0.002 sin(2 pi t) + 0.002 sin(7.5 pi t) plus the cubic pieces
+    f1..f4 of model.md on [3.5, 5), [5, 6.5), [8.5, 10), [10, 11.5).
+
     Args:
       t: time [s], a scalar or an array of any shape.
 
     Returns:
       ``(zr [m], zr_d [m/s], zr_dd [m/s^2])``: floats for a scalar ``t``,
       otherwise float64 arrays of ``t``'s shape. zr and zr_d are continuous;
-      zr_dd jumps at :data:`PAPER_KNOTS`. Pieces are closed on the left.
+      zr_dd jumps at :data:`PAPER_KNOTS` (pieces are closed on the left).
     """
     if np.ndim(t) == 0:
         return _paper_road_scalar(float(t))
@@ -156,8 +170,11 @@ def paper_road(t):
     return zr, zr_d, zr_dd
 
 
-def _sampled_road(t_samples: np.ndarray, zr_samples: np.ndarray) -> Road:
-    """Piecewise-linear road through samples (zr' right-continuous, zr'' = 0)."""
+def _sampled_road(t_samples, zr_samples) -> RoadFn:
+    """Piecewise-linear road through samples: zr' right-continuous, zr'' = 0.
+
+    Outside the samples zr is held constant and zr' = 0.
+    """
     ts = np.asarray(t_samples, dtype=float)
     zs = np.asarray(zr_samples, dtype=float)
     if ts.ndim != 1 or ts.shape != zs.shape or ts.size < 2:
@@ -178,9 +195,10 @@ def _sampled_road(t_samples: np.ndarray, zr_samples: np.ndarray) -> Road:
 
 
 # ----------------------------------------------------------------------------
-# Flat output, gains, observer matrices
+# Flat output and gains
 # ----------------------------------------------------------------------------
 def _car(params: Mapping[str, float], name: str) -> dict[str, float]:
+    """Validated float copy of a car parameter mapping."""
     missing = [k for k in _CAR_KEYS if k not in params]
     if missing:
         raise ValueError(f"{name}: missing keys {missing}")
@@ -192,12 +210,12 @@ def _car(params: Mapping[str, float], name: str) -> dict[str, float]:
 
 
 def flat_output_coeffs(car: Mapping[str, float]) -> tuple[np.ndarray, float]:
-    """Flat-output model coefficients of (3)-(5).
+    """Coefficients of the flat-output model (3)-(5).
 
     Returns:
-      ``(a, b)``: ``a`` (4,) = [a0 [1/s^4], a1 [1/s^3], a2 [1/s^2], a3 [1/s]]
-      and ``b = kt/mu`` [1/kg... i.e. (kg m/s^4)/N], so that
-      ``L'''' + a3 L''' + a2 L'' + a1 L' + a0 L = b u + xi``.
+      ``(a, b)``: a (4,) = [a0 [1/s^4], a1 [1/s^3], a2 [1/s^2], a3 [1/s]] and
+      b = kt/mu [1/s^2], so that L'''' + a3 L''' + a2 L'' + a1 L' + a0 L
+      = b u + xi with L = ms zs + mu zu [kg m].
     """
     c = _car(car, "car")
     ms, mu, ks, cs, kt = c["ms"], c["mu"], c["ks"], c["cs"], c["kt"]
@@ -213,9 +231,10 @@ def flat_output_coeffs(car: Mapping[str, float]) -> tuple[np.ndarray, float]:
 
 
 def controller_gains(wc: float, zc: float) -> np.ndarray:
-    """Controller gains alpha (4,) = [alpha0..alpha3], eqs (9)-(10).
+    """Controller gains alpha (4,) = [alpha0..alpha3] of eqs (9)-(10).
 
-    Ascending coefficients of (s^2 + 2 zc wc s + wc^2)^2 without the leading 1.
+    Ascending coefficients of (s^2 + 2 zc wc s + wc^2)^2, leading 1 omitted:
+    alpha0 = wc^4 [1/s^4], ..., alpha3 = 4 zc wc [1/s].
     """
     quad = np.array([wc * wc, 2.0 * zc * wc, 1.0])
     return npoly.polymul(quad, quad)[:4]
@@ -225,8 +244,8 @@ def design_coeffs(wo: float, zo: float, po: float, m: int = 4) -> np.ndarray:
     """Observer design polynomial (s + po)(s^2 + 2 zo wo s + wo^2)^m.
 
     Returns:
-      (2m+1,) ascending coefficients c_0..c_{2m} of the monic degree-(2m+1)
-      polynomial, the leading 1 omitted.
+      (2m+1,) ascending coefficients c_0..c_{2m} of this monic polynomial of
+      degree 2m+1, the leading 1 omitted (c_k has units 1/s^(2m+1-k)).
     """
     if m < 2:
         raise ValueError(f"m must be >= 2 (at least one xi state), got {m}")
@@ -238,7 +257,7 @@ def design_coeffs(wo: float, zo: float, po: float, m: int = 4) -> np.ndarray:
 
 
 def _observer_a(nominal: Mapping[str, float], scheme: str) -> np.ndarray:
-    """Model row a (4,) used by the observer: nominal a, or 0 for 'lumped'."""
+    """Model row a (4,) of the observer: nominal a, or zeros for "lumped"."""
     if scheme not in _SCHEMES:
         raise ValueError(f"scheme must be one of {_SCHEMES}, got {scheme!r}")
     if scheme == "lumped":
@@ -254,20 +273,24 @@ def observer_gains(
     scheme: str,
     m: int = 4,
 ) -> np.ndarray:
-    """Observer gains (2m+1,), ordered by state: eta1..eta4, xi1..xi_r.
+    """Observer gains K (2m+1,), ordered by state: eta1..eta4, xi1..xi_r.
 
-    r = 2m - 3. Gain k multiplies e = y - eta1 in the equation of state k
-    (the chapter's beta_{2m-k+1} / lambda_{2m-k+1}).
+    r = 2m - 3. K_k multiplies e = y - eta1 in the equation of state k (the
+    chapter's beta_{2m+1-k} for (14), lambda_{2m+1-k} for (23)).
 
-    For "lumped" (observer (23), pure integrator chain) gain k is c_{2m+1-k}.
-    For "model" / "passive" (observer (14), row eta4' has -a . eta), matching
-    det(sI - (A - K C)) to the design polynomial gives, with
-    s^r P(s) + sum_j K_{4+j} s^{r-j} as the characteristic polynomial and
-    P(s) = (s + a3)(s^3 + K1 s^2 + K2 s + K3) + a2 (s^2 + K1 s + K2)
-           + a1 (s + K1) + a0 + K4,
-    the triangular solution K_{4+j} = c_{r-j} and
+    Derivation (error e_k of state k, Laplace variable s, x = e_1): the xi
+    chain gives e_5 = -x (K5 s^(r-1) + ... + K_{4+r}) / s^r and the eta chain
+    e_{k+1} = (s^k + K1 s^(k-1) + ... + K_k) x, so
+
+        det(sI - (A - K C)) = s^r P(s) + K5 s^(r-1) + ... + K_{4+r},
+        P(s) = (s + a3)(s^3 + K1 s^2 + K2 s + K3) + a2 (s^2 + K1 s + K2)
+               + a1 (s + K1) + a0 + K4.
+
+    Matching the design polynomial is triangular: K_{4+j} = c_{r-j} and
     K1 = c_{r+3} - a3, K2 = c_{r+2} - a3 K1 - a2,
     K3 = c_{r+1} - a3 K2 - a2 K1 - a1, K4 = c_r - a3 K3 - a2 K2 - a1 K1 - a0.
+    "lumped" (a = 0) reduces to K_k = c_{2m+1-k}. "passive" uses the "model"
+    observer. :func:`observer_gain_check` verifies the result numerically.
     """
     a = _observer_a(nominal, scheme)
     c = design_coeffs(wo, zo, po, m)
@@ -283,7 +306,7 @@ def observer_gains(
 
 
 def _observer_chain(a: np.ndarray, n: int) -> np.ndarray:
-    """Observer drift A (n, n): integrator chain with -a on row eta4."""
+    """Observer drift A (n, n): integrator chain with -a on the eta4 row."""
     A = np.diag(np.ones(n - 1), 1)
     A[3, :4] = -a
     return A
@@ -305,16 +328,15 @@ def observer_error_matrix(
 
 
 def observer_scaling(wo: float, zo: float, po: float, m: int = 4) -> np.ndarray:
-    """Balancing scales S (n,), S_1 = 1, S_k = c_{n-k+1}: z_k = S_k w_k.
+    """Balancing scales S (n,) with S_1 = 1 and S_k = c_{n-k+1} (z_k = S_k w_k).
 
-    In w coordinates row k of the lumped error matrix is
-    ``rho_k (w_{k+1} - w_1)`` with ``rho_k = c_{n-k}/c_{n-k+1}``: every entry
-    of the matrix is a ratio of consecutive design coefficients (a root-size
-    rate, 7.5 to 5e4 rad/s for the paper poles) instead of 1..2e22.
+    In w coordinates every super-diagonal and gain entry of row k of the
+    lumped error matrix equals c_{n-k}/c_{n-k+1}, a rate of the size of the
+    design roots.
     """
-    c = np.append(design_coeffs(wo, zo, po, m), 1.0)  # c_0..c_n, c_n = 1
+    c = np.append(design_coeffs(wo, zo, po, m), 1.0)  # c_0..c_n with c_n = 1
     n = 2 * m + 1
-    return np.array([c[n - k + 1] for k in range(1, n + 1)])
+    return c[n - np.arange(n)]
 
 
 def observer_gain_check(
@@ -325,22 +347,24 @@ def observer_gain_check(
     scheme: str,
     m: int = 4,
 ) -> float:
-    """Max relative error of the error matrix's characteristic polynomial.
+    """Max relative coefficient error of the observer's error dynamics.
 
-    Computes ``np.poly`` of the balanced error matrix ``S^-1 (A - K C) S``
-    (same characteristic polynomial, condition ~1e5 instead of ~1e22) and
-    returns max_k |p_k - c_k| / |c_k| over the design coefficients.
+    ``np.poly`` of the balanced error matrix ``S^-1 (A - K C) S`` (the same
+    characteristic polynomial, entries 1..5e4 instead of 1..2e22), compared
+    with :func:`design_coeffs`: returns max_k |p_k - c_k| / |c_k|.
     """
     S = observer_scaling(wo, zo, po, m)
     E = observer_error_matrix(nominal, wo, zo, po, scheme, m)
-    Es = E * S[None, :] / S[:, None]
-    p = np.poly(Es)[1:][::-1].real  # ascending c_0..c_{2m}
+    p = np.poly(E * S[None, :] / S[:, None])[1:][::-1].real  # ascending
     c = design_coeffs(wo, zo, po, m)
     return float(np.max(np.abs(p - c) / np.abs(c)))
 
 
 def true_disturbance_model(car, zs, zs_dot, zu, zu_dot, zr, zr_d, zr_dd):
-    """Closed-form xi(t) of model.md (3)-(5), valid when plant == nominal.
+    """Closed-form disturbance xi(t) of model.md, valid when plant == nominal.
+
+    xi = -(kt/mu)[kns d^3 + cns v^2 sgn v] + kt zr'' + (kt/ms + kt/mu)(cs zr' + ks zr)
+    with d = zs - zu, v = zs' - zu'.
 
     Args:
       car: parameters (mapping, SI units).
@@ -348,7 +372,7 @@ def true_disturbance_model(car, zs, zs_dot, zu, zu_dot, zr, zr_d, zr_dd):
       zr, zr_d, zr_dd: road and its derivatives [m, m/s, m/s^2], arrays (N,).
 
     Returns:
-      xi (N,) [kg m/s^4], so that L'''' + a . (L..L''') = b u + xi.
+      xi (N,) [kg m/s^4], so that L'''' + a . (L, L', L'', L''') = b u + xi.
     """
     c = _car(car, "car")
     ms, mu, ks, cs, kt = c["ms"], c["mu"], c["ks"], c["cs"], c["kt"]
@@ -360,30 +384,25 @@ def true_disturbance_model(car, zs, zs_dot, zu, zu_dot, zr, zr_d, zr_dd):
 
 
 # ----------------------------------------------------------------------------
-# Closed loop in balanced coordinates
+# Closed loop in balanced error coordinates
 # ----------------------------------------------------------------------------
 @dataclass(frozen=True)
 class _System:
-    """Closed loop in balanced error coordinates.
+    """Closed loop in balanced error coordinates (N = 4 + n states).
 
     X = [zs, zs', zu, zu', eta1..eta4, xi1..xi_r] (original units) and
-    Y = [zs, zs', zu, zu', w1..w_n] are related by
-    ``X = T Y + zr(t) q0 + zr'(t) q1``, and
-    ``Y' = M Y + F_nl(Y[:4]) g + H @ (zr, zr', zr'')``.
+    Y = [zs, zs', zu, zu', w1..w_n] are related by X = T Y + Q @ (zr, zr'),
+    and Y' = M Y + F_nl g + H @ (zr, zr', zr'').
     """
 
-    M: np.ndarray  # (N, N) linear part in Y coordinates, N = 4 + n
+    M: np.ndarray  # (N, N) linear part
     g: np.ndarray  # (N,) direction of F_nl = kns d^3 + cns v|v| [N]
     H: np.ndarray  # (N, 3) directions of zr [m], zr' [m/s], zr'' [m/s^2]
-    T: np.ndarray  # (N, N) X = T Y + Q @ (zr, zr')
-    Tinv: np.ndarray  # (N, N) Y = Tinv (X - Q @ (zr, zr'))
-    Q: np.ndarray  # (N, 2) road part of the transform
+    T: np.ndarray  # (N, N)
+    Q: np.ndarray  # (N, 2) road part of X = T Y + Q @ (zr, zr')
+    TinvQ: np.ndarray  # (N, 2) Y = Tinv X - TinvQ @ (zr, zr')
+    Tinv: np.ndarray  # (N, N)
     ku: np.ndarray  # (N,) u = ku . X [N]
-    kns: float  # plant cubic stiffness [N/m^3]
-    cns: float  # plant quadratic damping [N s^2/m^2]
-
-    def to_y(self, X: np.ndarray, zr: float, zr_d: float) -> np.ndarray:
-        return self.Tinv @ (X - self.Q @ np.array([zr, zr_d]))
 
 
 def _fr(A) -> list:
@@ -394,109 +413,122 @@ def _fr(A) -> list:
     return [[Fraction(x) for x in row] for row in A.tolist()]
 
 
+def _fdot(row: Sequence[Fraction], vec: Sequence[Fraction]) -> Fraction:
+    return sum((a * b for a, b in zip(row, vec, strict=True) if a and b), Fraction(0))
+
+
+def _fmatvec(A: list, v: Sequence[Fraction]) -> list:
+    return [_fdot(row, v) for row in A]
+
+
 def _fmatmul(A: list, B: list) -> list:
-    """Exact product of rational matrices (lists of rows) or matrix @ vector."""
-    if not isinstance(B[0], list):
-        return [sum((a * b for a, b in zip(row, B, strict=True) if a and b),
-                    Fraction(0)) for row in A]
     cols = list(zip(*B, strict=True))
-    return [[sum((a * b for a, b in zip(row, col, strict=True) if a and b),
-                 Fraction(0)) for col in cols] for row in A]
+    return [[_fdot(row, col) for col in cols] for row in A]
+
+
+def _to_float(A: list) -> np.ndarray:
+    return np.array(A, dtype=object).astype(float)
 
 
 def _build_system(plant, nom, poles, scheme, m, force_scale) -> _System:
-    """Assemble the closed loop and move it to balanced error coordinates.
+    """Assemble X' = MX X + F_nl gX + zr hX and move it to Y coordinates.
 
-    Observer coordinates (S_k: balancing scales of :func:`observer_scaling`
-    times one overall factor so that S_5 = b_nom * force_scale):
-      eta1 = y - S1 w1,  eta2 = y' - S2 w2           (y = ms_nom zs + mu_nom zu)
-      eta3 = kt_nom (zr - zu) - S3 w3,  eta4 = kt_nom (zr' - zu') - S4 w4,
-      xi_j = S_{4+j} w_{4+j}.
-    The eta references are the flat output's derivatives when plant ==
-    nominal, so w1..w4 are the (small) estimation errors. The similarity
-    transform is exact (rational arithmetic) and rounded once.
+    Observer coordinates (module docstring): eta_k = P_k . x + Q_k . (zr, zr')
+    - S_k w_k for k <= 4, xi_j = S_{4+j} w_{4+j}, with S the balancing scales
+    times one factor that makes S_5 = b_nom * force_scale.
+
+    Everything is computed in exact rational arithmetic from the float
+    parameters, the float gains K and alpha and the float scales S, and
+    rounded once at the end: rounding even K1 * mu_nom in MX would leave a
+    spurious coupling of relative size 1e-7 in the w1 row once divided by S1.
     """
+    F = Fraction
     n = 2 * m + 1
     N = 4 + n
-    ms, mu, ks, cs, kt = (plant[k] for k in ("ms", "mu", "ks", "cs", "kt"))
-    a_nom, b_nom = flat_output_coeffs(nom)
-    alpha = controller_gains(poles["wc"], poles["zc"])
+    ms, mu, ks, cs, kt = (F(plant[k]) for k in ("ms", "mu", "ks", "cs", "kt"))
+    ms_n, mu_n, ks_n, cs_n, kt_n = (F(nom[k]) for k in ("ms", "mu", "ks", "cs", "kt"))
+    b = kt_n / mu_n
     obs_scheme = "model" if scheme == "passive" else scheme
-    a_obs = _observer_a(nom, obs_scheme)
-    K = observer_gains(nom, poles["wo"], poles["zo"], poles["po"], obs_scheme, m)
+    if obs_scheme == "model":
+        a = [ks_n * kt_n / (ms_n * mu_n), cs_n * kt_n / (ms_n * mu_n),
+             ks_n / ms_n + (ks_n + kt_n) / mu_n, cs_n / ms_n + cs_n / mu_n]
+    else:
+        a = [F(0)] * 4
+    alpha = _fr(controller_gains(poles["wc"], poles["zc"]))
+    K = _fr(observer_gains(nom, poles["wo"], poles["zo"], poles["po"], obs_scheme, m))
 
-    # u = ku . X: control laws (7) / (20) on the estimates, nominal b.
-    ku = np.zeros(N)
+    # u = ku . X: control law (7) or (20) on the estimates, nominal b.
+    ku = [F(0)] * N
     if scheme != "passive":
-        ku[4:8] = (a_obs - alpha) / b_nom
-        ku[8] = -1.0 / b_nom
+        for k in range(4):
+            ku[4 + k] = (a[k] - alpha[k]) / b
+        ku[8] = -1 / b
 
-    cy = np.array([nom["ms"], 0.0, nom["mu"], 0.0])  # y = cy . x
-
-    # X' = MX X + F_nl gX + zr hX.
-    MX = np.zeros((N, N))
-    MX[0, 1] = 1.0
-    MX[1, :4] = np.array([-ks, -cs, ks, cs]) / ms
-    MX[1] += ku / ms
-    MX[2, 3] = 1.0
-    MX[3, :4] = np.array([ks, cs, -kt - ks, -cs]) / mu
-    MX[3] -= ku / mu
-    MX[4:, 4:] = _observer_chain(a_obs, n)
-    MX[4:, 4] -= K
-    MX[4:, :4] += np.outer(K, cy)
-    MX[7] += b_nom * ku  # eta4' gets + b u
-    gX = np.zeros(N)
-    gX[1], gX[3] = -1.0 / ms, 1.0 / mu
-    hX = np.zeros(N)
+    zero = [F(0)] * N
+    MX = [list(zero) for _ in range(N)]
+    MX[0][1] = F(1)
+    MX[1][:4] = [-ks / ms, -cs / ms, ks / ms, cs / ms]
+    MX[3][:4] = [ks / mu, cs / mu, -(kt + ks) / mu, -cs / mu]
+    for j in range(N):
+        MX[1][j] += ku[j] / ms
+        MX[3][j] -= ku[j] / mu
+        MX[7][j] += b * ku[j]  # eta4' gets + b u
+    MX[2][3] = F(1)
+    cy = [ms_n, F(0), mu_n, F(0)]  # y = cy . x
+    for k in range(n):
+        row = MX[4 + k]
+        if k + 1 < n:
+            row[5 + k] += 1  # chain
+        row[4] -= K[k]  # K_k (y - eta1)
+        for j in range(4):
+            row[j] += K[k] * cy[j]
+    for k in range(4):
+        MX[7][4 + k] -= a[k]
+    gX = list(zero)
+    gX[1], gX[3] = -1 / ms, 1 / mu
+    hX = list(zero)
     hX[3] = kt / mu
 
-    # X = T Y + Q (zr, zr'), eta_k = R_k . x + Q_k . (zr, zr') - S_k w_k.
+    # X = T Y + Q (zr, zr'), T = [[I, 0], [P, D]], Tinv = [[I, 0], [-D^-1 P, D^-1]].
     c = design_coeffs(poles["wo"], poles["zo"], poles["po"], m)
     S = observer_scaling(poles["wo"], poles["zo"], poles["po"], m)
-    S = S * (b_nom * force_scale / c[n - 4])
-    ktn = nom["kt"]
-    R = np.zeros((4, 4))
-    R[0] = cy
-    R[1] = [0.0, nom["ms"], 0.0, nom["mu"]]
-    R[2, 2] = -ktn
-    R[3, 3] = -ktn
-    Q = np.zeros((N, 2))
-    Q[6, 0] = ktn
-    Q[7, 1] = ktn
-    sign = np.where(np.arange(n) < 4, -1.0, 1.0)
-    T = np.eye(N)
-    T[4:, 4:] = np.diag(sign * S)
-    T[4:8, :4] = R
-
-    fT, fQ = _fr(T), _fr(Q)
-    fTinv = _fr(np.eye(N))
+    S = _fr(S * (float(b) * force_scale / c[n - 4]))
+    T = [list(zero) for _ in range(N)]
+    for i in range(4):
+        T[i][i] = F(1)
     for k in range(n):
-        inv_d = 1 / (Fraction(float(sign[k])) * Fraction(float(S[k])))
-        fTinv[4 + k][4 + k] = inv_d
-        if k < 4:
+        T[4 + k][4 + k] = -S[k] if k < 4 else S[k]
+    T[4][:4] = cy
+    T[5][:4] = [F(0), ms_n, F(0), mu_n]
+    T[6][2] = -kt_n
+    T[7][3] = -kt_n
+    Q = [[F(0), F(0)] for _ in range(N)]
+    Q[6][0] = kt_n
+    Q[7][1] = kt_n
+    Tinv = [list(zero) for _ in range(N)]
+    for i in range(N):
+        inv_d = 1 / T[i][i]
+        Tinv[i][i] = inv_d
+        if i >= 4:
             for j in range(4):
-                fTinv[4 + k][j] = -inv_d * fT[4 + k][j]
-    fMX = _fr(MX)
-    q0 = [row[0] for row in fQ]
-    q1 = [row[1] for row in fQ]
-    fM = _fmatmul(fTinv, _fmatmul(fMX, fT))
-    fg = _fmatmul(fTinv, _fr(gX))
-    mq0 = _fmatmul(fMX, q0)
-    mq1 = _fmatmul(fMX, q1)
-    h0 = _fmatmul(fTinv, [x + y for x, y in zip(mq0, _fr(hX), strict=True)])
-    h1 = _fmatmul(fTinv, [x - y for x, y in zip(mq1, q0, strict=True)])
-    h2 = [-x for x in _fmatmul(fTinv, q1)]
-    to_f = np.vectorize(float, otypes=[float])
+                Tinv[i][j] = -inv_d * T[i][j]
+
+    # Y' = Tinv (X' - Q (zr', zr'')).
+    q0 = [row[0] for row in Q]
+    q1 = [row[1] for row in Q]
+    mq0, mq1 = _fmatvec(MX, q0), _fmatvec(MX, q1)
+    h0 = _fmatvec(Tinv, [x + y for x, y in zip(mq0, hX, strict=True)])
+    h1 = _fmatvec(Tinv, [x - y for x, y in zip(mq1, q0, strict=True)])
+    h2 = [-x for x in _fmatvec(Tinv, q1)]
     return _System(
-        M=to_f(np.array(fM, dtype=object)),
-        g=to_f(np.array(fg, dtype=object)),
-        H=to_f(np.array([h0, h1, h2], dtype=object).T),
-        T=T,
-        Tinv=to_f(np.array(fTinv, dtype=object)),
-        Q=Q,
-        ku=ku,
-        kns=plant["kns"],
-        cns=plant["cns"],
+        M=_to_float(_fmatmul(Tinv, _fmatmul(MX, T))),
+        g=_to_float(_fmatvec(Tinv, gX)),
+        H=_to_float([h0, h1, h2]).T.copy(),
+        T=_to_float(T),
+        Q=_to_float(Q),
+        TinvQ=_to_float(_fmatmul(Tinv, Q)),
+        Tinv=_to_float(Tinv),
+        ku=_to_float(ku),
     )
 
 
@@ -506,56 +538,117 @@ def _segments(T_end: float, knots: Sequence[float]) -> np.ndarray:
     return np.array([0.0, *inner, T_end])
 
 
-def _simulate(car, poles, road, *, scheme, T, t_eval, nominal, knots, rtol,
-              atol_scale, m):
-    """Implementation of :func:`reference_simulate` (same arguments)."""
+def _validate(car, nominal, poles, scheme, T, t_eval, m):
     plant = _car(car, "car")
     nom = plant if nominal is None else _car(nominal, "nominal")
-    for key in ("wc", "zc", "wo", "zo", "po"):
-        if key not in poles:
-            raise ValueError(f"poles: missing key {key!r}")
+    missing = [k for k in _POLE_KEYS if k not in poles]
+    if missing:
+        raise ValueError(f"poles: missing keys {missing}")
+    poles = {k: float(poles[k]) for k in _POLE_KEYS}
     if scheme not in _SCHEMES:
         raise ValueError(f"scheme must be one of {_SCHEMES}, got {scheme!r}")
+    if not (isinstance(m, int) and m >= 2):
+        raise ValueError(f"m must be an int >= 2, got {m!r}")
     T = float(T)
+    if not T > 0.0:
+        raise ValueError(f"T must be > 0, got {T}")
     t_eval = np.asarray(t_eval, dtype=float)
-    if t_eval.ndim != 1 or np.any(np.diff(t_eval) <= 0):
+    if t_eval.ndim != 1 or np.any(np.diff(t_eval) <= 0.0):
         raise ValueError("t_eval must be 1-D and strictly increasing")
     if t_eval.size and (t_eval[0] < 0.0 or t_eval[-1] > T):
-        raise ValueError("t_eval must lie in [0, T]")
+        raise ValueError(f"t_eval must lie in [0, T] = [0, {T}]")
+    return plant, nom, poles, T, t_eval
 
-    # Road: callable, or ("samples", t, zr) for a piecewise-linear road.
-    knots = list(knots)
+
+def reference_simulate(
+    car: Mapping[str, float],
+    poles: Mapping[str, float],
+    road,
+    *,
+    scheme: str,
+    T: float,
+    t_eval,
+    nominal: Mapping[str, float] | None = None,
+    knots: Sequence[float] = (),
+    rtol: float = 1e-9,
+    atol_scale: float = 1e-12,
+    m: int = 4,
+) -> dict:
+    """Simulate the closed loop with SciPy's Radau (implicit, order 5, L-stable).
+
+    Args:
+      car: plant parameters, keys ms mu ks cs kt kns cns (SI units).
+      poles: wc [rad/s], zc, wo [rad/s], zo, po [rad/s].
+      road: callable ``t -> (zr, zr_d, zr_dd)`` for scalar t (like
+        :func:`paper_road`, pieces closed on the left), or
+        ``("samples", t_samples (K,), zr_samples (K,))`` for a piecewise-linear
+        road; the integration then also restarts at every sample in (0, T).
+      scheme: "model", "lumped" or "passive".
+      T: horizon [s]; plant and observer start at zero at t = 0.
+      t_eval: (N,) increasing output times in [0, T] [s].
+      nominal: parameters the controller and observer assume (default: car):
+        y = ms_nom zs + mu_nom zu, b = kt_nom/mu_nom, a from nominal.
+      knots: times where the road is not smooth; the integration restarts at
+        those in (0, T). Pass :data:`PAPER_KNOTS` with :func:`paper_road`.
+      rtol: Radau relative tolerance.
+      atol_scale: absolute tolerance relative to each component's
+        characteristic size: max|zr| for zs and zu, max|zr'| for zs' and zu'
+        (both over [0, T]), and one force unit F = ks_nom max|zr| [N] for
+        each balanced observer coordinate.
+      m: the observer has 4 + r states, r = 2m - 3 (m = 4: the chapter's).
+
+    Returns:
+      dict of float64 arrays at t_eval: t, zs, zs_dot, zu, zu_dot, zr (N,)
+      [s, m, m/s]; u (N,) [N]; zs_ddot (N,) [m/s^2] = (u - Fsk - Fsc)/ms;
+      eta (4, N) estimates of L..L''' [kg m/s^k] and xi (r, N) of
+      xi..xi^(r-1), in original (unscaled) coordinates; plus ints nfev, njev,
+      nlu (summed over restarts) and wall_s [s] (integration wall time).
+
+    Raises:
+      RuntimeError: if Radau fails (e.g. an unstable, diverging loop).
+    """
+    plant, nom, poles, T, t_eval = _validate(car, nominal, poles, scheme, T,
+                                             t_eval, m)
+    knots = [float(k) for k in knots]
     sampled = isinstance(road, tuple)
     if sampled:
         if len(road) != 3 or road[0] != "samples":
             raise ValueError("a tuple road must be ('samples', t, zr)")
+        road_fn = _sampled_road(road[1], road[2])
         t_s = np.asarray(road[1], dtype=float)
-        road_fn = _sampled_road(t_s, road[2])
         knots += t_s.tolist()
-        scale_t = np.concatenate([t_s[(t_s >= 0) & (t_s <= T)], [0.0, T]])
+        size_t = np.concatenate([t_s[(t_s >= 0.0) & (t_s <= T)], [0.0, T]])
     elif callable(road):
         road_fn = road
-        scale_t = np.linspace(0.0, T, 20001)
+        size_t = np.linspace(0.0, T, 20001)
     else:
         raise ValueError("road must be a callable or ('samples', t, zr)")
     bounds = _segments(T, knots)
 
-    # Characteristic magnitudes: positions z0 [m], velocities z1 [m/s], and
-    # the force unit F [N] of the balanced observer coordinates.
-    zr_s, zrd_s, _ = road_fn(scale_t)
+    # Characteristic sizes: positions z0 [m], velocities z1 [m/s], force F [N].
+    zr_s, zrd_s, _ = road_fn(size_t)
     z0 = max(float(np.max(np.abs(zr_s))), 1e-6)
     z1 = max(float(np.max(np.abs(zrd_s))), 1e-6)
-    force = (nom["ks"] if nom["ks"] > 0 else nom["kt"]) * z0
+    force = (nom["ks"] if nom["ks"] > 0.0 else nom["kt"]) * z0
     sysm = _build_system(plant, nom, poles, scheme, m, force)
     n = 2 * m + 1
     atol = atol_scale * np.concatenate([[z0, z1, z0, z1], np.ones(n)])
 
-    M, g, H, kns, cns = sysm.M, sysm.g, sysm.H, sysm.kns, sysm.cns
-    g4 = g[:, None]
-    h0, h1, h2 = H.T.copy()
+    M, g = sysm.M, sysm.g
+    h0, h1, h2 = (sysm.H[:, i].copy() for i in range(3))
+    kns, cns = plant["kns"], plant["cns"]
+    g_col = g[:, None]
 
-    def road_segment(ta, tb):
-        """Scalar road (zr, zr', zr'') for t in [ta, tb]."""
+    def jac(t, y):
+        d = y[0] - y[2]
+        v = y[1] - y[3]
+        dk, dc = 3.0 * kns * d * d, 2.0 * cns * abs(v)
+        J = M.copy()
+        J[:, :4] += g_col * np.array([dk, dc, -dk, -dc])
+        return J
+
+    def segment_road(ta: float, tb: float):
+        """Scalar t -> (zr, zr', zr'') on [ta, tb], one smooth piece."""
         if sampled:
             z_a, s_a, _ = (float(x) for x in road_fn(ta))
             return lambda t: (z_a + s_a * (t - ta), s_a, 0.0)
@@ -563,23 +656,17 @@ def _simulate(car, poles, road, *, scheme, T, t_eval, nominal, knots, rtol,
         # Radau evaluates the right-hand side at the segment end itself.
         lo = float(np.nextafter(ta, np.inf))
         hi = float(np.nextafter(tb, -np.inf))
-        return lambda t: road_fn(min(max(t, lo), hi))
+        fn = _paper_road_scalar if road_fn is paper_road else road_fn
+        return lambda t: fn(min(max(t, lo), hi))
 
-    def jac(t, y):
-        d = y[0] - y[2]
-        v = y[1] - y[3]
-        dk, dc = 3.0 * kns * d * d, 2.0 * cns * abs(v)
-        J = M.copy()
-        J[:, :4] += g4 * np.array([dk, dc, -dk, -dc])
-        return J
-
-    X = np.zeros(4 + n)
     ys = np.empty((4 + n, t_eval.size))
-    rs = np.empty((2, t_eval.size))  # (zr, zr') used to map Y back to X
+    rs = np.empty((2, t_eval.size))  # (zr, zr') at t_eval, to map Y back to X
+    Y = None
+    r_prev = None
     nfev = njev = nlu = 0
     start = time.perf_counter()
     for i, (ta, tb) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-        rd = road_segment(ta, tb)
+        rd = segment_road(ta, tb)
 
         def fun(t, y, rd=rd):
             zr, zr_d, zr_dd = rd(t)
@@ -590,8 +677,11 @@ def _simulate(car, poles, road, *, scheme, T, t_eval, nominal, knots, rtol,
             f += zr * h0 + zr_d * h1 + zr_dd * h2
             return f
 
-        r_a = rd(ta)
-        Y = sysm.to_y(X, r_a[0], r_a[1])  # right limits of the road at ta
+        r_a = np.array(rd(ta)[:2], dtype=float)  # right limits at ta
+        if Y is None:
+            Y = -sysm.TinvQ @ r_a  # X(0) = 0
+        else:
+            Y = Y - sysm.TinvQ @ (r_a - r_prev)  # X continuous across ta
         last = i == bounds.size - 2
         sel = (t_eval >= ta) & ((t_eval <= tb) if last else (t_eval < tb))
         te = t_eval[sel]
@@ -604,9 +694,9 @@ def _simulate(car, poles, road, *, scheme, T, t_eval, nominal, knots, rtol,
         nfev, njev, nlu = nfev + sol.nfev, njev + sol.njev, nlu + sol.nlu
         k = int(sel.sum())
         ys[:, sel] = sol.y[:, :k]
-        rs[:, sel] = np.array([rd(t)[:2] for t in te[:k]]).T.reshape(2, k)
-        r_b = rd(tb)  # left limits at tb, from this segment's road piece
-        X = sysm.T @ sol.y[:, -1] + sysm.Q @ np.array(r_b[:2])
+        rs[:, sel] = np.array([rd(t)[:2] for t in te[:k]], dtype=float).reshape(k, 2).T
+        Y = sol.y[:, -1]
+        r_prev = np.array(rd(tb)[:2], dtype=float)  # left limits at tb
     wall = time.perf_counter() - start
 
     X = sysm.T @ ys + sysm.Q @ rs
@@ -633,48 +723,192 @@ def _simulate(car, poles, road, *, scheme, T, t_eval, nominal, knots, rtol,
     }
 
 
-def reference_simulate(
-    car: Mapping[str, float],
-    poles: Mapping[str, float],
-    road,
-    *,
-    scheme: str,
-    T: float,
-    t_eval,
-    nominal: Mapping[str, float] | None = None,
-    knots: Sequence[float] = (),
-    rtol: float = 1e-9,
-    atol_scale: float = 1e-12,
-    m: int = 4,
-) -> dict:
-    """Simulate the closed loop with SciPy's Radau (stiff, implicit, order 5).
+# ----------------------------------------------------------------------------
+# Self-check
+# ----------------------------------------------------------------------------
+def _plant_and_observer_rhs(X, road, plant, nom, poles, scheme, m):
+    """X' of the closed loop written straight from model.md, any number type.
 
-    Args:
-      car: plant parameters, keys ms mu ks cs kt kns cns (SI).
-      poles: wc [rad/s], zc, wo [rad/s], zo, po [rad/s].
-      road: callable ``t -> (zr, zr_d, zr_dd)`` (like :func:`paper_road`), or
-        ``("samples", t_samples (K,), zr_samples (K,))`` for a piecewise-linear
-        road (the integration then restarts at every sample inside (0, T)).
-      scheme: "model", "lumped" or "passive".
-      T: horizon [s]; the state starts at zero at t = 0.
-      t_eval: (N,) increasing output times in [0, T] [s].
-      nominal: parameters the controller and observer assume (default: car);
-        y = ms_nom zs + mu_nom zu, b = kt_nom/mu_nom, a from nominal.
-      knots: times where the road is not smooth; the integration restarts at
-        those in (0, T). Pass :data:`PAPER_KNOTS` for :func:`paper_road`.
-      rtol: Radau relative tolerance.
-      atol_scale: absolute tolerance relative to each component's
-        characteristic magnitude: max|zr| for positions, max|zr'| for
-        velocities, one force unit F = ks_nom max|zr| for each balanced
-        observer coordinate.
-      m: Taylor degree parameter; the observer has 4 + r states, r = 2m - 3.
+    X = [zs, zs', zu, zu', eta1..eta4, xi1..xi_r]; road = (zr, zr', zr'').
+    Works with Fractions (exact) as well as floats; shares only the gains
+    with the integrated system.
+    """
+    F = type(X[0])
+    p = {k: F(v) for k, v in plant.items()}
+    q = {k: F(v) for k, v in nom.items()}
+    obs_scheme = "model" if scheme == "passive" else scheme
+    K = [F(float(x)) for x in
+         observer_gains(nom, poles["wo"], poles["zo"], poles["po"], obs_scheme, m)]
+    alpha = [F(float(x)) for x in controller_gains(poles["wc"], poles["zc"])]
+    if obs_scheme == "model":
+        a = [q["ks"] * q["kt"] / (q["ms"] * q["mu"]),
+             q["cs"] * q["kt"] / (q["ms"] * q["mu"]),
+             q["ks"] / q["ms"] + (q["ks"] + q["kt"]) / q["mu"],
+             q["cs"] / q["ms"] + q["cs"] / q["mu"]]
+    else:
+        a = [F(0)] * 4
+    b = q["kt"] / q["mu"]
+    x1, x2, x3, x4 = X[:4]
+    eta, xi = list(X[4:8]), list(X[8:])
+    zr = road[0]
+    if scheme == "passive":
+        u = F(0)
+    else:
+        u = (sum((ai - al) * e for ai, al, e in zip(a, alpha, eta, strict=True))
+             - xi[0]) / b
+    d, v = x1 - x3, x2 - x4
+    fsk = p["ks"] * d + p["kns"] * d**3
+    fsc = p["cs"] * v + p["cns"] * v * abs(v)
+    e = q["ms"] * x1 + q["mu"] * x3 - eta[0]
+    out = [x2, (u - fsk - fsc) / p["ms"], x4,
+           (-p["kt"] * (x3 - zr) + fsk + fsc - u) / p["mu"]]
+    out += [eta[1] + K[0] * e, eta[2] + K[1] * e, eta[3] + K[2] * e,
+            -sum(ai * et for ai, et in zip(a, eta, strict=True)) + xi[0] + b * u
+            + K[3] * e]
+    r = len(xi)
+    out += [xi[j + 1] + K[4 + j] * e for j in range(r - 1)] + [K[3 + r] * e]
+    return out
+
+
+def self_check(
+    car: Mapping[str, float] = TABLE1_CAR,
+    poles: Mapping[str, float] = PAPER_POLES,
+    m: int = 4,
+    n_states: int = 20,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Check gains, the coordinate transform and the disturbance formula.
+
+    * ``gain_poly``: :func:`observer_gain_check` for "model" and "lumped";
+    * ``rhs``: at random states, times and schemes (matched and mismatched
+      nominal), the float right-hand side in balanced error coordinates
+      against the exact (rational) transform of the model.md equations,
+      relative to the size of the terms summed in each row;
+    * ``xi_formula``: :func:`true_disturbance_model` against
+      L'''' + a . (L..L''') - b u from the plant equations (rational).
 
     Returns:
-      dict of arrays at t_eval: t, zs, zs_dot, zu, zu_dot, zr (N,) [m, m/s];
-      u (N,) [N]; zs_ddot (N,) [m/s^2] = (u - Fsk - Fsc)/ms; eta (4, N) =
-      estimates of L..L''' and xi (r, N) of xi..xi^(r-1), original units;
-      plus ints nfev, njev, nlu and float wall_s [s].
+      dict of max relative errors. Raises AssertionError when one exceeds
+      1e-10 (gains) or 1e-12 (the others).
     """
-    return _simulate(car, poles, road, scheme=scheme, T=T, t_eval=t_eval,
-                     nominal=nominal, knots=knots, rtol=rtol,
-                     atol_scale=atol_scale, m=m)
+    rng = np.random.default_rng(seed)
+    plant = _car(car, "car")
+    poles = {k: float(poles[k]) for k in _POLE_KEYS}
+    gain = max(observer_gain_check(plant, poles["wo"], poles["zo"], poles["po"],
+                                   s, m) for s in ("model", "lumped"))
+
+    mismatched = dict(plant, ms=plant["ms"] * 1.05, kt=plant["kt"] * 0.97,
+                      cs=plant["cs"] * 1.1)
+    n = 2 * m + 1
+    rhs = 0.0
+    for i in range(n_states):
+        scheme = _SCHEMES[i % 3]
+        nom = plant if i % 2 == 0 else mismatched
+        sysm = _build_system(plant, nom, poles, scheme, m, 2170.0)
+        t = float(rng.uniform(0.0, 15.0))
+        road = paper_road(t)
+        Y = np.concatenate([rng.normal(0.0, [0.1, 0.5, 0.01, 1.0]),
+                            rng.normal(0.0, 1.0, n)])
+        d, v = Y[0] - Y[2], Y[1] - Y[3]
+        fnl = plant["kns"] * d**3 + plant["cns"] * v * abs(v)
+        parts = [sysm.M * Y[None, :], (fnl * sysm.g)[:, None],
+                 sysm.H * np.asarray(road)[None, :]]
+        f_float = sum(p.sum(axis=1) for p in parts)
+        size = sum(np.abs(p).sum(axis=1) for p in parts)
+        # Exact: X = T Y + Q r, X' from model.md, then solve T Y' = X' - Q r'.
+        fY, fr = _fr(Y), _fr(road)
+        fT, fQ = _fr(sysm.T), _fr(sysm.Q)
+        X = [_fdot(fT[j], fY) + _fdot(fQ[j], fr[:2]) for j in range(4 + n)]
+        dX = _plant_and_observer_rhs(X, fr, plant, nom, poles, scheme, m)
+        rhs_x = [dX[j] - _fdot(fQ[j], fr[1:]) for j in range(4 + n)]
+        dY = rhs_x[:4] + [
+            (rhs_x[j] - _fdot(fT[j][:4], rhs_x[:4])) / fT[j][j]
+            for j in range(4, 4 + n)
+        ]
+        err = np.abs(f_float - _to_float(dY)) / np.maximum(size, 1e-300)
+        rhs = max(rhs, float(err.max()))
+
+    xi_err = 0.0
+    p = {k: Fraction(v) for k, v in plant.items()}
+    a, b = flat_output_coeffs(plant)
+    fa = [p["ks"] * p["kt"] / (p["ms"] * p["mu"]), p["cs"] * p["kt"] / (p["ms"] * p["mu"]),
+          p["ks"] / p["ms"] + (p["ks"] + p["kt"]) / p["mu"],
+          p["cs"] / p["ms"] + p["cs"] / p["mu"]]
+    for _ in range(n_states):
+        x1, x2, x3, x4, u = (Fraction(float(x)) for x in
+                             rng.normal(0.0, [0.1, 0.5, 0.01, 1.0, 2000.0]))
+        zr, zr_d, zr_dd = (Fraction(float(x)) for x in rng.normal(0.0, [0.1, 0.3, 1.0]))
+        d, v = x1 - x3, x2 - x4
+        force = p["ks"] * d + p["kns"] * d**3 + p["cs"] * v + p["cns"] * v * abs(v)
+        x4_d = (-p["kt"] * (x3 - zr) + force - u) / p["mu"]
+        ell = [p["ms"] * x1 + p["mu"] * x3, p["ms"] * x2 + p["mu"] * x4,
+               p["kt"] * (zr - x3), p["kt"] * (zr_d - x4)]
+        ell4 = p["kt"] * (zr_dd - x4_d)
+        xi_exact = ell4 + sum(ai * li for ai, li in zip(fa, ell, strict=True)) \
+            - p["kt"] / p["mu"] * u
+        xi = float(true_disturbance_model(plant, *(float(x) for x in
+                                                   (x1, x2, x3, x4, zr, zr_d, zr_dd))))
+        size = float(abs(ell4)) + abs(float(p["kt"] / p["mu"] * u))
+        xi_err = max(xi_err, abs(xi - float(xi_exact)) / size)
+
+    out = {"gain_poly": gain, "rhs": rhs, "xi_formula": xi_err}
+    if gain > 1e-10 or rhs > 1e-12 or xi_err > 1e-12:
+        raise AssertionError(f"reference self-check failed: {out}")
+    return out
+
+
+# ----------------------------------------------------------------------------
+# Paper-case study (python tests/reference.py)
+# ----------------------------------------------------------------------------
+def _paper_study(rtols=(1e-6, 1e-7, 1e-8, 1e-9), budget_s=300.0) -> None:
+    """Accuracy/timing table for the paper case, all three schemes."""
+    print("self_check:", {k: f"{v:.1e}" for k, v in self_check().items()})
+    car, poles = dict(TABLE1_CAR), dict(PAPER_POLES)
+    T = 15.0
+    t_eval = np.linspace(0.0, T, 15001)
+    late = t_eval >= 0.05
+    keys = ("u", "zs", "zs_ddot")
+    for scheme in _SCHEMES:
+        print(f"\n== scheme {scheme!r}: T = {T} s, t_eval every 1 ms, "
+              "maxima over t >= 0.05 s ==")
+        print(f"{'rtol':>7} {'wall_s':>7} {'nfev':>8} {'max|u| N':>12} "
+              f"{'max|zs| m':>11} {'max|zs_dd|':>11}")
+        runs = {}
+        wall = None
+        for rtol in rtols:
+            if wall is not None and 2.5 * wall > budget_s:
+                print(f"{rtol:7.0e}  skipped: predicted > {budget_s:.0f} s")
+                continue
+            r = reference_simulate(car, poles, paper_road, scheme=scheme, T=T,
+                                   t_eval=t_eval, knots=PAPER_KNOTS, rtol=rtol)
+            runs[rtol] = r
+            wall = r["wall_s"]
+            mx = [np.max(np.abs(r[k][late])) for k in keys]
+            print(f"{rtol:7.0e} {wall:7.1f} {r['nfev']:8d} {mx[0]:12.6f} "
+                  f"{mx[1]:11.6e} {mx[2]:11.6e}")
+        best = runs[min(runs)]
+        print(f"max |difference| / max|signal| (t >= 0.05) against rtol {min(runs):.0e}:")
+        print(f"{'rtol':>7} " + " ".join(f"{k:>10}" for k in keys))
+        for rtol, r in runs.items():
+            if r is best:
+                continue
+            rel = [np.max(np.abs(r[k][late] - best[k][late]))
+                   / np.max(np.abs(best[k][late])) for k in keys]
+            print(f"{rtol:7.0e} " + " ".join(f"{x:10.2e}" for x in rel))
+        zr, zr_d, zr_dd = paper_road(t_eval)
+        b = best
+        print(f"max |zs - zu| = {np.max(np.abs(b['zs'] - b['zu'])):.4f} m, "
+              f"max |zu - zr| = {np.max(np.abs(b['zu'] - zr)):.3e} m, "
+              f"max |zs''| (all t) = {np.max(np.abs(b['zs_ddot'])):.3f} m/s^2, "
+              f"max |xi1| = {np.max(np.abs(b['xi'][0])):.3e}")
+        if scheme != "lumped":
+            xi_true = true_disturbance_model(car, b["zs"], b["zs_dot"], b["zu"],
+                                             b["zu_dot"], zr, zr_d, zr_dd)
+            after = t_eval >= 2.0
+            err = np.max(np.abs(b["xi"][0][after] - xi_true[after]))
+            print(f"observer: max |xi1 - xi_true| (t >= 2 s) = {err:.3e} "
+                  f"({err / np.max(np.abs(xi_true[after])):.2e} of max |xi_true|)")
+
+
+if __name__ == "__main__":
+    _paper_study()

@@ -1,0 +1,267 @@
+"""Speed and accuracy benchmark of the rollout, written to docs/benchmarks.md.
+
+    python experiments/benchmark.py [--quick] [--out docs/benchmarks.md]
+
+Measures, in one run on this machine:
+  1. one 15 s paper rollout (scheme "model"), after compile: median of repeats;
+  2. vmapped batches of 1024 paper-length (15 s) rollouts, reduced on the fly
+     to the costs a tuner uses (RMS body acceleration, RMS tyre deflection, peak
+     travel, stability), over (a) 1024 ISO 8608 class C roads with one car and
+     (b) 1024 sprung masses (every scenario its own matrices), and the same
+     batch returning full trajectories; optionally also sharded over 2 host
+     devices (``--devices 2``, one per core);
+  3. the independent SciPy Radau reference (tests/reference.py) at rtol 1e-7
+     and 1e-8 on the same case, the accuracy of the default method against it,
+     and the speed ratio.
+Times are medians of repeats within this one run (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _median_time(f, repeats):
+    import jax
+
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), ts
+
+
+def batch_costs(n_batch: int, devices: int, repeats: int, horizon: float = 15.0) -> dict:
+    """Batched rollouts reduced to costs; sharded over ``devices`` host devices."""
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    import qcar_jax as q
+
+    car, poles = q.QuarterCar.paper(), q.Poles.paper()
+    slow = q.Poles(wc=4.0, zc=0.7, wo=80.0, zo=3.0, po=80.0)
+
+    def costs(tr):
+        late = tr.t >= 0.5
+        w = (late & tr.ok).astype(jnp.float64)
+        n = jnp.sum(w)
+        return {
+            "rms_acc": jnp.sqrt(jnp.sum(w * tr.zs_ddot**2) / n),
+            "rms_tyre": jnp.sqrt(jnp.sum(w * (tr.zu - tr.zr) ** 2) / n),
+            "max_travel": jnp.max(w * jnp.abs(tr.zs - tr.zu)),
+            "stable": tr.ok[-1],
+        }
+
+    keys = jax.random.split(jax.random.PRNGKey(0), n_batch)
+    roads = jax.jit(jax.vmap(lambda k: q.roads.iso8608(k, "C", 20.0, horizon)))(keys)
+    masses = jnp.linspace(0.8, 1.0, n_batch) * 216.75
+
+    def over_roads(r):
+        return costs(q.simulate(car, slow, r, scheme="model", T=horizon))
+
+    def over_masses(m):
+        return costs(q.simulate(car.replace(ms=m), poles, q.roads.paper(), scheme="model", T=horizon, nominal=car))
+
+    def full_roads(r):
+        return q.simulate(car, slow, r, scheme="model", T=horizon)
+
+    out = {"devices": devices, "batch": n_batch, "horizon_s": horizon, "backend": jax.default_backend()}
+    mesh = Mesh(np.array(jax.devices()[:devices]), ("batch",))
+    shard = NamedSharding(mesh, PartitionSpec("batch"))
+    roads = jax.device_put(roads, shard)
+    masses = jax.device_put(masses, shard)
+    cases = [("roads_costs", over_roads, roads), ("masses_costs", over_masses, masses)]
+    if devices == 1:
+        cases.append(("roads_full_trajectories", full_roads, roads))
+    for name, fn, arg in cases:
+        f = jax.jit(jax.vmap(fn))
+        t0 = time.perf_counter()
+        res = jax.block_until_ready(f(arg))
+        first = time.perf_counter() - t0
+        med, ts = _median_time(lambda f=f, arg=arg: f(arg), repeats)
+        out[name] = {"first_call_s": first, "median_s": med, "all_s": ts}
+        if name == "masses_costs":
+            out[name]["stable_fraction"] = float(np.mean(np.asarray(res["stable"])))
+        del res
+    return out
+
+
+def single_and_reference(repeats: int, rtols=(1e-7, 1e-8)) -> dict:
+    import jax
+
+    import qcar_jax as q
+
+    sys.path.insert(0, str(REPO / "tests"))
+    import reference as R
+
+    car, poles, road = q.QuarterCar.paper(), q.Poles.paper(), q.roads.paper()
+    out: dict = {}
+    for scheme in ("model", "lumped"):
+        t0 = time.perf_counter()
+        tr = jax.block_until_ready(q.simulate(car, poles, road, scheme=scheme, T=15.0))
+        compile_s = time.perf_counter() - t0
+        med, ts = _median_time(lambda s=scheme: q.simulate(car, poles, road, scheme=s, T=15.0), repeats)
+        row = {"first_call_s": compile_s, "median_s": med, "all_s": ts, "reference": {}}
+        t = np.asarray(tr.t)
+        late = t >= 0.05
+        for rtol in rtols:
+            ref = R.reference_simulate(
+                dict(R.TABLE1_CAR),
+                dict(R.PAPER_POLES),
+                R.paper_road,
+                scheme=scheme,
+                T=15.0,
+                t_eval=t,
+                knots=R.PAPER_KNOTS,
+                rtol=rtol,
+            )
+            err = {
+                k: float(np.max(np.abs(np.asarray(getattr(tr, k))[late] - ref[k][late])) / np.max(np.abs(ref[k][late])))
+                for k in ("u", "zs", "zs_ddot")
+            }
+            row["reference"][f"{rtol:g}"] = {"wall_s": float(ref["wall_s"]), "nfev": int(ref["nfev"]), "err": err}
+        out[scheme] = row
+    return out
+
+
+def _versions() -> dict:
+    import jax
+    import scipy
+
+    import qcar_jax
+
+    return {
+        "qcar_jax": qcar_jax.__version__,
+        "jax": jax.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "python": sys.version.split()[0],
+    }
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip() + f", {os.cpu_count()} cores"
+    except OSError:
+        pass
+    return f"{os.cpu_count()} cores"
+
+
+def render(single: dict, batches: list[dict], meta: dict) -> str:
+    L = ["# Benchmarks", ""]
+    L.append(f"Run {meta['date']} on {meta['cpu']} (JAX backend: CPU), versions {json.dumps(meta['versions'])}.")
+    L.append("Produced by `python experiments/benchmark.py`; medians of repeats within one run.")
+    L.append("")
+    L.append("## One 15 s paper rollout (Table 1 car, paper poles, dt = save_dt = 1 ms)")
+    L.append("")
+    L.append(
+        "| scheme | qcar_jax median [s] | first call incl. compile [s] | Radau rtol | Radau wall [s] | "
+        "speed-up | max err u / zs / zs'' vs that Radau (fraction of peak, t >= 0.05 s) |"
+    )
+    L.append("|---|---|---|---|---|---|---|")
+    for scheme, row in single.items():
+        for rtol, ref in row["reference"].items():
+            e = ref["err"]
+            L.append(
+                f"| {scheme} | {row['median_s']:.4f} | {row['first_call_s']:.2f} | {rtol} | {ref['wall_s']:.1f} | "
+                f"{ref['wall_s'] / row['median_s']:.0f}x | {e['u']:.1e} / {e['zs']:.1e} / {e['zs_ddot']:.1e} |"
+            )
+    L.append("")
+    L.append("The accuracy target is 1e-3 of the peak for each signal; the Radau runs are the independent")
+    L.append("reference of `tests/reference.py` (observer in scaled coordinates, analytic Jacobian, restarts")
+    L.append("at the road's knots). The difference between the two Radau tolerances bounds the reference's own error.")
+    L.append("")
+    L.append("## Batches of paper-length (15 s) rollouts")
+    L.append("")
+    L.append("| devices | batch | case | median [s] | first call [s] | rollouts / s | simulated s / wall s |")
+    L.append("|---|---|---|---|---|---|---|")
+    labels = {
+        "roads_costs": "ISO 8608 class C roads at 20 m/s, one car, poles 4/0.7/80/3/80; costs only",
+        "masses_costs": "sprung masses 0.8-1.0 x nominal, paper road and poles; costs only",
+        "roads_full_trajectories": "ISO roads as above, full Trajectory returned",
+    }
+    for b in batches:
+        for key, label in labels.items():
+            if key not in b:
+                continue
+            r = b[key]
+            rate = b["batch"] / r["median_s"]
+            L.append(
+                f"| {b['devices']} | {b['batch']} | {label} | {r['median_s']:.2f} | {r['first_call_s']:.2f} | "
+                f"{rate:.0f} | {rate * b['horizon_s']:.0f} |"
+            )
+    L.append("")
+    L.append("Costs only: each rollout is reduced inside the same jit to RMS body acceleration, RMS tyre")
+    L.append("deflection, peak travel and stability (t >= 0.5 s), so the scan's unused outputs are dropped.")
+    L.append("Devices > 1: the batch axis sharded over host CPU devices")
+    L.append("(`XLA_FLAGS=--xla_force_host_platform_device_count=N`, one per core) with `jax.sharding`.")
+    for b in batches:
+        if "masses_costs" in b:
+            L.append(
+                f"Of the mass sweep, {100 * b['masses_costs']['stable_fraction']:.1f} % of rollouts stay stable: "
+                "the paper's poles diverge once the body mass is a few percent off the nominal one,"
+            )
+            L.append("and a diverged rollout is frozen and flagged, costing the same as the others.")
+            break
+    L.append("")
+    return "\n".join(L) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(REPO / "docs" / "benchmarks.md"))
+    ap.add_argument("--quick", action="store_true", help="batch 64, 2 repeats, one Radau tolerance")
+    ap.add_argument("--devices", type=int, default=2, help="also run the batches sharded over N host devices")
+    ap.add_argument("--_batch-only", dest="batch_only", type=int, default=0, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    n_batch = 64 if args.quick else 1024
+    repeats = 2 if args.quick else 5
+
+    if args.batch_only:
+        print(json.dumps(batch_costs(n_batch, args.batch_only, repeats)))
+        return 0
+
+    import qcar_jax  # noqa: F401
+
+    print("single rollouts and the SciPy reference ...", flush=True)
+    single = single_and_reference(repeats, rtols=(1e-7,) if args.quick else (1e-7, 1e-8))
+    print(json.dumps(single, indent=1))
+    batches = []
+    print("batches on 1 device ...", flush=True)
+    batches.append(batch_costs(n_batch, 1, repeats))
+    print(json.dumps(batches[-1], indent=1))
+    if args.devices > 1:
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={args.devices}")
+        cmd = [sys.executable, __file__, f"--_batch-only={args.devices}"] + (["--quick"] if args.quick else [])
+        print(f"batches sharded over {args.devices} host devices ...", flush=True)
+        res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+        batches.append(json.loads(res.stdout.strip().splitlines()[-1]))
+        print(json.dumps(batches[-1], indent=1))
+    meta = {"date": time.strftime("%Y-%m-%d"), "cpu": _cpu(), "versions": _versions()}
+    text = render(single, batches, meta)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    from qcar_jax.io import write_text
+
+    write_text(out, text)
+    write_text(out.with_suffix(".json"), json.dumps({"single": single, "batches": batches, "meta": meta}, indent=1))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
