@@ -178,10 +178,10 @@ def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m) -> Traj
     zr_save = on_grid(road, n_sub * h, n_save + 1)
     zr_save = jnp.stack([v[:, 0] for v in zr_save], axis=1)  # (n_save + 1, 3)
 
+    signals = _output_fn(cl, scheme, TiD)
+
     def outputs(Xb, zr3, ok):
-        X = TiD @ Xb
-        out = _outputs(cl, scheme, X[None], zr3[0:1], zr3[1:2], zr3[2:3])
-        return {k: v[0] for k, v in out.items()} | {"ok": ok}
+        return signals(Xb, zr3) | {"ok": ok}
 
     X0 = jnp.zeros(N)
     carry0 = (X0, jnp.zeros(len(ROAD_NODES)), jnp.array(True))
@@ -204,58 +204,87 @@ def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m) -> Traj
     first = outputs(X0, zr_save[0], jnp.array(True))
     outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
     t = jnp.arange(n_save + 1) * (n_sub * h)
-    return Trajectory(t=t, zr=zr_save[:, 0], zr_dot=zr_save[:, 1], **outs)
+    plant, est, truth = outs["plant"], outs["estimates"], outs["truth"]
+    return Trajectory(
+        t=t,
+        **{name: plant[:, k] for k, name in enumerate(_PLANT_SIGNALS)},
+        disturbance=truth[:, 4],
+        disturbance_hat=est[:, 4],
+        flat=truth[:, :4],
+        flat_hat=est[:, :4],
+        ok=outs["ok"],
+    )
 
 
-def _outputs(cl: ClosedLoop, scheme: str, X, zr, zr_d, zr_dd) -> dict[str, jax.Array]:
-    """Signals from the saved states ``X`` (n, N) and the road (n,).
+_PLANT_SIGNALS = ("zs", "zs_dot", "zu", "zu_dot", "zr", "zr_dot", "u", "zs_ddot", "zu_ddot")
 
-    Time derivatives of the state along the trajectory, from X' = G(X, t):
-    X1 = X', X2 = X'' and the velocity rows of X''' (for y''''), with the
-    nonlinearity's derivatives written out (nl = kns d^3 + cns v |v|).
+
+def _output_fn(cl: ClosedLoop, scheme: str, TiD: jax.Array):
+    """Signals at one saved state, from its balanced coordinates ``Xb`` and the road.
+
+    Every signal is a linear functional of ``Xb`` plus known scalars, so the
+    functionals are folded into small matrices once per rollout and each
+    group of signals is its own product: JAX's scan DCE drops the groups the
+    caller does not use (a cost typically needs only zs'', zu - zr, zs - zu).
+    Time derivatives along the trajectory come from X' = G(X, t):
+    X1 = A X + b_nl nl + b_road zr, X2 = A X1 + b_nl nl' + b_road zr',
+    X3 = A X2 + b_nl nl'' + b_road zr'' (velocity rows, for y''''), with the
+    derivatives of nl = kns d^3 + cns v |v| written out.
     """
-    A_T = cl.A.T
-    d0 = X[:, 0] - X[:, 2]
-    v0 = X[:, 1] - X[:, 3]
-    nl0 = cl.kns * d0**3 + cl.cns * v0 * jnp.abs(v0)
-    X1 = X @ A_T + nl0[:, None] * cl.b_nl[None, :] + zr[:, None] * cl.b_road[None, :]
-    d1 = X1[:, 0] - X1[:, 2]
-    v1 = X1[:, 1] - X1[:, 3]
-    nl1 = 3 * cl.kns * d0**2 * d1 + 2 * cl.cns * jnp.abs(v0) * v1
-    X2 = X1 @ A_T + nl1[:, None] * cl.b_nl[None, :] + zr_d[:, None] * cl.b_road[None, :]
-    d2 = X2[:, 0] - X2[:, 2]
-    v2 = X2[:, 1] - X2[:, 3]
-    nl2 = 6 * cl.kns * d0 * d1**2 + 3 * cl.kns * d0**2 * d2 + 2 * cl.cns * (jnp.sign(v0) * v1**2 + jnp.abs(v0) * v2)
+    A, bn, br = cl.A, cl.b_nl, cl.b_road
     vel = jnp.array([1, 3])
-    X3v = X2 @ A_T[:, vel] + nl2[:, None] * cl.b_nl[vel][None, :] + zr_dd[:, None] * cl.b_road[vel][None, :]
-    ms_n, mu_n = cl.c_y[0], cl.c_y[2]
-    y = jnp.stack(
-        [
-            ms_n * X[:, 0] + mu_n * X[:, 2],
-            ms_n * X[:, 1] + mu_n * X[:, 3],
-            ms_n * X1[:, 1] + mu_n * X1[:, 3],
-            ms_n * X2[:, 1] + mu_n * X2[:, 3],
-        ],
-        axis=1,
-    )
-    y4 = ms_n * X3v[:, 0] + mu_n * X3v[:, 1]
-    u = X @ cl.F
-    # The observer's own input: "passive" feeds it u = 0 (which F already is).
-    if scheme == "lumped":
-        disturbance = y4 - cl.b_nom * u
-    else:
-        disturbance = y4 + y @ cl.a_nom - cl.b_nom * u
+    A1 = A @ TiD  # X1 = A1 Xb + bn nl0 + br zr
+    A2 = A @ A1  # X2 = A2 Xb + (A bn) nl0 + (A br) zr + bn nl1 + br zr'
+    rows2 = jnp.array([0, 1, 2, 3])
+    H = jnp.concatenate([A2[rows2], (A[vel] @ A2)])  # X2[0..3], X3[1], X3[3]
+    Abn, Abr = A @ bn, A @ br
+    h_nl0 = jnp.concatenate([Abn[rows2], A[vel] @ Abn])
+    h_zr = jnp.concatenate([Abr[rows2], A[vel] @ Abr])
+    h_nl1 = jnp.concatenate([bn[rows2], A[vel] @ bn])
+    h_zrd = jnp.concatenate([br[rows2], A[vel] @ br])
+    h_nl2 = jnp.concatenate([jnp.zeros(4), bn[vel]])
+    h_zrdd = jnp.concatenate([jnp.zeros(4), br[vel]])
+    G_acc = jnp.concatenate([A1[vel], (cl.F @ TiD)[None]])  # zs'', zu'' (linear part), u
     o = N_PLANT
-    return dict(
-        zs=X[:, 0],
-        zs_dot=X[:, 1],
-        zu=X[:, 2],
-        zu_dot=X[:, 3],
-        u=u,
-        zs_ddot=X1[:, 1],
-        zu_ddot=X1[:, 3],
-        disturbance=disturbance,
-        disturbance_hat=X[:, o + 4],
-        flat=y,
-        flat_hat=X[:, o : o + 4],
-    )
+    G_obs = TiD[o : o + 5, :]  # eta1..eta4, xi1
+    ms_n, mu_n = cl.c_y[0], cl.c_y[2]
+    dd = jnp.diagonal(TiD)[:N_PLANT]
+
+    def outputs(Xb, zr3):
+        zr, zr_d, zr_dd = zr3[0], zr3[1], zr3[2]
+        zs, zs_d, zu, zu_d = (dd[i] * Xb[i] for i in range(N_PLANT))
+        d0, v0 = zs - zu, zs_d - zu_d
+        nl0 = cl.kns * d0**3 + cl.cns * v0 * jnp.abs(v0)
+        au = G_acc @ Xb
+        acc = au[:2] + bn[vel] * nl0 + br[vel] * zr
+        u = au[2]
+        z = G_obs @ Xb
+        # y''' and y'''' (flat, disturbance)
+        d1, v1 = zs_d - zu_d, acc[0] - acc[1]
+        nl1 = 3 * cl.kns * d0**2 * d1 + 2 * cl.cns * jnp.abs(v0) * v1
+        part = H @ Xb + h_nl0 * nl0 + h_zr * zr + h_nl1 * nl1 + h_zrd * zr_d
+        d2, v2 = part[0] - part[2], part[1] - part[3]
+        nl2 = 6 * cl.kns * d0 * d1**2 + 3 * cl.kns * d0**2 * d2 + 2 * cl.cns * (jnp.sign(v0) * v1**2 + jnp.abs(v0) * v2)
+        X23 = part + h_nl2 * nl2 + h_zrdd * zr_dd
+        y = jnp.stack(
+            [
+                ms_n * zs + mu_n * zu,
+                ms_n * zs_d + mu_n * zu_d,
+                ms_n * acc[0] + mu_n * acc[1],
+                ms_n * X23[1] + mu_n * X23[3],
+            ]
+        )
+        y4 = ms_n * X23[4] + mu_n * X23[5]
+        # The observer's own input: "passive" feeds it u = 0 (which F already is).
+        if scheme == "lumped":
+            disturbance = y4 - cl.b_nom * u
+        else:
+            disturbance = y4 + cl.a_nom @ y - cl.b_nom * u
+        # Three packed groups (one store each per step); DCE keeps only the groups used.
+        return dict(
+            plant=jnp.stack([zs, zs_d, zu, zu_d, zr, zr_d, u, acc[0], acc[1]]),
+            estimates=z,
+            truth=jnp.concatenate([y, disturbance[None]]),
+        )
+
+    return outputs

@@ -31,9 +31,11 @@ The observer state spans L ~ 20 up to xi'''' ~ 1e20 and its gains span 5e4 to
 * the references y, y', kt(zr - zu), kt(zr' - zu') are the flat output's
   derivatives when plant == nominal, so w1..w4 are the estimation errors.
   This matters: eta1 sits ~1e-9 (relative) from y and that gap drives the
-  1e22-gain chain. Integrated as eta1 itself, Radau's relative error control
-  cannot resolve it (Newton stalls on round-off, ~100x more work, and rtol
-  1e-9 becomes impractical); as a state of its own it is well resolved.
+  1e22-gain chain. With plain diagonal balancing Radau's Newton iteration
+  stalls on round-off (paper case, 1 s at rtol 1e-6: 1.8e6 right-hand-side
+  calls, against 5e3 here) and rtol 1e-9 becomes impractical. In these
+  coordinates every state stays O(1) in its characteristic size, so
+  ``atol_scale`` is a relative floor.
 
 The similarity transform is computed in exact rational arithmetic
 (``fractions.Fraction``) and rounded once, so no cancellation of 1e22-sized
@@ -46,11 +48,26 @@ with the analytic Jacobian ``M + g dF_nl/dY``. SciPy's Radau is restarted at
 each road knot (zr'' jumps there) and, for sampled roads, at every sample;
 the state is carried across restarts in Y (never round-tripped through the
 original coordinates: rounding eta1 to double precision alone would move w1
-by ~3e-6 units, i.e. kick u by ~1e-2 N).
+by ~3e-6 units, i.e. kick u by ~1e-2 N). ``_Radau`` is SciPy's Radau with
+direct LAPACK getrf/getrs calls (bit-identical results, ~30 % faster).
+
+Sensitivity worth knowing when validating another simulator: building the
+13x13 matrix in original coordinates with ordinary float products (K_k * ms
+and so on, each rounded at 1e-16) and only then transforming exactly moved
+the paper-case zs by 5e-5 and zs'' by 4.5e-5 of their peaks (u by 6e-6). In
+the coordinates used here a random 1e-15 relative perturbation of M moves
+zs'' by 5e-9 only. A simulator working in original coordinates has a
+rounding floor of roughly that 5e-5 size.
+
+Checks: :func:`self_check` (gains, the transformed right-hand side against
+the model.md equations in exact arithmetic, the disturbance formula) and
+:func:`linear_paper_exact` (matrix-exponential solution for kns = cns = 0,
+an integrator-free cross-check of Radau).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -60,7 +77,9 @@ from types import MappingProxyType
 
 import numpy as np
 from numpy.polynomial import polynomial as npoly
-from scipy.integrate import solve_ivp
+from scipy.integrate import Radau, solve_ivp
+from scipy.linalg import expm
+from scipy.linalg.lapack import dgetrf, dgetrs, zgetrf, zgetrs
 
 __all__ = [
     "PAPER_KNOTS",
@@ -69,6 +88,7 @@ __all__ = [
     "controller_gains",
     "design_coeffs",
     "flat_output_coeffs",
+    "linear_paper_exact",
     "observer_error_matrix",
     "observer_gain_check",
     "observer_gains",
@@ -96,13 +116,12 @@ TABLE1_CAR = MappingProxyType(
 )
 
 #: Section 5 poles: controller wc [rad/s], zc; observer wo [rad/s], zo, po [rad/s].
-PAPER_POLES = MappingProxyType(
-    {"wc": 10.0, "zc": 0.7071, "wo": 300.0, "zo": 20.0, "po": 300.0}
-)
+PAPER_POLES = MappingProxyType({"wc": 10.0, "zc": 0.7071, "wo": 300.0, "zo": 20.0, "po": 300.0})
 
 _CAR_KEYS = ("ms", "mu", "ks", "cs", "kt", "kns", "cns")
 _POLE_KEYS = ("wc", "zc", "wo", "zo", "po")
 _SCHEMES = ("model", "lumped", "passive")
+_DIVERGED = 1e6  # |Y| / characteristic size that counts as divergence
 
 # Bump/dip pieces of the paper road: (start, end, centre, a3, a2) meaning
 # a3 (t - centre)^3 + a2 (t - centre)^2 on [start, end).
@@ -450,8 +469,12 @@ def _build_system(plant, nom, poles, scheme, m, force_scale) -> _System:
     b = kt_n / mu_n
     obs_scheme = "model" if scheme == "passive" else scheme
     if obs_scheme == "model":
-        a = [ks_n * kt_n / (ms_n * mu_n), cs_n * kt_n / (ms_n * mu_n),
-             ks_n / ms_n + (ks_n + kt_n) / mu_n, cs_n / ms_n + cs_n / mu_n]
+        a = [
+            ks_n * kt_n / (ms_n * mu_n),
+            cs_n * kt_n / (ms_n * mu_n),
+            ks_n / ms_n + (ks_n + kt_n) / mu_n,
+            cs_n / ms_n + cs_n / mu_n,
+        ]
     else:
         a = [F(0)] * 4
     alpha = _fr(controller_gains(poles["wc"], poles["zc"]))
@@ -532,6 +555,36 @@ def _build_system(plant, nom, poles, scheme, m, force_scale) -> _System:
     )
 
 
+class _Radau(Radau):
+    """SciPy's Radau with its LU factor/solve done by direct LAPACK calls.
+
+    Same algorithm and the same LAPACK routines (getrf/getrs) as
+    ``scipy.linalg.lu_factor``/``lu_solve``, minus their per-call wrapper
+    overhead, which is a third of the run time for a 13-state system.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+
+        def lu(A):
+            self.nlu += 1
+            getrf, getrs = (zgetrf, zgetrs) if np.iscomplexobj(A) else (dgetrf, dgetrs)
+            lu_, piv, info = getrf(A, overwrite_a=True)
+            if info < 0:
+                raise ValueError(f"getrf: illegal argument {-info}")
+            return lu_, piv, getrs
+
+        def solve_lu(LU, b):
+            lu_, piv, getrs = LU
+            x, info = getrs(lu_, piv, b, overwrite_b=True)
+            if info != 0:
+                raise ValueError(f"getrs: illegal argument {-info}")
+            return x
+
+        self.lu = lu
+        self.solve_lu = solve_lu
+
+
 def _segments(T_end: float, knots: Sequence[float]) -> np.ndarray:
     """Integration segment bounds: 0, the knots inside (0, T_end), T_end."""
     inner = sorted({float(k) for k in knots if 0.0 < float(k) < T_end})
@@ -605,10 +658,10 @@ def reference_simulate(
       nlu (summed over restarts) and wall_s [s] (integration wall time).
 
     Raises:
-      RuntimeError: if Radau fails (e.g. an unstable, diverging loop).
+      RuntimeError: if the loop diverges (a state exceeds 1e6 times its
+        characteristic size, e.g. with a sprung-mass mismatch) or Radau fails.
     """
-    plant, nom, poles, T, t_eval = _validate(car, nominal, poles, scheme, T,
-                                             t_eval, m)
+    plant, nom, poles, T, t_eval = _validate(car, nominal, poles, scheme, T, t_eval, m)
     knots = [float(k) for k in knots]
     sampled = isinstance(road, tuple)
     if sampled:
@@ -632,12 +685,20 @@ def reference_simulate(
     force = (nom["ks"] if nom["ks"] > 0.0 else nom["kt"]) * z0
     sysm = _build_system(plant, nom, poles, scheme, m, force)
     n = 2 * m + 1
-    atol = atol_scale * np.concatenate([[z0, z1, z0, z1], np.ones(n)])
+    size = np.concatenate([[z0, z1, z0, z1], np.ones(n)])  # Y is O(1) in these
+    atol = atol_scale * size
+    inv_size = 1.0 / size
 
-    M, g = sysm.M, sysm.g
-    h0, h1, h2 = (sysm.H[:, i].copy() for i in range(3))
+    def diverged(t, y):
+        return _DIVERGED - np.max(np.abs(y) * inv_size)
+
+    diverged.terminal = True
+
+    N = 4 + n
+    M, g_col = sysm.M, sysm.g[:, None]
+    M_aug = np.hstack([M, g_col, sysm.H])  # (N, N + 4)
+    buf = np.empty(N + 4)  # scratch [Y, F_nl, zr, zr', zr''] for fun
     kns, cns = plant["kns"], plant["cns"]
-    g_col = g[:, None]
 
     def jac(t, y):
         d = y[0] - y[2]
@@ -659,36 +720,38 @@ def reference_simulate(
         fn = _paper_road_scalar if road_fn is paper_road else road_fn
         return lambda t: fn(min(max(t, lo), hi))
 
-    ys = np.empty((4 + n, t_eval.size))
+    ys = np.empty((N, t_eval.size))
     rs = np.empty((2, t_eval.size))  # (zr, zr') at t_eval, to map Y back to X
-    Y = None
-    r_prev = None
+    # X(0) = 0; at later bounds X is continuous (Y jumps only if zr' does).
+    Y = np.zeros(N)
+    r_prev = np.zeros(2)
     nfev = njev = nlu = 0
     start = time.perf_counter()
-    for i, (ta, tb) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+    for i, (ta, tb) in enumerate(itertools.pairwise(bounds)):
         rd = segment_road(ta, tb)
 
         def fun(t, y, rd=rd):
-            zr, zr_d, zr_dd = rd(t)
-            d = y[0] - y[2]
-            v = y[1] - y[3]
-            f = M @ y
-            f += (kns * d * d * d + cns * v * abs(v)) * g
-            f += zr * h0 + zr_d * h1 + zr_dd * h2
-            return f
+            # Y' = [M | g | H] @ [Y, F_nl, zr, zr', zr''], one matrix product.
+            x1, x2, x3, x4 = y[:4].tolist()
+            d, v = x1 - x3, x2 - x4
+            buf[:N] = y
+            buf[N] = kns * d * d * d + cns * v * abs(v)
+            buf[N + 1 :] = rd(t)
+            return M_aug @ buf
 
         r_a = np.array(rd(ta)[:2], dtype=float)  # right limits at ta
-        if Y is None:
-            Y = -sysm.TinvQ @ r_a  # X(0) = 0
-        else:
-            Y = Y - sysm.TinvQ @ (r_a - r_prev)  # X continuous across ta
+        Y = Y - sysm.TinvQ @ (r_a - r_prev)
         last = i == bounds.size - 2
         sel = (t_eval >= ta) & ((t_eval <= tb) if last else (t_eval < tb))
         te = t_eval[sel]
         if te.size == 0 or te[-1] != tb:
             te = np.append(te, tb)  # the state at tb starts the next segment
-        sol = solve_ivp(fun, (ta, tb), Y, method="Radau", t_eval=te, rtol=rtol,
-                        atol=atol, jac=jac)
+        sol = solve_ivp(fun, (ta, tb), Y, method=_Radau, t_eval=te, rtol=rtol, atol=atol, jac=jac, events=diverged)
+        if sol.status == 1:
+            raise RuntimeError(
+                f"closed loop diverged: |state| > {_DIVERGED:.0e} x its "
+                f"characteristic size at t = {sol.t_events[0][0]:.6g} s"
+            )
         if sol.status != 0:
             raise RuntimeError(f"Radau failed on [{ta}, {tb}]: {sol.message}")
         nfev, njev, nlu = nfev + sol.nfev, njev + sol.njev, nlu + sol.nlu
@@ -723,6 +786,99 @@ def reference_simulate(
     }
 
 
+def linear_paper_exact(
+    car: Mapping[str, float],
+    poles: Mapping[str, float],
+    *,
+    scheme: str,
+    T: float,
+    dt: float = 1e-3,
+    nominal: Mapping[str, float] | None = None,
+    m: int = 4,
+) -> dict:
+    """Exact (matrix-exponential) solution for a linear car on the paper road.
+
+    An integrator-free cross-check of :func:`reference_simulate`: with
+    kns = cns = 0 the closed loop is linear, and the paper road is the output
+    of a linear exosystem (two oscillators and, between knots, a cubic in
+    t - centre), so on each knot interval
+    [Y; q](t + dt) = expm([[M, H C], [0, A_q]] dt) [Y; q](t) holds exactly;
+    in the balanced error coordinates this expm is accurate.
+
+    Args:
+      car: plant with kns = cns = 0 (ValueError otherwise).
+      poles, scheme, nominal, m: as for :func:`reference_simulate`.
+      T: horizon [s]; dt: output step [s]; T and the knots in (0, T) must be
+        multiples of dt.
+
+    Returns:
+      dict like :func:`reference_simulate` at t = 0, dt, ..., T (no counters).
+    """
+    plant, nom, poles, T, _ = _validate(car, nominal, poles, scheme, T, [], m)
+    if plant["kns"] != 0.0 or plant["cns"] != 0.0:
+        raise ValueError("linear_paper_exact needs kns = cns = 0")
+    steps = round(T / dt)
+    bounds = _segments(T, PAPER_KNOTS)
+    idx = np.rint(bounds / dt).astype(int)
+    if abs(steps * dt - T) > 1e-9 * T or np.any(np.abs(idx * dt - bounds) > 1e-9):
+        raise ValueError("T and the knots in (0, T) must be multiples of dt")
+    zr_s, _, _ = paper_road(np.linspace(0.0, T, 20001))
+    force = (nom["ks"] if nom["ks"] > 0.0 else nom["kt"]) * max(float(np.max(np.abs(zr_s))), 1e-6)
+    sysm = _build_system(plant, nom, poles, scheme, m, force)
+    N = sysm.M.shape[0]
+
+    # Exosystem q = [sin w1 t, cos w1 t, sin w2 t, cos w2 t, tau^3, tau^2, tau, 1].
+    A_q = np.zeros((8, 8))
+    A_q[0, 1], A_q[1, 0], A_q[2, 3], A_q[3, 2] = _W1, -_W1, _W2, -_W2
+    A_q[4, 5], A_q[5, 6], A_q[6, 7] = 3.0, 2.0, 1.0
+    Ys = np.empty((N, steps + 1))
+    rs = np.empty((2, steps + 1))
+    Y = None
+    for ta, i0, i1 in zip(bounds[:-1], idx[:-1], idx[1:], strict=True):
+        centre, a3, a2 = 0.0, 0.0, 0.0
+        for start, end, cen, p3, p2 in _PAPER_PIECES:
+            if start <= ta < end:
+                centre, a3, a2 = cen, p3, p2
+        C = np.zeros((3, 8))  # (zr, zr', zr'') = C q
+        C[0, [0, 2, 4, 5]] = [_AMP, _AMP, a3, a2]
+        C[1, [1, 3, 5, 6]] = [_AMP * _W1, _AMP * _W2, 3.0 * a3, 2.0 * a2]
+        C[2, [0, 2, 6, 7]] = [-_AMP * _W1**2, -_AMP * _W2**2, 6.0 * a3, 2.0 * a2]
+        A = np.zeros((N + 8, N + 8))
+        A[:N, :N] = sysm.M
+        A[:N, N:] = sysm.H @ C
+        A[N:, N:] = A_q
+        E = expm(A * dt)
+        tau = ta - centre
+        q = np.array(
+            [math.sin(_W1 * ta), math.cos(_W1 * ta), math.sin(_W2 * ta), math.cos(_W2 * ta), tau**3, tau**2, tau, 1.0]
+        )
+        if Y is None:
+            Y = -sysm.TinvQ @ (C @ q)[:2]  # X(0) = 0
+        Z = np.concatenate([Y, q])
+        for i in range(i0, i1 + 1):
+            if i > i0:
+                Z = E @ Z
+            Ys[:, i] = Z[:N]
+            rs[:, i] = (C @ Z[N:])[:2]
+        Y = Z[:N]  # zr, zr' continuous: Y carries over unchanged
+    t = np.arange(steps + 1) * dt
+    X = sysm.T @ Ys + sysm.Q @ rs
+    u = sysm.ku @ X
+    d, v = X[0] - X[2], X[1] - X[3]
+    return {
+        "t": t,
+        "zs": X[0],
+        "zs_dot": X[1],
+        "zu": X[2],
+        "zu_dot": X[3],
+        "zr": rs[0],
+        "u": u,
+        "zs_ddot": (u - plant["ks"] * d - plant["cs"] * v) / plant["ms"],
+        "eta": X[4:8],
+        "xi": X[8:],
+    }
+
+
 # ----------------------------------------------------------------------------
 # Self-check
 # ----------------------------------------------------------------------------
@@ -737,14 +893,15 @@ def _plant_and_observer_rhs(X, road, plant, nom, poles, scheme, m):
     p = {k: F(v) for k, v in plant.items()}
     q = {k: F(v) for k, v in nom.items()}
     obs_scheme = "model" if scheme == "passive" else scheme
-    K = [F(float(x)) for x in
-         observer_gains(nom, poles["wo"], poles["zo"], poles["po"], obs_scheme, m)]
+    K = [F(float(x)) for x in observer_gains(nom, poles["wo"], poles["zo"], poles["po"], obs_scheme, m)]
     alpha = [F(float(x)) for x in controller_gains(poles["wc"], poles["zc"])]
     if obs_scheme == "model":
-        a = [q["ks"] * q["kt"] / (q["ms"] * q["mu"]),
-             q["cs"] * q["kt"] / (q["ms"] * q["mu"]),
-             q["ks"] / q["ms"] + (q["ks"] + q["kt"]) / q["mu"],
-             q["cs"] / q["ms"] + q["cs"] / q["mu"]]
+        a = [
+            q["ks"] * q["kt"] / (q["ms"] * q["mu"]),
+            q["cs"] * q["kt"] / (q["ms"] * q["mu"]),
+            q["ks"] / q["ms"] + (q["ks"] + q["kt"]) / q["mu"],
+            q["cs"] / q["ms"] + q["cs"] / q["mu"],
+        ]
     else:
         a = [F(0)] * 4
     b = q["kt"] / q["mu"]
@@ -754,17 +911,18 @@ def _plant_and_observer_rhs(X, road, plant, nom, poles, scheme, m):
     if scheme == "passive":
         u = F(0)
     else:
-        u = (sum((ai - al) * e for ai, al, e in zip(a, alpha, eta, strict=True))
-             - xi[0]) / b
+        u = (sum((ai - al) * e for ai, al, e in zip(a, alpha, eta, strict=True)) - xi[0]) / b
     d, v = x1 - x3, x2 - x4
     fsk = p["ks"] * d + p["kns"] * d**3
     fsc = p["cs"] * v + p["cns"] * v * abs(v)
     e = q["ms"] * x1 + q["mu"] * x3 - eta[0]
-    out = [x2, (u - fsk - fsc) / p["ms"], x4,
-           (-p["kt"] * (x3 - zr) + fsk + fsc - u) / p["mu"]]
-    out += [eta[1] + K[0] * e, eta[2] + K[1] * e, eta[3] + K[2] * e,
-            -sum(ai * et for ai, et in zip(a, eta, strict=True)) + xi[0] + b * u
-            + K[3] * e]
+    out = [x2, (u - fsk - fsc) / p["ms"], x4, (-p["kt"] * (x3 - zr) + fsk + fsc - u) / p["mu"]]
+    out += [
+        eta[1] + K[0] * e,
+        eta[2] + K[1] * e,
+        eta[3] + K[2] * e,
+        -sum(ai * et for ai, et in zip(a, eta, strict=True)) + xi[0] + b * u + K[3] * e,
+    ]
     r = len(xi)
     out += [xi[j + 1] + K[4 + j] * e for j in range(r - 1)] + [K[3 + r] * e]
     return out
@@ -794,11 +952,9 @@ def self_check(
     rng = np.random.default_rng(seed)
     plant = _car(car, "car")
     poles = {k: float(poles[k]) for k in _POLE_KEYS}
-    gain = max(observer_gain_check(plant, poles["wo"], poles["zo"], poles["po"],
-                                   s, m) for s in ("model", "lumped"))
+    gain = max(observer_gain_check(plant, poles["wo"], poles["zo"], poles["po"], s, m) for s in ("model", "lumped"))
 
-    mismatched = dict(plant, ms=plant["ms"] * 1.05, kt=plant["kt"] * 0.97,
-                      cs=plant["cs"] * 1.1)
+    mismatched = dict(plant, ms=plant["ms"] * 1.05, kt=plant["kt"] * 0.97, cs=plant["cs"] * 1.1)
     n = 2 * m + 1
     rhs = 0.0
     for i in range(n_states):
@@ -807,12 +963,10 @@ def self_check(
         sysm = _build_system(plant, nom, poles, scheme, m, 2170.0)
         t = float(rng.uniform(0.0, 15.0))
         road = paper_road(t)
-        Y = np.concatenate([rng.normal(0.0, [0.1, 0.5, 0.01, 1.0]),
-                            rng.normal(0.0, 1.0, n)])
+        Y = np.concatenate([rng.normal(0.0, [0.1, 0.5, 0.01, 1.0]), rng.normal(0.0, 1.0, n)])
         d, v = Y[0] - Y[2], Y[1] - Y[3]
         fnl = plant["kns"] * d**3 + plant["cns"] * v * abs(v)
-        parts = [sysm.M * Y[None, :], (fnl * sysm.g)[:, None],
-                 sysm.H * np.asarray(road)[None, :]]
+        parts = [sysm.M * Y[None, :], (fnl * sysm.g)[:, None], sysm.H * np.asarray(road)[None, :]]
         f_float = sum(p.sum(axis=1) for p in parts)
         size = sum(np.abs(p).sum(axis=1) for p in parts)
         # Exact: X = T Y + Q r, X' from model.md, then solve T Y' = X' - Q r'.
@@ -821,33 +975,28 @@ def self_check(
         X = [_fdot(fT[j], fY) + _fdot(fQ[j], fr[:2]) for j in range(4 + n)]
         dX = _plant_and_observer_rhs(X, fr, plant, nom, poles, scheme, m)
         rhs_x = [dX[j] - _fdot(fQ[j], fr[1:]) for j in range(4 + n)]
-        dY = rhs_x[:4] + [
-            (rhs_x[j] - _fdot(fT[j][:4], rhs_x[:4])) / fT[j][j]
-            for j in range(4, 4 + n)
-        ]
+        dY = rhs_x[:4] + [(rhs_x[j] - _fdot(fT[j][:4], rhs_x[:4])) / fT[j][j] for j in range(4, 4 + n)]
         err = np.abs(f_float - _to_float(dY)) / np.maximum(size, 1e-300)
         rhs = max(rhs, float(err.max()))
 
     xi_err = 0.0
     p = {k: Fraction(v) for k, v in plant.items()}
-    a, b = flat_output_coeffs(plant)
-    fa = [p["ks"] * p["kt"] / (p["ms"] * p["mu"]), p["cs"] * p["kt"] / (p["ms"] * p["mu"]),
-          p["ks"] / p["ms"] + (p["ks"] + p["kt"]) / p["mu"],
-          p["cs"] / p["ms"] + p["cs"] / p["mu"]]
+    fa = [
+        p["ks"] * p["kt"] / (p["ms"] * p["mu"]),
+        p["cs"] * p["kt"] / (p["ms"] * p["mu"]),
+        p["ks"] / p["ms"] + (p["ks"] + p["kt"]) / p["mu"],
+        p["cs"] / p["ms"] + p["cs"] / p["mu"],
+    ]
     for _ in range(n_states):
-        x1, x2, x3, x4, u = (Fraction(float(x)) for x in
-                             rng.normal(0.0, [0.1, 0.5, 0.01, 1.0, 2000.0]))
+        x1, x2, x3, x4, u = (Fraction(float(x)) for x in rng.normal(0.0, [0.1, 0.5, 0.01, 1.0, 2000.0]))
         zr, zr_d, zr_dd = (Fraction(float(x)) for x in rng.normal(0.0, [0.1, 0.3, 1.0]))
         d, v = x1 - x3, x2 - x4
         force = p["ks"] * d + p["kns"] * d**3 + p["cs"] * v + p["cns"] * v * abs(v)
         x4_d = (-p["kt"] * (x3 - zr) + force - u) / p["mu"]
-        ell = [p["ms"] * x1 + p["mu"] * x3, p["ms"] * x2 + p["mu"] * x4,
-               p["kt"] * (zr - x3), p["kt"] * (zr_d - x4)]
+        ell = [p["ms"] * x1 + p["mu"] * x3, p["ms"] * x2 + p["mu"] * x4, p["kt"] * (zr - x3), p["kt"] * (zr_d - x4)]
         ell4 = p["kt"] * (zr_dd - x4_d)
-        xi_exact = ell4 + sum(ai * li for ai, li in zip(fa, ell, strict=True)) \
-            - p["kt"] / p["mu"] * u
-        xi = float(true_disturbance_model(plant, *(float(x) for x in
-                                                   (x1, x2, x3, x4, zr, zr_d, zr_dd))))
+        xi_exact = ell4 + sum(ai * li for ai, li in zip(fa, ell, strict=True)) - p["kt"] / p["mu"] * u
+        xi = float(true_disturbance_model(plant, *(float(x) for x in (x1, x2, x3, x4, zr, zr_d, zr_dd))))
         size = float(abs(ell4)) + abs(float(p["kt"] / p["mu"] * u))
         xi_err = max(xi_err, abs(xi - float(xi_exact)) / size)
 
@@ -860,54 +1009,84 @@ def self_check(
 # ----------------------------------------------------------------------------
 # Paper-case study (python tests/reference.py)
 # ----------------------------------------------------------------------------
-def _paper_study(rtols=(1e-6, 1e-7, 1e-8, 1e-9), budget_s=300.0) -> None:
+def _rel_diff(a: dict, b: dict, keys, mask) -> list[float]:
+    """max |a - b| / max |b| over mask, per key (absolute where b is all zero)."""
+    out = []
+    for k in keys:
+        diff, peak = np.max(np.abs(a[k][mask] - b[k][mask])), np.max(np.abs(b[k][mask]))
+        out.append(float(diff / peak if peak > 0.0 else diff))
+    return out
+
+
+def _paper_study(rtols=(1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10), budget_s=300.0) -> None:
     """Accuracy/timing table for the paper case, all three schemes."""
-    print("self_check:", {k: f"{v:.1e}" for k, v in self_check().items()})
+    print("self_check (max rel. errors):", {k: f"{v:.1e}" for k, v in self_check().items()})
     car, poles = dict(TABLE1_CAR), dict(PAPER_POLES)
     T = 15.0
     t_eval = np.linspace(0.0, T, 15001)
     late = t_eval >= 0.05
     keys = ("u", "zs", "zs_ddot")
+    zr, zr_d, zr_dd = paper_road(t_eval)
     for scheme in _SCHEMES:
-        print(f"\n== scheme {scheme!r}: T = {T} s, t_eval every 1 ms, "
-              "maxima over t >= 0.05 s ==")
-        print(f"{'rtol':>7} {'wall_s':>7} {'nfev':>8} {'max|u| N':>12} "
-              f"{'max|zs| m':>11} {'max|zs_dd|':>11}")
+        print(
+            f"\n== scheme {scheme!r}: Table 1 car, paper poles, T = {T} s, "
+            "t_eval every 1 ms; maxima over t >= 0.05 s =="
+        )
+        print(f"{'rtol':>7} {'wall_s':>7} {'nfev':>8} {'max|u| [N]':>14} {'max|zs| [m]':>12} {'max|zs_dd| [m/s2]':>18}")
         runs = {}
-        wall = None
+        wall = 0.0
         for rtol in rtols:
-            if wall is not None and 2.5 * wall > budget_s:
+            if 2.0 * wall > budget_s:
                 print(f"{rtol:7.0e}  skipped: predicted > {budget_s:.0f} s")
                 continue
-            r = reference_simulate(car, poles, paper_road, scheme=scheme, T=T,
-                                   t_eval=t_eval, knots=PAPER_KNOTS, rtol=rtol)
+            r = reference_simulate(
+                car, poles, paper_road, scheme=scheme, T=T, t_eval=t_eval, knots=PAPER_KNOTS, rtol=rtol
+            )
             runs[rtol] = r
             wall = r["wall_s"]
             mx = [np.max(np.abs(r[k][late])) for k in keys]
-            print(f"{rtol:7.0e} {wall:7.1f} {r['nfev']:8d} {mx[0]:12.6f} "
-                  f"{mx[1]:11.6e} {mx[2]:11.6e}")
-        best = runs[min(runs)]
-        print(f"max |difference| / max|signal| (t >= 0.05) against rtol {min(runs):.0e}:")
+            print(f"{rtol:7.0e} {wall:7.1f} {r['nfev']:8d} {mx[0]:14.6f} {mx[1]:12.8f} {mx[2]:18.8f}")
+        tight = min(runs)
+        best = runs[tight]
+        print(f"max |r - r(rtol {tight:.0e})| / max|r(rtol {tight:.0e})|, t >= 0.05 s:")
         print(f"{'rtol':>7} " + " ".join(f"{k:>10}" for k in keys))
         for rtol, r in runs.items():
-            if r is best:
-                continue
-            rel = [np.max(np.abs(r[k][late] - best[k][late]))
-                   / np.max(np.abs(best[k][late])) for k in keys]
-            print(f"{rtol:7.0e} " + " ".join(f"{x:10.2e}" for x in rel))
-        zr, zr_d, zr_dd = paper_road(t_eval)
+            if rtol != tight:
+                rel = _rel_diff(r, best, keys, late)
+                print(f"{rtol:7.0e} " + " ".join(f"{x:10.2e}" for x in rel))
+
+        lin_car = dict(car, kns=0.0, cns=0.0)
+        exact = linear_paper_exact(lin_car, poles, scheme=scheme, T=T)
+        for rtol in (1e-6, 1e-8):
+            r = reference_simulate(
+                lin_car, poles, paper_road, scheme=scheme, T=T, t_eval=t_eval, knots=PAPER_KNOTS, rtol=rtol
+            )
+            rel = _rel_diff(r, exact, keys, late)
+            print(
+                f"linear car (kns = cns = 0), Radau rtol {rtol:.0e} vs exact "
+                "expm: " + ", ".join(f"{k} {x:.2e}" for k, x in zip(keys, rel, strict=True))
+            )
+
         b = best
-        print(f"max |zs - zu| = {np.max(np.abs(b['zs'] - b['zu'])):.4f} m, "
-              f"max |zu - zr| = {np.max(np.abs(b['zu'] - zr)):.3e} m, "
-              f"max |zs''| (all t) = {np.max(np.abs(b['zs_ddot'])):.3f} m/s^2, "
-              f"max |xi1| = {np.max(np.abs(b['xi'][0])):.3e}")
+        print(
+            f"max |zs - zu| = {np.max(np.abs(b['zs'] - b['zu'])):.4f} m, "
+            f"max |zu - zr| = {np.max(np.abs(b['zu'] - zr)):.3e} m, "
+            f"max |zs''| (all t) = {np.max(np.abs(b['zs_ddot'])):.3f} m/s^2, "
+            f"max |xi1| = {np.max(np.abs(b['xi'][0])):.3e}"
+        )
         if scheme != "lumped":
-            xi_true = true_disturbance_model(car, b["zs"], b["zs_dot"], b["zu"],
-                                             b["zu_dot"], zr, zr_d, zr_dd)
+            xi_true = true_disturbance_model(car, b["zs"], b["zs_dot"], b["zu"], b["zu_dot"], zr, zr_d, zr_dd)
             after = t_eval >= 2.0
             err = np.max(np.abs(b["xi"][0][after] - xi_true[after]))
-            print(f"observer: max |xi1 - xi_true| (t >= 2 s) = {err:.3e} "
-                  f"({err / np.max(np.abs(xi_true[after])):.2e} of max |xi_true|)")
+            print(
+                f"observer: max |xi1 - xi_true| over t >= 2 s = {err:.3e} "
+                f"({err / np.max(np.abs(xi_true[after])):.1e} of max |xi_true|)"
+            )
+    print(
+        "\nmodel.md magnitudes: scheme model max|u| ~ 2480 N; passive max|zs| "
+        "~ 0.104 m, max|zs''| ~ 0.84 m/s^2, max tyre deflection ~ 1.0e-3 m; "
+        "active max suspension deflection ~ 0.115 m; |xi| up to ~ 1.5e7."
+    )
 
 
 if __name__ == "__main__":
