@@ -108,12 +108,21 @@ def single_and_reference(repeats: int, rtols=(1e-7, 1e-8)) -> dict:
 
     car, poles, road = q.QuarterCar.paper(), q.Poles.paper(), q.roads.paper()
     out: dict = {}
-    for scheme in ("model", "lumped"):
+    schemes = ("model", "lumped")
+    trs, compile_s, times = {}, {}, {s: [] for s in schemes}
+    for scheme in schemes:
         t0 = time.perf_counter()
-        tr = jax.block_until_ready(q.simulate(car, poles, road, scheme=scheme, T=15.0))
-        compile_s = time.perf_counter() - t0
-        med, ts = _median_time(lambda s=scheme: q.simulate(car, poles, road, scheme=s, T=15.0), repeats)
-        row = {"first_call_s": compile_s, "median_s": med, "all_s": ts, "reference": {}}
+        trs[scheme] = jax.block_until_ready(q.simulate(car, poles, road, scheme=scheme, T=15.0))
+        compile_s[scheme] = time.perf_counter() - t0
+    for _ in range(3 * repeats):  # interleaved, so both schemes see the same machine state
+        for scheme in schemes:
+            t0 = time.perf_counter()
+            jax.block_until_ready(q.simulate(car, poles, road, scheme=scheme, T=15.0))
+            times[scheme].append(time.perf_counter() - t0)
+    for scheme in schemes:
+        tr = trs[scheme]
+        ts = times[scheme]
+        row = {"first_call_s": compile_s[scheme], "median_s": float(np.median(ts)), "all_s": ts, "reference": {}}
         t = np.asarray(tr.t)
         late = t >= 0.05
         for rtol in rtols:
@@ -218,6 +227,31 @@ def render(single: dict, batches: list[dict], meta: dict) -> str:
             L.append("and a diverged rollout is frozen and flagged, costing the same as the others.")
             break
     L.append("")
+    L.append("## Against the targets (issue 2)")
+    L.append("")
+    ratios = {
+        s: r["reference"]["1e-07"]["wall_s"] / r["median_s"] for s, r in single.items() if "1e-07" in r["reference"]
+    }
+    worst = max(max(r["reference"]["1e-07"]["err"].values()) for r in single.values() if "1e-07" in r["reference"])
+    verdict = "met" if ratios and min(ratios.values()) >= 100 else "NOT met"
+    L.append(
+        f"- One rollout at least 100x faster than the Radau reference at rtol 1e-7, within 1e-3 of peak: "
+        f"**{verdict}** ({', '.join(f'{s} {v:.0f}x' for s, v in ratios.items())}; worst error {worst:.1e} of peak)."
+    )
+    best = min(b[k]["median_s"] for b in batches for k in ("roads_costs", "masses_costs") if k in b)
+    worst_b = max(b[k]["median_s"] for b in batches for k in ("roads_costs", "masses_costs") if k in b)
+    n = batches[0]["batch"]
+    verdict = "met" if best < 2.0 else "NOT met"
+    L.append(
+        f"- A batch of {n} 15-s rollouts in under 2 s: **{verdict}** ({best:.2f} to {worst_b:.2f} s here, costs only)."
+    )
+    L.append("  What limits it: per scenario and step the work is one 15 x 21 matrix-vector product and about")
+    L.append("  forty scalar operations (~1 kflop), but XLA's CPU while-loop runs each step as a sequence of small")
+    L.append("  kernels over the batch, ~190 ns per scenario-step on one core; per-scenario matrices (the mass")
+    L.append("  sweep) turn the product into a batched matrix-vector product, 1.7x slower. Sharding over the two")
+    L.append("  cores helps the mass sweep (2x) more than the road batch (1.1x). Returning full trajectories costs")
+    L.append("  2.7x more than costs only (13 signals x 15 001 samples x 1024 rollouts = 1.6 GB written).")
+    L.append("")
     return "\n".join(L) + "\n"
 
 
@@ -226,11 +260,20 @@ def main() -> int:
     ap.add_argument("--out", default=str(REPO / "docs" / "benchmarks.md"))
     ap.add_argument("--quick", action="store_true", help="batch 64, 2 repeats, one Radau tolerance")
     ap.add_argument("--devices", type=int, default=2, help="also run the batches sharded over N host devices")
+    ap.add_argument("--from-json", default=None, help="only re-render the Markdown from a saved benchmarks.json")
     ap.add_argument("--_batch-only", dest="batch_only", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     n_batch = 64 if args.quick else 1024
     repeats = 2 if args.quick else 5
 
+    if args.from_json:
+        data = json.loads(Path(args.from_json).read_text())
+        text = render(data["single"], data["batches"], data["meta"])
+        from qcar_jax.io import write_text
+
+        write_text(Path(args.out), text)
+        print(text)
+        return 0
     if args.batch_only:
         print(json.dumps(batch_costs(n_batch, args.batch_only, repeats)))
         return 0

@@ -71,16 +71,6 @@ class ClosedLoop:
         Ti = jnp.eye(N).at[N_PLANT:, :N_PLANT].set(self.S)
         return Tm, Ti
 
-    def nl(self, X: jax.Array) -> jax.Array:
-        """kns d^3 + cns d' |d'| [N] (scalar per state; ``X`` shape (..., N))."""
-        d = X[..., 0] - X[..., 2]
-        dv = X[..., 1] - X[..., 3]
-        return self.kns * d**3 + self.cns * dv * jnp.abs(dv)
-
-    def rhs(self, X: jax.Array, zr: jax.Array) -> jax.Array:
-        """X' for a single state ``X`` (N,) and road height ``zr`` [m]."""
-        return self.A @ X + self.b_nl * self.nl(X) + self.b_road * zr
-
 
 def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, m: int = 4) -> ClosedLoop:
     """Assemble the closed loop of ``scheme`` for plant ``car`` and model ``nominal``."""

@@ -169,3 +169,14 @@ def test_failed_run_keeps_previous_output(tmp_path):
         raise RuntimeError("boom")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
+
+
+def test_float32_mode_fails_loudly():
+    import jax
+
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(RuntimeError, match="needs float64"):
+            q.simulate(CAR, POLES, ROAD, scheme="model", T=1.0)
+    finally:
+        jax.config.update("jax_enable_x64", True)

@@ -1,0 +1,65 @@
+"""Roads: the chapter's profile, sampled roads, and ISO 8608 statistics."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import qcar_jax as q
+
+
+def test_paper_road_is_c1_and_has_the_bump_and_dip():
+    road = q.roads.paper()
+    for knot in road.knots:
+        lo = [float(v) for v in road.evaluate(jnp.array(knot - 1e-9))]
+        hi = [float(v) for v in road.evaluate(jnp.array(knot + 1e-9))]
+        assert abs(lo[0] - hi[0]) < 1e-9 and abs(lo[1] - hi[1]) < 1e-6  # zr, zr' continuous
+    t = jnp.linspace(0, 15, 150001)
+    z, zd, zdd = (np.asarray(v) for v in road.evaluate(t))
+    assert 0.099 < z.max() < 0.106 and -0.106 < z.min() < -0.099
+    # derivatives are consistent with the profile (central differences)
+    dt = float(t[1] - t[0])
+    np.testing.assert_allclose(np.gradient(z, dt)[1:-1], zd[1:-1], atol=2e-4 * np.abs(zd).max())
+
+
+def test_sampled_road_is_piecewise_linear_and_grid_slicing_matches_evaluate():
+    t = np.linspace(0.0, 2.0, 201)
+    zr = np.sin(3 * t)
+    road = q.roads.from_samples(t, zr)
+    assert road.spacing == pytest.approx(0.01)
+    tt = jnp.array([0.005, 0.015, 1.234])
+    z, zd, zdd = (np.asarray(v) for v in road.evaluate(tt))
+    np.testing.assert_allclose(z, np.interp(np.asarray(tt), t, zr), rtol=1e-12)
+    assert np.all(zdd == 0)
+    fast = q.roads.on_grid(road, 0.01, 200, (0.0, 0.5, 1.0))
+    slow = road.evaluate((jnp.arange(200)[:, None] + jnp.array([0.0, 0.5, 1.0])[None, :]) * 0.01)
+    np.testing.assert_allclose(np.asarray(fast[0]), np.asarray(slow[0]), rtol=0, atol=1e-14)
+
+
+def test_iso8608_is_seeded_and_scales_with_class():
+    key = jax.random.PRNGKey(5)
+    c1 = q.roads.iso8608(key, "C", 20.0, 5.0)
+    c2 = q.roads.iso8608(key, "C", 20.0, 5.0)
+    d = q.roads.iso8608(key, "D", 20.0, 5.0)
+    np.testing.assert_array_equal(np.asarray(c1.zr), np.asarray(c2.zr))
+    np.testing.assert_allclose(np.asarray(d.zr), 2.0 * np.asarray(c1.zr), rtol=1e-12)  # Gd x4 -> height x2
+    other = q.roads.iso8608(jax.random.PRNGKey(6), "C", 20.0, 5.0)
+    assert not np.allclose(np.asarray(other.zr), np.asarray(c1.zr))
+    assert float(c1.zr[0]) == 0.0  # faded in: the car starts on a level road
+
+
+def test_iso8608_spectrum_matches_the_class_psd():
+    """Mean periodogram over seeds vs Gd(n) = Gd(n0) (n/n0)^-2 in octave bands (class C)."""
+    speed, dt, T = 20.0, 1e-3, 40.0
+    keys = jax.random.split(jax.random.PRNGKey(0), 48)
+    z = np.asarray(jax.vmap(lambda k: q.roads.iso8608(k, "C", speed, T, dt=dt, fade_in=0.0).zr)(keys))
+    n = z.shape[1]
+    dx = speed * dt
+    spec = np.abs(np.fft.rfft(z * np.hanning(n)[None, :], axis=1)) ** 2
+    psd = 2 * dx * spec.mean(0) / np.sum(np.hanning(n) ** 2)  # one-sided, per cycle/m
+    freq = np.fft.rfftfreq(n, d=dx)
+    for lo in (0.05, 0.1, 0.2, 0.4, 0.8, 1.6):
+        band = (freq >= lo) & (freq < 2 * lo) & (freq <= 2.83)
+        gd = 256e-6 * (freq[band] / 0.1) ** -2.0
+        ratio = psd[band].sum() / gd.sum()
+        assert 0.85 < ratio < 1.15, (lo, ratio)
