@@ -55,9 +55,9 @@ def scheme_figures(active: Any, passive: Any | None, scheme: str, out: Path, fir
     label = SCHEME_LABEL[scheme]
     for key, title, unit, f in SIGNALS[:4]:
         fig, ax = plt.subplots(figsize=(8, 3.6))
-        if p is not None:
-            ax.plot(p.t, f(p), color="0.55", lw=1.0, label="passive")
         ax.plot(a.t, f(a), color="C0", lw=1.2, label="active")
+        if p is not None:  # on top, so a larger active response cannot hide it
+            ax.plot(p.t, f(p), color="k", lw=0.9, alpha=0.75, label="passive")
         ax.set(xlabel="t [s]", ylabel=f"[{unit}]", title=f"Fig. {n}: {title}, {label}")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right")
