@@ -126,16 +126,7 @@ def single_and_reference(repeats: int, rtols=(1e-7, 1e-8)) -> dict:
         t = np.asarray(tr.t)
         late = t >= 0.05
         for rtol in rtols:
-            ref = R.reference_simulate(
-                dict(R.TABLE1_CAR),
-                dict(R.PAPER_POLES),
-                R.paper_road,
-                scheme=scheme,
-                T=15.0,
-                t_eval=t,
-                knots=R.PAPER_KNOTS,
-                rtol=rtol,
-            )
+            ref = R.paper_reference(scheme, t, rtol=rtol)
             err = {
                 k: float(np.max(np.abs(np.asarray(getattr(tr, k))[late] - ref[k][late])) / np.max(np.abs(ref[k][late])))
                 for k in ("u", "zs", "zs_ddot")

@@ -106,6 +106,13 @@ def _as_leaf(value: Any) -> Any:
     return value
 
 
+def as_leaves(obj: Any) -> None:
+    """Convert every non-static field of a (frozen) pytree dataclass with :func:`_as_leaf`."""
+    for f in dataclasses.fields(obj):
+        if not f.metadata.get("static", False):
+            object.__setattr__(obj, f.name, _as_leaf(getattr(obj, f.name)))
+
+
 def _positive(name: str, value: Any, unit: str) -> None:
     check_range(name, value, low=0.0, unit=unit)
 
@@ -130,8 +137,7 @@ class QuarterCar:
     cns: Any  # quadratic suspension damping [N s^2/m^2], >= 0
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            object.__setattr__(self, f.name, _as_leaf(getattr(self, f.name)))
+        as_leaves(self)
         _positive("QuarterCar.ms", self.ms, "kg")
         _positive("QuarterCar.mu", self.mu, "kg")
         _positive("QuarterCar.ks", self.ks, "N/m")
@@ -184,8 +190,7 @@ class Poles:
     po: Any  # observer real pole [rad/s], > 0
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            object.__setattr__(self, f.name, _as_leaf(getattr(self, f.name)))
+        as_leaves(self)
         _positive("Poles.wc", self.wc, "rad/s")
         _positive("Poles.zc", self.zc, "")
         _positive("Poles.wo", self.wo, "rad/s")

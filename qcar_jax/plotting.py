@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import matplotlib
@@ -29,14 +30,9 @@ SIGNALS = (
 _DIST_NAME = {"model": "perturbation xi(t)", "lumped": "lumped perturbation eps(t)"}
 
 
-def _np(tr: Any) -> Any:
-    class _T:
-        pass
-
-    out = _T()
-    for k, v in vars(tr).items():
-        setattr(out, k, np.asarray(v))
-    return out
+def _np(tr: Any) -> SimpleNamespace:
+    """A trajectory's fields as NumPy arrays."""
+    return SimpleNamespace(**{k: np.asarray(v) for k, v in vars(tr).items()})
 
 
 def _save(fig: Any, path: Path) -> None:

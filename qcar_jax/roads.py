@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .model import _as_leaf, _concrete, check_range, pytree_dataclass
+from .model import _concrete, as_leaves, check_range, pytree_dataclass
 
 __all__ = [
     "PaperRoad",
@@ -38,12 +38,6 @@ __all__ = [
 ISO8608_CLASSES = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
 
 
-def _leaves(obj: Any) -> None:
-    for f in dataclasses.fields(obj):
-        if not f.metadata.get("static", False):
-            object.__setattr__(obj, f.name, _as_leaf(getattr(obj, f.name)))
-
-
 @pytree_dataclass
 class PaperRoad:
     """The chapter's profile (Chen & Huang 2005): two sines plus a 0.1 m bump and dip.
@@ -56,7 +50,7 @@ class PaperRoad:
     scale: Any = 1.0  # amplitude factor [-]
 
     def __post_init__(self) -> None:
-        _leaves(self)
+        as_leaves(self)
 
     duration = float("inf")
     knots = (3.5, 5.0, 6.5, 8.5, 10.0, 11.5)
@@ -100,7 +94,7 @@ class SampledRoad:
     start: float | None = dataclasses.field(default=None, metadata=dict(static=True))  # t[0] [s]
 
     def __post_init__(self) -> None:
-        _leaves(self)
+        as_leaves(self)
         t, z = _concrete(self.t), _concrete(self.zr)
         if t is not None:
             if t.ndim < 1 or t.shape[-1] < 2:
@@ -189,7 +183,7 @@ class SineRoad:
     phase: Any = 0.0  # [rad]
 
     def __post_init__(self) -> None:
-        _leaves(self)
+        as_leaves(self)
         check_range("sine frequency", self.frequency, low=0.0, unit="Hz")
         check_range("sine amplitude", self.amplitude, unit="m")
 
@@ -216,7 +210,7 @@ class BumpRoad:
     length: Any  # time the tyre spends on it [s], > 0
 
     def __post_init__(self) -> None:
-        _leaves(self)
+        as_leaves(self)
         check_range("bump height", self.height, unit="m")
         check_range("bump start", self.start, low=0.0, low_inclusive=True, unit="s")
         check_range("bump length", self.length, low=0.0, unit="s")

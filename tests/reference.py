@@ -93,6 +93,7 @@ __all__ = [
     "observer_gain_check",
     "observer_gains",
     "observer_scaling",
+    "paper_reference",
     "paper_road",
     "reference_simulate",
     "self_check",
@@ -1091,3 +1092,11 @@ def _paper_study(rtols=(1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10), budget_s=300.0) ->
 
 if __name__ == "__main__":
     _paper_study()
+
+
+def paper_reference(scheme: str, t_eval, rtol: float = 1e-7) -> dict:
+    """:func:`reference_simulate` on the chapter's case (Table 1, paper poles and road, 15 s)."""
+    return reference_simulate(
+        dict(TABLE1_CAR), dict(PAPER_POLES), paper_road, scheme=scheme, T=15.0, t_eval=t_eval,
+        knots=PAPER_KNOTS, rtol=rtol,
+    )

@@ -48,19 +48,7 @@ def _check(tr, ref, scheme):
 @pytest.fixture(scope="module")
 def paper_refs():
     t = np.arange(15001) * 1e-3
-    return {
-        s: R.reference_simulate(
-            dict(R.TABLE1_CAR),
-            dict(R.PAPER_POLES),
-            R.paper_road,
-            scheme=s,
-            T=15.0,
-            t_eval=t,
-            knots=R.PAPER_KNOTS,
-            rtol=1e-7,
-        )
-        for s in ("model", "lumped", "passive")
-    }
+    return {s: R.paper_reference(s, t, rtol=1e-7) for s in ("model", "lumped", "passive")}
 
 
 @pytest.mark.parametrize("scheme", ["model", "lumped", "passive"])
