@@ -7,7 +7,7 @@ from ._x64 import enable_x64, require_x64
 
 enable_x64()
 
-from . import gains, roads  # noqa: E402
+from . import costs, gains, objective, roads, scenarios, stability  # noqa: E402
 from .closed_loop import SCHEMES, closed_loop  # noqa: E402
 from .model import Poles, QuarterCar  # noqa: E402
 from .simulate import Trajectory, simulate  # noqa: E402
@@ -18,6 +18,10 @@ __all__ = [
     "SCHEMES",
     "Trajectory",
     "closed_loop",
+    "costs",
+    "objective",
+    "scenarios",
+    "stability",
     "enable_x64",
     "gains",
     "require_x64",

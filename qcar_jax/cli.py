@@ -1,4 +1,4 @@
-"""Command line: ``qcar-jax reproduce | simulate``.
+"""Command line: ``qcar-jax reproduce | simulate | tune``.
 
 Errors in the input print one line ``qcar-jax: error: ...`` and exit with
 status 2; nothing is left behind in the output directory.
@@ -36,6 +36,39 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _overrides(items: list[str] | None) -> dict:
+    import tomllib
+
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set {item!r}: expected table.key=VALUE (VALUE in TOML syntax)")
+        try:
+            out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"--set {item!r}: VALUE is not valid TOML ({e})") from None
+    return out
+
+
+def _tune(args: argparse.Namespace) -> int:
+    from .tune import load_tune_config, run_tune
+
+    cfg = load_tune_config(args.config, _overrides(args.set))
+    action = "Resuming" if args.resume else "Tuning"
+    print(
+        f"{action} {cfg.scheme} poles from {args.config} into {args.out}/ ({cfg.steps} steps, batch {cfg.batch_size})"
+    )
+    r = run_tune(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    print((Path(args.out) / "summary.md").read_text())
+    rej = r["rejected"]
+    print(
+        f"Rejected steps: {rej['non-finite']} non-finite, {rej['unstable']} unstable. "
+        f"Best poles: {args.out}/best_poles.json"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qcar-jax", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -47,6 +80,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", required=True, help="TOML config, e.g. configs/paper.toml")
     s.add_argument("--out", required=True, help="output directory")
     s.set_defaults(func=_simulate)
+    t = sub.add_parser("tune", help="tune the poles by gradient descent over batches of scenarios")
+    t.add_argument("--config", required=True, help="TOML tuning config, e.g. configs/tune.toml")
+    t.add_argument("--out", required=True, help="run directory (history, checkpoints, plots, best poles)")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument(
+        "--set",
+        action="append",
+        metavar="TABLE.KEY=VALUE",
+        help="override a config value (TOML syntax), e.g. --set tuning.scheme='\"lumped\"' (repeatable)",
+    )
+    t.set_defaults(func=_tune)
     return p
 
 

@@ -58,6 +58,7 @@ class Trajectory:
     flat: jax.Array  # (n, 4): y, y', y'', y''' of the measured flat output y = ms_nom zs + mu_nom zu
     flat_hat: jax.Array  # (n, 4): the observer's eta1..eta4
     ok: jax.Array  # bool: True while every state is finite and inside BOUNDS
+    save_dt: float = dataclasses.field(metadata=dict(static=True))  # spacing of t [s] (static)
 
     @property
     def stable(self) -> jax.Array:
@@ -185,22 +186,16 @@ def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m) -> Traj
 
     X0 = jnp.zeros(N)
     carry0 = (X0, jnp.zeros(len(ROAD_NODES)), jnp.array(True))
-    if n_sub == 1:
 
-        def save_step(carry, xs):
-            zr4, zr3 = xs
-            carry, _ = step(carry, zr4)
-            return carry, outputs(carry[0], zr3, carry[2])
-
-        _, outs = jax.lax.scan(save_step, carry0, (zr_nodes[:, 0], zr_save[1:]))
-    else:
-
-        def save_step(carry, xs):
-            zr_sub, zr3 = xs
+    def save_step(carry, xs):
+        zr_sub, zr3 = xs
+        if n_sub == 1:
+            carry, _ = step(carry, zr_sub[0])
+        else:
             carry, _ = jax.lax.scan(step, carry, zr_sub)
-            return carry, outputs(carry[0], zr3, carry[2])
+        return carry, outputs(carry[0], zr3, carry[2])
 
-        _, outs = jax.lax.scan(save_step, carry0, (zr_nodes, zr_save[1:]))
+    outs = _checkpointed_scan(save_step, carry0, (zr_nodes, zr_save[1:]), n_save)
     first = outputs(X0, zr_save[0], jnp.array(True))
     outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
     t = jnp.arange(n_save + 1) * (n_sub * h)
@@ -213,7 +208,37 @@ def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m) -> Traj
         flat=truth[:, :4],
         flat_hat=est[:, :4],
         ok=outs["ok"],
+        save_dt=n_sub * h,
     )
+
+
+def _chunk_size(n: int) -> int:
+    """The divisor of ``n`` closest to sqrt(n) (1 if n is prime)."""
+    divisors = [c for c in range(1, int(math.isqrt(n)) + 1) if n % c == 0]
+    root = math.sqrt(n)
+    best = min(divisors + [n // c for c in divisors], key=lambda c: abs(c - root))
+    return best
+
+
+def _checkpointed_scan(f, carry, xs, n: int):
+    """``lax.scan(f, carry, xs)`` (outputs only) as a scan over chunks of ~sqrt(n) steps.
+
+    Each chunk is ``jax.checkpoint``-ed: reverse mode stores the carry at the
+    chunk boundaries and the residuals of one chunk at a time (recomputed in
+    the backward pass), so memory grows like sqrt(n) instead of n, at the
+    cost of one extra forward pass. Forward-only use is unaffected.
+    """
+    c = _chunk_size(n)
+    if c == 1 or c == n:
+        return jax.lax.scan(f, carry, xs)[1]
+
+    @jax.checkpoint
+    def chunk(carry, xs_chunk):
+        return jax.lax.scan(f, carry, xs_chunk)
+
+    xs_c = jax.tree.map(lambda a: a.reshape((n // c, c) + a.shape[1:]), xs)
+    _, outs = jax.lax.scan(chunk, carry, xs_c)
+    return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), outs)
 
 
 _PLANT_SIGNALS = ("zs", "zs_dot", "zu", "zu_dot", "zr", "zr_dot", "u", "zs_ddot", "zu_ddot")

@@ -1097,6 +1097,12 @@ if __name__ == "__main__":
 def paper_reference(scheme: str, t_eval, rtol: float = 1e-7) -> dict:
     """:func:`reference_simulate` on the chapter's case (Table 1, paper poles and road, 15 s)."""
     return reference_simulate(
-        dict(TABLE1_CAR), dict(PAPER_POLES), paper_road, scheme=scheme, T=15.0, t_eval=t_eval,
-        knots=PAPER_KNOTS, rtol=rtol,
+        dict(TABLE1_CAR),
+        dict(PAPER_POLES),
+        paper_road,
+        scheme=scheme,
+        T=15.0,
+        t_eval=t_eval,
+        knots=PAPER_KNOTS,
+        rtol=rtol,
     )

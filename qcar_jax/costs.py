@@ -1,0 +1,355 @@
+"""Ride-comfort, road-holding, travel and actuator costs of a rollout.
+
+Every cost is a pure, differentiable function of a :class:`~qcar_jax.Trajectory`
+(and, for the tyre load, of the plant :class:`~qcar_jax.QuarterCar`). Samples
+count only while the rollout is good (``traj.ok``) and from ``t_start`` on
+(the observer's initial peaking can be excluded). Averages are sample means
+on the uniform save grid.
+
+Conventions:
+
+- tyre load ratio ``r = kt (zr - zu) / ((ms + mu) g)``: the dynamic tyre
+  force over the static wheel load, compression positive, so the tyre lifts
+  off where ``r < -1`` (the issue's ``kt (zu - zr) / ...`` has the opposite
+  sign; RMS and peak of ``|r|`` do not depend on it);
+- ISO 2631-1 Wk weighting: band limits (0.4 Hz, 100 Hz, Q = 1/sqrt 2),
+  acceleration-velocity transition (12.5 Hz, Q = 0.63) and upward step
+  (2.37 Hz / 3.35 Hz, Q = 0.91), as one 8-state linear filter discretised
+  exactly at the save spacing for an input linear between samples
+  (first-order hold), run from rest at t = 0;
+- VDV = (sum a_w^4 dt)^(1/4) of the Wk-weighted acceleration [m/s^1.75].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .integrators import balance
+from .model import QuarterCar, check_range
+from .simulate import Trajectory
+
+__all__ = [
+    "GRAVITY",
+    "COST_NAMES",
+    "CostLimits",
+    "window",
+    "wk_response",
+    "wk_filter",
+    "wk_filter_matrices",
+    "tyre_load_ratio",
+    "rms_acceleration",
+    "wk_rms_acceleration",
+    "vdv",
+    "rms_tyre_load",
+    "peak_tyre_load",
+    "lift_off_fraction",
+    "rms_travel",
+    "peak_travel",
+    "rms_force",
+    "peak_force",
+    "rms_power",
+    "all_costs",
+    "limit_penalties",
+    "soft_peak",
+]
+
+GRAVITY = 9.80665  # [m/s^2]
+
+# name -> unit, description (the order of every table and history column)
+COST_NAMES = {
+    "rms_acc": ("m/s^2", "RMS body acceleration zs''"),
+    "wk_rms_acc": ("m/s^2", "RMS ISO 2631-1 Wk-weighted body acceleration"),
+    "vdv": ("m/s^1.75", "vibration dose value of the Wk-weighted acceleration"),
+    "rms_tyre": ("-", "RMS dynamic tyre load ratio kt (zr - zu) / ((ms + mu) g)"),
+    "peak_tyre": ("-", "peak |dynamic tyre load ratio|"),
+    "lift_off": ("-", "fraction of time the tyre would lift off (ratio < -1)"),
+    "rms_travel": ("m", "RMS suspension travel zs - zu"),
+    "peak_travel": ("m", "peak |zs - zu|"),
+    "rms_force": ("N", "RMS actuator force u"),
+    "peak_force": ("N", "peak |u|"),
+    "rms_power": ("W", "RMS actuator power u (zs' - zu')"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class CostLimits:
+    """Limits the costs are judged against, and the start-up window.
+
+    Attributes:
+      t_start: samples before this time are excluded from every cost [s].
+      rattle_space: allowed |zs - zu| [m].
+      force_limit: allowed |u| [N].
+    """
+
+    t_start: float = 0.0
+    rattle_space: float = 0.08
+    force_limit: float = 3000.0
+
+    def __post_init__(self) -> None:
+        check_range("t_start", self.t_start, low=0.0, low_inclusive=True, unit="s")
+        check_range("rattle_space", self.rattle_space, low=0.0, unit="m")
+        check_range("force_limit", self.force_limit, low=0.0, unit="N")
+
+
+def window(traj: Trajectory, t_start: float = 0.0) -> jax.Array:
+    """Sample weights (1.0 or 0.0): good samples at t >= t_start."""
+    return (traj.ok & (traj.t >= t_start - 1e-12)).astype(jnp.float64)
+
+
+def _mean(x: jax.Array, w: jax.Array) -> jax.Array:
+    return jnp.sum(w * x, axis=-1) / jnp.maximum(jnp.sum(w, axis=-1), 1.0)
+
+
+def _sqrt(x: jax.Array) -> jax.Array:
+    """sqrt with a finite (zero) derivative at 0 (RMS of an identically zero force)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def _rms(x: jax.Array, w: jax.Array) -> jax.Array:
+    return _sqrt(_mean(x**2, w))
+
+
+def _peak(x: jax.Array, w: jax.Array) -> jax.Array:
+    return jnp.max(jnp.where(w > 0, jnp.abs(x), 0.0), axis=-1)
+
+
+# ---------------------------------------------------------------------------
+# ISO 2631-1 Wk weighting
+
+
+def _wk_sections() -> list[tuple[tuple[float, float, float], tuple[float, float, float]]]:
+    """(numerator, denominator) of the four second-order sections, descending powers of s."""
+    w = {k: 2 * math.pi * f for k, f in dict(f1=0.4, f2=100.0, f3=12.5, f4=12.5, f5=2.37, f6=3.35).items()}
+    q1 = q2 = 1 / math.sqrt(2)
+    q4, q5, q6 = 0.63, 0.91, 0.91
+    high = ((1.0, 0.0, 0.0), (1.0, w["f1"] / q1, w["f1"] ** 2))
+    low = ((0.0, 0.0, w["f2"] ** 2), (1.0, w["f2"] / q2, w["f2"] ** 2))
+    # (1 + s / w3) / (1 + s / (Q4 w4) + s^2 / w4^2)
+    trans = ((0.0, w["f4"] ** 2 / w["f3"], w["f4"] ** 2), (1.0, w["f4"] / q4, w["f4"] ** 2))
+    # (1 + s / (Q5 w5) + s^2 / w5^2) / (1 + s / (Q6 w6) + s^2 / w6^2) * (w5 / w6)^2
+    step = ((1.0, w["f5"] / q5, w["f5"] ** 2), (1.0, w["f6"] / q6, w["f6"] ** 2))
+    return [high, low, trans, step]
+
+
+def wk_response(f: np.ndarray) -> np.ndarray:
+    """Complex frequency response of the continuous Wk filter at ``f`` [Hz]."""
+    s = 2j * np.pi * np.asarray(f, dtype=float)
+    h = np.ones_like(s)
+    for num, den in _wk_sections():
+        h = h * np.polyval(num, s) / np.polyval(den, s)
+    return h
+
+
+def _wk_state_space() -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Series connection of the sections (controllable form each): A (8x8), B, C, D."""
+    A = np.zeros((0, 0))
+    B = np.zeros((0, 1))
+    C = np.zeros((1, 0))
+    D = 1.0
+    for num, den in _wk_sections():
+        b2, b1, b0 = num
+        _, a1, a0 = den
+        # section: x' = [[0,1],[-a0,-a1]] x + [0,1] v ; y = (b0 - b2 a0, b1 - b2 a1) x + b2 v
+        As = np.array([[0.0, 1.0], [-a0, -a1]])
+        Bs = np.array([[0.0], [1.0]])
+        Cs = np.array([[b0 - b2 * a0, b1 - b2 * a1]])
+        Ds = b2
+        n = A.shape[0]
+        A_new = np.zeros((n + 2, n + 2))
+        A_new[:n, :n] = A
+        A_new[n:, :n] = Bs @ C
+        A_new[n:, n:] = As
+        B = np.vstack([B, Bs * D])
+        C = np.hstack([Ds * C, Cs])
+        D = Ds * D
+        A = A_new
+    return A, B[:, 0], C[0], float(D)
+
+
+def _expm(M: np.ndarray) -> np.ndarray:
+    """exp(M) by scaling and squaring of a degree-20 Taylor series (small, well-scaled M)."""
+    s = max(0, int(np.ceil(np.log2(max(np.linalg.norm(M, 1), 1e-300)))) + 1)
+    X = M / 2.0**s
+    E = np.eye(M.shape[0])
+    term = np.eye(M.shape[0])
+    for k in range(1, 21):
+        term = term @ X / k
+        E = E + term
+    for _ in range(s):
+        E = E @ E
+    return E
+
+
+@functools.lru_cache(maxsize=16)
+def wk_filter_matrices(dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """Exact first-order-hold discretisation of Wk at spacing ``dt``.
+
+    Returns (Phi, g0, g1, C, D): x[k+1] = Phi x[k] + g0 a[k] + g1 (a[k+1] - a[k]),
+    a_w[k] = C x[k] + D a[k]. The filter states are scaled by powers of two to
+    comparable size before the matrix exponential.
+    """
+    A, B, C, D = _wk_state_space()
+    n = A.shape[0]
+    with jax.ensure_compile_time_eval():  # constants, also when first called inside jit
+        sc = np.exp2(np.asarray(balance(jnp.asarray(A))))  # x = sc * xs, powers of two: exact
+    As, Bs, Cs = A * sc[None, :] / sc[:, None], B / sc, C * sc
+    M = np.zeros((n + 2, n + 2))
+    M[:n, :n] = As * dt
+    M[:n, n] = Bs * dt
+    M[n, n + 1] = 1.0
+    E = _expm(M)
+    Phi, g0, g1 = E[:n, :n], E[:n, n], E[:n, n + 1]
+    return Phi, g0, g1, Cs, D
+
+
+def wk_filter(a: jax.Array, dt: float) -> jax.Array:
+    """Wk-weighted acceleration of ``a`` (last axis = time, spacing ``dt``), filter at rest at t = 0."""
+    Phi, g0, g1, C, D = (jnp.asarray(x) for x in wk_filter_matrices(float(dt)))
+    a = jnp.asarray(a, dtype=jnp.float64)
+    batch = a.shape[:-1]
+    a2 = a.reshape((-1, a.shape[-1]))
+    da = jnp.diff(a2, axis=-1)
+
+    def step(x, inp):
+        ak, dak = inp
+        y = x @ C + D * ak
+        x = x @ Phi.T + ak[:, None] * g0[None, :] + dak[:, None] * g1[None, :]
+        return x, y
+
+    x0 = jnp.zeros((a2.shape[0], Phi.shape[0]))
+    xT, ys = jax.lax.scan(step, x0, (a2[:, :-1].T, da.T))
+    y_last = xT @ C + D * a2[:, -1]
+    out = jnp.concatenate([ys.T, y_last[:, None]], axis=-1)
+    return out.reshape(batch + (a.shape[-1],))
+
+
+# ---------------------------------------------------------------------------
+# The costs
+
+
+def tyre_load_ratio(traj: Trajectory, car: QuarterCar) -> jax.Array:
+    """Dynamic tyre load over static wheel load, compression positive (< -1: lift-off)."""
+    static = (jnp.asarray(car.ms) + jnp.asarray(car.mu)) * GRAVITY
+    kt = jnp.asarray(car.kt)
+    return (kt[..., None] * (traj.zr - traj.zu)) / static[..., None]
+
+
+def rms_acceleration(traj: Trajectory, t_start: float = 0.0) -> jax.Array:
+    return _rms(traj.zs_ddot, window(traj, t_start))
+
+
+def wk_rms_acceleration(traj: Trajectory, t_start: float = 0.0) -> jax.Array:
+    aw = wk_filter(traj.zs_ddot, traj.save_dt)
+    return _rms(aw, window(traj, t_start))
+
+
+def vdv(traj: Trajectory, t_start: float = 0.0) -> jax.Array:
+    dt = traj.save_dt
+    aw = wk_filter(traj.zs_ddot, dt)
+    w = window(traj, t_start)
+    s = jnp.sum(w * aw**4, axis=-1) * dt
+    pos = s > 0
+    return jnp.where(pos, jnp.where(pos, s, 1.0) ** 0.25, 0.0)
+
+
+def rms_tyre_load(traj: Trajectory, car: QuarterCar, t_start: float = 0.0) -> jax.Array:
+    return _rms(tyre_load_ratio(traj, car), window(traj, t_start))
+
+
+def peak_tyre_load(traj: Trajectory, car: QuarterCar, t_start: float = 0.0) -> jax.Array:
+    return _peak(tyre_load_ratio(traj, car), window(traj, t_start))
+
+
+def lift_off_fraction(traj: Trajectory, car: QuarterCar, t_start: float = 0.0) -> jax.Array:
+    """Fraction of the counted samples at which the tyre load ratio is below -1 (no gradient)."""
+    return _mean((tyre_load_ratio(traj, car) < -1.0).astype(jnp.float64), window(traj, t_start))
+
+
+def rms_travel(traj: Trajectory, t_start: float = 0.0) -> jax.Array:
+    return _rms(traj.zs - traj.zu, window(traj, t_start))
+
+
+def peak_travel(traj: Trajectory, t_start: float = 0.0) -> jax.Array:
+    return _peak(traj.zs - traj.zu, window(traj, t_start))
+
+
+def rms_force(traj: Trajectory, t_start: float = 0.0) -> jax.Array:
+    return _rms(traj.u, window(traj, t_start))
+
+
+def peak_force(traj: Trajectory, t_start: float = 0.0) -> jax.Array:
+    return _peak(traj.u, window(traj, t_start))
+
+
+def rms_power(traj: Trajectory, t_start: float = 0.0) -> jax.Array:
+    return _rms(traj.u * (traj.zs_dot - traj.zu_dot), window(traj, t_start))
+
+
+def all_costs(traj: Trajectory, car: QuarterCar, t_start: float = 0.0) -> dict[str, jax.Array]:
+    """Every cost of :data:`COST_NAMES`, plus ``stable`` (1.0 / 0.0: the whole rollout good)."""
+    dt = traj.save_dt
+    w = window(traj, t_start)
+    aw = wk_filter(traj.zs_ddot, dt)
+    r = tyre_load_ratio(traj, car)
+    travel = traj.zs - traj.zu
+    s4 = jnp.sum(w * aw**4, axis=-1) * dt
+    pos = s4 > 0
+    out = {
+        "rms_acc": _rms(traj.zs_ddot, w),
+        "wk_rms_acc": _rms(aw, w),
+        "vdv": jnp.where(pos, jnp.where(pos, s4, 1.0) ** 0.25, 0.0),
+        "rms_tyre": _rms(r, w),
+        "peak_tyre": _peak(r, w),
+        "lift_off": _mean((r < -1.0).astype(jnp.float64), w),
+        "rms_travel": _rms(travel, w),
+        "peak_travel": _peak(travel, w),
+        "rms_force": _rms(traj.u, w),
+        "peak_force": _peak(traj.u, w),
+        "rms_power": _rms(traj.u * (traj.zs_dot - traj.zu_dot), w),
+        "stable": traj.ok[..., -1].astype(jnp.float64),
+    }
+    return out
+
+
+def soft_peak(x: jax.Array, w: jax.Array, tau: float = 0.01) -> jax.Array:
+    """Smooth upper bound of max(x) over the counted samples: tau log sum exp(x / tau).
+
+    Exceeds the true peak by at most tau log(k), k the number of samples
+    within a few tau of it (for a smooth peak a handful: ~0.01-0.03 for
+    tau = 0.01 on a signal normalised by its limit), and is C-infinity.
+    """
+    z = jnp.where(w > 0, x / tau, -jnp.inf)
+    zmax = jax.lax.stop_gradient(jnp.max(z, axis=-1, keepdims=True))
+    zmax = jnp.where(jnp.isfinite(zmax), zmax, 0.0)
+    return tau * (jnp.log(jnp.sum(jnp.where(w > 0, jnp.exp(z - zmax), 0.0), axis=-1)) + zmax[..., 0])
+
+
+def limit_penalties(traj: Trajectory, car: QuarterCar, limits: CostLimits) -> dict[str, jax.Array]:
+    """Smooth (C^1) penalties for exceeding the limits: x^2 / (1 + x), x = max(0, soft_peak - 1).
+
+    ``force``: |u| / force_limit; ``rattle``: |zs - zu| / rattle_space;
+    ``lift_off``: -ratio (the tyre load ratio below -1). Zero inside the
+    limits (a few per cent inside them, see :func:`soft_peak`); a peak 10 %
+    over its limit costs about 0.01 times the penalty weight, quadratic near
+    the limit and linear far past it (so one extreme scenario cannot swamp
+    a batch).
+    """
+    w = window(traj, limits.t_start)
+    r = tyre_load_ratio(traj, car)
+
+    def pen(x):
+        e = jnp.maximum(soft_peak(x, w) - 1.0, 0.0)
+        return e**2 / (1.0 + e)
+
+    return {
+        "force": pen(jnp.abs(traj.u) / limits.force_limit),
+        "rattle": pen(jnp.abs(traj.zs - traj.zu) / limits.rattle_space),
+        "lift_off": pen(-r),
+    }

@@ -1,0 +1,174 @@
+"""The tuning objective: weighted costs normalised by the passive car, plus penalties.
+
+For one scenario (a plant and a road), with passive costs ``c_p`` of the
+same plant on the same road::
+
+    J = sum_k w_k c_k / n_k                       (n_k = c_p,k for comfort, road
+                                                   holding and travel; the force
+                                                   limit for force costs;
+                                                   power_scale for power)
+      + p_force    h(softpeak(|u|) / force_limit - 1)
+      + p_rattle   h(softpeak(|zs - zu|) / rattle_space - 1)
+      + p_lift_off h(softpeak(-ratio) - 1)
+
+(costs.soft_peak: a smooth max; h(e) = x^2 / (1 + x), x = max(0, e))
+      + p_stab     s(alpha)                        (alpha: spectral abscissa of
+                                                   the loop linearised at rest)
+      + divergence_penalty  if the rollout diverged
+
+with s(alpha) = x^2 / (1 + x), x = max(0, alpha / margin + 1): zero when the
+loop's slowest mode decays faster than ``margin`` [1/s], quadratic just
+past it and linear far past it (unstable designs reach alpha ~ 1e3-1e4,
+where a square would swamp every other term). A diverged rollout contributes
+only the constant divergence penalty (choose it above the worst objective of
+a stable design) and the stability term, whose gradient leads back to the
+stable region: never NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from .costs import COST_NAMES, CostLimits, all_costs, limit_penalties
+from .model import QuarterCar, check_range
+from .simulate import Trajectory
+
+__all__ = ["Objective", "WEIGHTABLE", "scenario_objective", "stability_penalty"]
+
+# Costs that may carry a weight, and what each is normalised by.
+WEIGHTABLE = {
+    "rms_acc": "passive",
+    "wk_rms_acc": "passive",
+    "vdv": "passive",
+    "rms_tyre": "passive",
+    "peak_tyre": "passive",
+    "rms_travel": "passive",
+    "peak_travel": "passive",
+    "rms_force": "force_limit",
+    "peak_force": "force_limit",
+    "rms_power": "power_scale",
+}
+PENALTIES = ("force", "rattle", "lift_off", "stability", "divergence")
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """Weights, limits and penalty settings (hashable: a static argument of jitted code).
+
+    Attributes:
+      weights: ``{cost name: weight >= 0}`` over :data:`WEIGHTABLE`, not all zero.
+      limits: start-up window, rattle space and force limit.
+      penalty_force, penalty_rattle, penalty_lift_off: weights of the limit penalties.
+      stability_margin: required decay rate of the slowest linearised mode [1/s].
+      stability_weight: weight of the stability penalty.
+      divergence_penalty: added for a rollout that diverged.
+      power_scale: normaliser of ``rms_power`` [W].
+    """
+
+    weights: tuple[tuple[str, float], ...] = (("wk_rms_acc", 1.0), ("rms_tyre", 1.0))
+    limits: CostLimits = CostLimits()
+    penalty_force: float = 100.0
+    penalty_rattle: float = 100.0
+    penalty_lift_off: float = 100.0
+    stability_margin: float = 1.0
+    stability_weight: float = 1.0
+    divergence_penalty: float = 100.0
+    power_scale: float = 1000.0
+
+    def __post_init__(self) -> None:
+        w = self.weights
+        if isinstance(w, Mapping):
+            w = tuple(sorted(w.items()))
+        w = tuple((str(k), float(v)) for k, v in w)
+        object.__setattr__(self, "weights", w)
+        for k, v in w:
+            if k not in WEIGHTABLE:
+                raise ValueError(f"objective.weights.{k}: unknown cost (allowed: {', '.join(WEIGHTABLE)})")
+            check_range(f"objective.weights.{k}", v, low=0.0, low_inclusive=True)
+        if not w or all(v == 0 for _, v in w):
+            raise ValueError("objective.weights: at least one weight must be positive")
+        for name in ("penalty_force", "penalty_rattle", "penalty_lift_off", "stability_weight", "divergence_penalty"):
+            check_range(f"objective.{name}", getattr(self, name), low=0.0, low_inclusive=True)
+        check_range("objective.stability_margin", self.stability_margin, low=0.0)
+        check_range("objective.power_scale", self.power_scale, low=0.0, unit="W")
+
+    @property
+    def weight_dict(self) -> dict[str, float]:
+        return dict(self.weights)
+
+
+def stability_penalty(alpha: jax.Array, margin: float) -> jax.Array:
+    """x^2 / (1 + x), x = max(0, alpha / margin + 1): C^1, zero for alpha <= -margin."""
+    x = jnp.maximum(alpha / margin + 1.0, 0.0)
+    return x**2 / (1.0 + x)
+
+
+def scenario_objective(
+    traj: Trajectory,
+    car: QuarterCar,
+    passive: Mapping[str, jax.Array],
+    alpha: jax.Array,
+    objective: Objective,
+) -> dict[str, Any]:
+    """Objective of one rollout (or a batch: arrays broadcast over leading axes).
+
+    Args:
+      traj: the rollout of the controlled car.
+      car: the plant of that rollout.
+      passive: :func:`~qcar_jax.costs.all_costs` of the passive car on the same road.
+      alpha: spectral abscissa of the linearised loop.
+      objective: weights and penalties.
+
+    Returns:
+      ``{"total": J, "costs": {...}, "ratios": {...}, "penalties": {...}}``.
+    """
+    lim = objective.limits
+    costs = all_costs(traj, car, lim.t_start)
+    # A diverged rollout's cost and limit terms are replaced by 0 (its costs,
+    # from the samples before the failure, are reported but meaningless) and
+    # carry no gradient: near the failure the trajectory depends exponentially
+    # on the parameters, and reverse mode's adjoint grows backwards by
+    # e^(alpha h) per step (1e26 per step for the paper's poles on a heavier
+    # car), overflowing to inf * 0 = NaN. Such a scenario contributes the
+    # divergence penalty plus the stability term, whose gradient is what leads
+    # back to the stable region.
+    stable = costs["stable"] > 0.5
+
+    def guard(x):
+        return jnp.where(stable, x, 0.0)
+
+    reported = costs
+    costs = {k: guard(v) for k, v in costs.items()}
+    ratios = {}
+    total = 0.0
+    for k, w in objective.weights:
+        kind = WEIGHTABLE[k]
+        if kind == "passive":
+            ref = jax.lax.stop_gradient(passive[k])
+            r = costs[k] / jnp.where(ref > 0, ref, 1.0)
+        elif kind == "force_limit":
+            r = costs[k] / lim.force_limit
+        else:
+            r = costs[k] / objective.power_scale
+        ratios[k] = r
+        total = total + w * r
+    lp = {k: guard(v) for k, v in limit_penalties(traj, car, lim).items()}
+    diverged = 1.0 - costs["stable"]
+    pens = {
+        "force": objective.penalty_force * lp["force"],
+        "rattle": objective.penalty_rattle * lp["rattle"],
+        "lift_off": objective.penalty_lift_off * lp["lift_off"],
+        "stability": objective.stability_weight * stability_penalty(alpha, objective.stability_margin),
+        "divergence": objective.divergence_penalty * diverged,
+    }
+    for v in pens.values():
+        total = total + v
+    return {"total": total, "costs": reported, "ratios": ratios, "penalties": pens}
+
+
+assert set(WEIGHTABLE) <= set(COST_NAMES)

@@ -1,0 +1,641 @@
+"""Gradient-based tuning of the five poles with optax, over batches of scenarios.
+
+``qcar-jax tune --config configs/tune.toml --out DIR [--resume]``.
+
+Each step draws a fresh mini-batch of scenarios (roads times plant
+perturbations, :mod:`qcar_jax.scenarios`) from ``fold_in(seed, step)``,
+computes the passive car's costs on it (the normaliser), the mean objective
+(:mod:`qcar_jax.objective`) of the current poles and its gradient (reverse
+mode through the checkpointed rollout), and proposes an optax update. The
+update is then tried on the same batch: it is **rejected** (never applied,
+reported in ``history.csv``) if the loss or the gradient is not finite, or if
+the trial poles make more rollouts of the batch diverge than the current
+ones do; after a rejection the step is halved (and grows back by 2x per
+accepted step, up to 1). A fixed validation set is evaluated every
+``validate_every`` steps; the poles best on it are kept.
+
+Parameters are optimised in log space: ``p = exp(theta)``, or with bounds
+``[lo, hi]``, ``p = lo (hi / lo)^sigmoid(theta)``; frozen poles keep their
+initial values. The run directory holds the resolved config, ``history.csv``,
+``best_poles.json``, ``checkpoint.npz`` (every ``checkpoint_every`` steps,
+written atomically), ``summary.md`` / ``summary.json`` and plots; ``--resume``
+continues from the checkpoint and ends exactly where an uninterrupted run
+with the same config ends.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import io as _io
+import json
+import math
+import os
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .closed_loop import check_scheme
+from .config import _check_keys, _number
+from .costs import CostLimits
+from .evaluate import batch_objective, passive_costs
+from .io import provenance, write_json, write_text
+from .model import Poles, QuarterCar
+from .objective import PENALTIES, WEIGHTABLE, Objective
+from .scenarios import Batch, ScenarioSpec, draw
+
+__all__ = ["TuneConfig", "parse_tune_config", "load_tune_config", "run_tune", "Params", "POLE_NAMES"]
+
+POLE_NAMES = tuple(f.name for f in dataclasses.fields(Poles))
+_CAR_FIELDS = tuple(f.name for f in dataclasses.fields(QuarterCar))
+_OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
+_SCHEDULES = ("constant", "cosine", "exponential")
+_TUNING_KEYS = {
+    "scheme",
+    "steps",
+    "batch_size",
+    "seed",
+    "T",
+    "dt",
+    "m",
+    "free",
+    "validate_every",
+    "checkpoint_every",
+}
+_OPT_KEYS = {"name", "learning_rate", "schedule", "decay_rate", "warmup_steps", "clip_norm"}
+_OBJ_KEYS = {
+    "weights",
+    "t_start",
+    "rattle_space",
+    "force_limit",
+    "penalty_force",
+    "penalty_rattle",
+    "penalty_lift_off",
+    "stability_margin",
+    "stability_weight",
+    "divergence_penalty",
+    "power_scale",
+}
+
+
+# ---------------------------------------------------------------------------
+# Configuration
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+    name: str = "adam"
+    learning_rate: float = 0.05
+    schedule: str = "constant"
+    decay_rate: float = 0.1  # exponential: lr * decay_rate^(step / steps)
+    warmup_steps: int = 0
+    clip_norm: float = 1.0  # global-norm clipping of the gradient (0: off)
+
+    def build(self, steps: int) -> optax.GradientTransformation:
+        lr: Any
+        if self.schedule == "constant":
+            lr = self.learning_rate
+        elif self.schedule == "cosine":
+            lr = optax.cosine_decay_schedule(self.learning_rate, max(steps, 1), alpha=0.05)
+        else:
+            lr = optax.exponential_decay(self.learning_rate, max(steps, 1), self.decay_rate)
+        if self.warmup_steps > 0:
+            lr = optax.join_schedules(
+                [
+                    optax.linear_schedule(0.0, self.learning_rate, self.warmup_steps),
+                    lr if callable(lr) else (lambda s: lr),
+                ],
+                [self.warmup_steps],
+            )
+        opt = getattr(optax, self.name)(lr)
+        return optax.chain(optax.clip_by_global_norm(self.clip_norm), opt) if self.clip_norm > 0 else opt
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """A validated tuning configuration (see ``configs/tune.toml``)."""
+
+    car: QuarterCar
+    nominal: QuarterCar
+    poles: Poles
+    scheme: str
+    free: tuple[str, ...]
+    bounds: tuple[tuple[str, float, float], ...]
+    steps: int
+    batch_size: int
+    seed: int
+    T: float
+    dt: float
+    m: int
+    validate_every: int
+    checkpoint_every: int
+    optimizer: OptimizerConfig
+    objective: Objective
+    scenarios: ScenarioSpec
+    validation: ScenarioSpec
+    validation_size: int
+    validation_seed: int
+    raw: dict[str, Any]
+
+    def replace(self, **changes: Any) -> TuneConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def _int(table: dict, key: str, where: str, low: int) -> int:
+    v = table[key]
+    if isinstance(v, bool) or not isinstance(v, int) or v < low:
+        raise ValueError(f"{where}.{key} = {v!r}: allowed: integer >= {low}")
+    return v
+
+
+def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
+    """Validate a parsed TOML dictionary; errors name the key and the allowed values."""
+    _check_keys(
+        data,
+        "config",
+        {"car", "poles", "tuning", "objective", "scenarios"},
+        {"nominal", "meta", "optimizer", "validation"},
+    )
+    car_t = data["car"]
+    _check_keys(car_t, "car", set(_CAR_FIELDS), set())
+    car = QuarterCar(**{k: _number(car_t, k, "car") for k in _CAR_FIELDS})
+    nom_t = data.get("nominal", {})
+    _check_keys(nom_t, "nominal", set(), set(_CAR_FIELDS))
+    nominal = car.replace(**{k: _number(nom_t, k, "nominal") for k in nom_t}) if nom_t else car
+    pol_t = data["poles"]
+    _check_keys(pol_t, "poles", set(POLE_NAMES), set())
+    poles = Poles(**{k: _number(pol_t, k, "poles") for k in POLE_NAMES})
+
+    tun = data["tuning"]
+    _check_keys(
+        tun,
+        "tuning",
+        {"scheme", "steps", "batch_size", "seed"},
+        _TUNING_KEYS - {"scheme", "steps", "batch_size", "seed"} | {"bounds"},
+    )
+    scheme = tun["scheme"]
+    if scheme not in ("model", "lumped"):
+        raise ValueError(f"tuning.scheme = {scheme!r}: allowed one of model, lumped")
+    check_scheme(scheme)
+    steps = _int(tun, "steps", "tuning", 0)
+    batch_size = _int(tun, "batch_size", "tuning", 1)
+    seed = _int(tun, "seed", "tuning", 0)
+    T = _number(tun, "T", "tuning") if "T" in tun else 10.0
+    if T <= 0:
+        raise ValueError(f"tuning.T = {T:g}: allowed range is (0, inf) s")
+    dt = _number(tun, "dt", "tuning") if "dt" in tun else 1e-3
+    if not 0 < dt <= T / 2 or abs(round(T / dt) * dt - T) > 1e-9 * T:
+        raise ValueError(f"tuning.dt = {dt:g}: allowed: 0 < dt <= T / 2 with T a whole multiple of dt")
+    m = _int(tun, "m", "tuning", 2) if "m" in tun else 4
+    free = tun.get("free", list(POLE_NAMES))
+    if not isinstance(free, list) or not free:
+        raise ValueError("tuning.free: must be a non-empty list of pole names")
+    for f in free:
+        if f not in POLE_NAMES:
+            raise ValueError(f"tuning.free: unknown pole {f!r} (allowed: {', '.join(POLE_NAMES)})")
+    validate_every = _int(tun, "validate_every", "tuning", 1) if "validate_every" in tun else 10
+    checkpoint_every = _int(tun, "checkpoint_every", "tuning", 1) if "checkpoint_every" in tun else 10
+    bnd_t = tun.get("bounds", {})
+    _check_keys(bnd_t, "tuning.bounds", set(), set(POLE_NAMES))
+    bounds = []
+    for k, v in bnd_t.items():
+        if not (
+            isinstance(v, list)
+            and len(v) == 2
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        ):
+            raise ValueError(f"tuning.bounds.{k} = {v!r}: must be [low, high] numbers")
+        lo, hi = float(v[0]), float(v[1])
+        if not 0 < lo < hi:
+            raise ValueError(f"tuning.bounds.{k} = {v!r}: need 0 < low < high")
+        p0 = float(getattr(poles, k))
+        if not lo < p0 < hi:
+            raise ValueError(f"tuning.bounds.{k} = [{lo:g}, {hi:g}]: excludes the initial value poles.{k} = {p0:g}")
+        bounds.append((k, lo, hi))
+
+    opt_t = data.get("optimizer", {})
+    _check_keys(opt_t, "optimizer", set(), _OPT_KEYS)
+    name = opt_t.get("name", "adam")
+    if name not in _OPTIMIZERS:
+        raise ValueError(f"optimizer.name = {name!r}: allowed one of {', '.join(_OPTIMIZERS)}")
+    schedule = opt_t.get("schedule", "constant")
+    if schedule not in _SCHEDULES:
+        raise ValueError(f"optimizer.schedule = {schedule!r}: allowed one of {', '.join(_SCHEDULES)}")
+    lr = _number(opt_t, "learning_rate", "optimizer") if "learning_rate" in opt_t else 0.05
+    if lr <= 0:
+        raise ValueError(f"optimizer.learning_rate = {lr:g}: allowed range is (0, inf)")
+    decay = _number(opt_t, "decay_rate", "optimizer") if "decay_rate" in opt_t else 0.1
+    if not 0 < decay <= 1:
+        raise ValueError(f"optimizer.decay_rate = {decay:g}: allowed range is (0, 1]")
+    warm = _int(opt_t, "warmup_steps", "optimizer", 0) if "warmup_steps" in opt_t else 0
+    clip = _number(opt_t, "clip_norm", "optimizer") if "clip_norm" in opt_t else 1.0
+    if clip < 0:
+        raise ValueError(f"optimizer.clip_norm = {clip:g}: allowed range is [0, inf) (0: no clipping)")
+    optimizer = OptimizerConfig(name, lr, schedule, decay, warm, clip)
+
+    obj_t = data["objective"]
+    _check_keys(obj_t, "objective", {"weights"}, _OBJ_KEYS - {"weights"})
+    weights = obj_t["weights"]
+    if not isinstance(weights, dict):
+        raise ValueError("objective.weights: must be a table {cost = weight} of " + ", ".join(WEIGHTABLE))
+    for k, v in weights.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"objective.weights.{k} = {v!r}: must be a number")
+    lim_kw = {}
+    for k in ("t_start", "rattle_space", "force_limit"):
+        if k in obj_t:
+            lim_kw[k] = _number(obj_t, k, "objective")
+    try:
+        limits = CostLimits(**lim_kw)
+    except ValueError as e:
+        raise ValueError(f"objective.{e}") from None
+    if limits.t_start >= T:
+        raise ValueError(f"objective.t_start = {limits.t_start:g}: must be below tuning.T = {T:g} s")
+    obj_kw = {
+        k: _number(obj_t, k, "objective")
+        for k in _OBJ_KEYS - {"weights", "t_start", "rattle_space", "force_limit"}
+        if k in obj_t
+    }
+    objective = Objective(weights=weights, limits=limits, **obj_kw)
+
+    scenarios = ScenarioSpec.parse("scenarios", data["scenarios"], car)
+    val_t = dict(data.get("validation", {}))
+    _check_keys(val_t, "validation", set(), {"size", "seed", "roads", "perturb"})
+    v_size = _int(val_t, "size", "validation", 1) if "size" in val_t else 32
+    v_seed = _int(val_t, "seed", "validation", 0) if "seed" in val_t else seed + 1_000_003
+    v_spec = {k: val_t[k] for k in ("roads", "perturb") if k in val_t}
+    validation = ScenarioSpec.parse("validation", {**_spec_table(data["scenarios"]), **v_spec}, car)
+    return TuneConfig(
+        car=car,
+        nominal=nominal,
+        poles=poles,
+        scheme=scheme,
+        free=tuple(free),
+        bounds=tuple(bounds),
+        steps=steps,
+        batch_size=batch_size,
+        seed=seed,
+        T=T,
+        dt=dt,
+        m=m,
+        validate_every=validate_every,
+        checkpoint_every=checkpoint_every,
+        optimizer=optimizer,
+        objective=objective,
+        scenarios=scenarios,
+        validation=validation,
+        validation_size=v_size,
+        validation_seed=v_seed,
+        raw=data,
+    )
+
+
+def _spec_table(t: dict[str, Any]) -> dict[str, Any]:
+    return {k: t[k] for k in ("roads", "perturb") if k in t}
+
+
+def load_tune_config(path: str | Path, overrides: dict[str, Any] | None = None) -> TuneConfig:
+    """Read and validate a tuning TOML file; ``overrides`` = {"table.key": value} applied first."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"config: no such file {str(path)!r}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"config: {path}: not valid TOML ({e})") from None
+    for dotted, value in (overrides or {}).items():
+        *heads, last = dotted.split(".")
+        t = data
+        for h in heads:
+            t = t.setdefault(h, {})
+        t[last] = value
+    return parse_tune_config(data)
+
+
+# ---------------------------------------------------------------------------
+# Parameterisation
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Map between unconstrained ``theta`` (5,) and poles: log space, optional log-sigmoid bounds."""
+
+    lo: tuple[float, ...]  # log lower bounds (-inf: unbounded)
+    hi: tuple[float, ...]
+    free: tuple[bool, ...]
+    init: tuple[float, ...]  # initial poles
+
+    @classmethod
+    def from_config(cls, cfg: TuneConfig) -> Params:
+        b = {k: (lo, hi) for k, lo, hi in cfg.bounds}
+        lo = tuple(math.log(b[k][0]) if k in b else -math.inf for k in POLE_NAMES)
+        hi = tuple(math.log(b[k][1]) if k in b else math.inf for k in POLE_NAMES)
+        return cls(
+            lo, hi, tuple(k in cfg.free for k in POLE_NAMES), tuple(float(getattr(cfg.poles, k)) for k in POLE_NAMES)
+        )
+
+    def theta0(self) -> np.ndarray:
+        th = []
+        for p, lo, hi in zip(self.init, self.lo, self.hi, strict=True):
+            lp = math.log(p)
+            if math.isfinite(lo):
+                s = (lp - lo) / (hi - lo)
+                th.append(math.log(s / (1 - s)))
+            else:
+                th.append(lp)
+        return np.array(th)
+
+    def poles(self, theta: jax.Array) -> Poles:
+        lo, hi = jnp.asarray(self.lo), jnp.asarray(self.hi)
+        bounded = jnp.isfinite(lo)
+        lo_s, hi_s = jnp.where(bounded, lo, 0.0), jnp.where(bounded, hi, 1.0)
+        logp = jnp.where(bounded, lo_s + (hi_s - lo_s) * jax.nn.sigmoid(theta), theta)
+        p = jnp.where(jnp.asarray(self.free), jnp.exp(logp), jnp.asarray(self.init))
+        return jax.tree.unflatten(jax.tree.structure(Poles.paper()), list(p))
+
+    def mask(self) -> np.ndarray:
+        return np.asarray(self.free, dtype=float)
+
+
+def poles_dict(p: Poles) -> dict[str, float]:
+    return {k: float(getattr(p, k)) for k in POLE_NAMES}
+
+
+# ---------------------------------------------------------------------------
+# The run
+
+
+def _config_hash(raw: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _summaries(out: dict) -> dict[str, float]:
+    """Batch means of the objective and its terms (host floats)."""
+    row = {"loss": float(jnp.mean(out["total"]))}
+    for k, v in out["ratios"].items():
+        row[f"ratio_{k}"] = float(jnp.mean(v))
+    for k in PENALTIES:
+        row[f"pen_{k}"] = float(jnp.mean(out["penalties"][k]))
+    row["diverged"] = int(np.sum(np.asarray(out["costs"]["stable"]) < 0.5))
+    row["alpha_max"] = float(jnp.max(out["alpha"]))
+    return row
+
+
+class Tuner:
+    """The jitted pieces of a tuning run for one config (shapes fixed: no retracing)."""
+
+    def __init__(self, cfg: TuneConfig):
+        self.cfg = cfg
+        self.params = Params.from_config(cfg)
+        self.opt = cfg.optimizer.build(cfg.steps)
+        self.mask = jnp.asarray(self.params.mask())
+        kw = dict(scheme=cfg.scheme, objective=cfg.objective, m=cfg.m)
+
+        # Only arrays cross the jit boundary (a Batch's labels are static and
+        # differ from batch to batch: passing it would recompile every step).
+        def loss_fn(theta, cars, zr, passive):
+            batch = Batch(cars=cars, zr=zr, road_id=jnp.zeros(zr.shape[0], int), dt=cfg.dt, labels=())
+            out = batch_objective(self.params.poles(theta), batch, cfg.nominal, passive, **kw)
+            return jnp.mean(out["total"]), out
+
+        self._value_and_grad = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+        self._value = jax.jit(loss_fn)
+
+        def update(theta, grads, opt_state, scale):
+            updates, new_state = self.opt.update(grads * self.mask, opt_state, theta)
+            return theta + scale * updates * self.mask, new_state
+
+        self._update = jax.jit(update)
+
+    def batch(self, step: int) -> tuple[Batch, dict]:
+        key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), step)
+        b = draw(self.cfg.scenarios, self.cfg.car, key, self.cfg.batch_size, self.cfg.T, self.cfg.dt)
+        return b, passive_costs(b, self.cfg.nominal, self.cfg.objective.limits.t_start, self.cfg.m)
+
+    def validation_batch(self) -> tuple[Batch, dict]:
+        key = jax.random.PRNGKey(self.cfg.validation_seed)
+        b = draw(self.cfg.validation, self.cfg.car, key, self.cfg.validation_size, self.cfg.T, self.cfg.dt)
+        return b, passive_costs(b, self.cfg.nominal, self.cfg.objective.limits.t_start, self.cfg.m)
+
+    def value_and_grad(self, theta, batch, passive):
+        (loss, out), g = self._value_and_grad(theta, batch.cars, batch.zr, passive)
+        return loss, out, g
+
+    def value(self, theta, batch, passive):
+        return self._value(theta, batch.cars, batch.zr, passive)
+
+
+def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """One file, written to a temporary name and renamed (atomic)."""
+    leaves = jax.tree.leaves(state["opt_state"])
+    meta = {k: v for k, v in state.items() if k not in ("opt_state", "theta", "best_theta")}
+    buf = _io.BytesIO()
+    np.savez(
+        buf,
+        theta=np.asarray(state["theta"]),
+        best_theta=np.asarray(state["best_theta"]),
+        meta=np.array(json.dumps(meta)),
+        **{f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)},
+    )
+    fd, tmp = tempfile.mkstemp(prefix=".checkpoint.", dir=path.parent)
+    with os.fdopen(fd, "wb") as f:
+        f.write(buf.getvalue())
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path, opt_state_like: Any) -> dict[str, Any]:
+    with np.load(path) as z:
+        meta = json.loads(str(z["meta"]))
+        leaves_like, tdef = jax.tree.flatten(opt_state_like)
+        leaves = [jnp.asarray(z[f"opt_{i}"]).astype(jnp.asarray(x).dtype) for i, x in enumerate(leaves_like)]
+        state = dict(meta)
+        state["opt_state"] = jax.tree.unflatten(tdef, leaves)
+        state["theta"] = jnp.asarray(z["theta"])
+        state["best_theta"] = jnp.asarray(z["best_theta"])
+    return state
+
+
+def _history_columns(cfg: TuneConfig) -> list[str]:
+    cols = [
+        "step",
+        "loss",
+        "val_loss",
+        "accepted",
+        "reason",
+        "step_scale",
+        "grad_norm",
+        "step_time_s",
+        "diverged",
+        "alpha_max",
+    ]
+    cols += [f"ratio_{k}" for k, _ in cfg.objective.weights] + [f"pen_{k}" for k in PENALTIES]
+    cols += list(POLE_NAMES)
+    return cols
+
+
+def _write_history(path: Path, cfg: TuneConfig, rows: list[dict[str, Any]]) -> None:
+    cols = _history_columns(cfg)
+    s = _io.StringIO()
+    w = csv.DictWriter(s, fieldnames=cols, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.10g}" if isinstance(v, float) else v) for k, v in r.items()})
+    write_text(path, s.getvalue())
+
+
+class Interrupted(Exception):
+    """Raised by ``run_tune(stop_after=...)`` to simulate a killed run (tests)."""
+
+
+def run_tune(
+    cfg: TuneConfig,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+    report: bool = True,
+) -> dict[str, Any]:
+    """Run (or resume) a tuning run into ``out_dir``; returns the summary dictionary."""
+    out = Path(out_dir)
+    ckpt = out / "checkpoint.npz"
+    chash = _config_hash(cfg.raw)
+    if resume:
+        if not ckpt.is_file():
+            raise ValueError(f"--resume: no checkpoint in {str(out)!r} (start without --resume)")
+        prev = (
+            json.loads((out / "config.json").read_text()).get("config_hash")
+            if (out / "config.json").is_file()
+            else None
+        )
+        if prev != chash:
+            raise ValueError(f"--resume: {out}/config.json was made by a different config (hash {prev} != {chash})")
+    elif out.exists() and any(out.iterdir()):
+        raise ValueError(
+            f"--out {str(out)!r}: exists and is not empty (use --resume to continue a run, or a new directory)"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        write_json(
+            out / "config.json", {"config_hash": chash, "config": cfg.raw, "provenance": provenance(cfg.raw, cfg.seed)}
+        )
+
+    tuner = Tuner(cfg)
+    theta0 = jnp.asarray(tuner.params.theta0())
+    val_batch, val_passive = tuner.validation_batch()
+    if resume:
+        st = _load_checkpoint(ckpt, tuner.opt.init(theta0))
+    else:
+        st = dict(
+            step=0,
+            theta=theta0,
+            opt_state=tuner.opt.init(theta0),
+            best_theta=theta0,
+            best_val=math.inf,
+            best_step=-1,
+            step_scale=1.0,
+            rejected={"non-finite": 0, "unstable": 0},
+            history=[],
+        )
+    history = st["history"]
+    theta, opt_state = st["theta"], st["opt_state"]
+
+    def validate(th) -> float:
+        v, _ = tuner.value(th, val_batch, val_passive)
+        return float(v)
+
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    bar = tqdm(total=cfg.steps, initial=st["step"], desc=f"tune {cfg.scheme}", disable=not progress) if tqdm else None
+    last_val = math.nan
+    step = st["step"]
+    while step < cfg.steps:
+        t0 = time.perf_counter()
+        batch, passive = tuner.batch(step)
+        loss, outb, g = tuner.value_and_grad(theta, batch, passive)
+        row = {"step": step, **_summaries(outb), **poles_dict(tuner.params.poles(theta))}
+        gnorm = float(jnp.linalg.norm(g * tuner.mask))
+        row["grad_norm"] = gnorm
+        reason = ""
+        if not (np.isfinite(float(loss)) and np.isfinite(gnorm)):
+            reason = "non-finite"
+        else:
+            trial, new_state = tuner._update(theta, g, opt_state, st["step_scale"])
+            t_loss, t_out = tuner.value(trial, batch, passive)
+            t_div = int(np.sum(np.asarray(t_out["costs"]["stable"]) < 0.5))
+            if not np.isfinite(float(t_loss)) or not np.all(np.isfinite(np.asarray(trial))):
+                reason = "non-finite"
+            elif t_div > row["diverged"]:
+                reason = "unstable"
+        row["step_scale"] = st["step_scale"]
+        if reason:
+            st["rejected"][reason] += 1
+            st["step_scale"] *= 0.5
+        else:
+            theta, opt_state = trial, new_state
+            st["step_scale"] = min(1.0, 2 * st["step_scale"])
+        row["accepted"] = int(not reason)
+        row["reason"] = reason
+        step += 1
+        if step % cfg.validate_every == 0 or step == cfg.steps:
+            last_val = validate(theta)
+            row["val_loss"] = last_val
+            if last_val < st["best_val"]:
+                st["best_val"], st["best_theta"], st["best_step"] = last_val, theta, step
+        row["step_time_s"] = time.perf_counter() - t0
+        history.append(row)
+        if bar is not None:
+            bar.set_postfix(
+                loss=f"{row['loss']:.4g}",
+                val=f"{last_val:.4g}",
+                t=f"{row['step_time_s']:.2f}s",
+                rej=sum(st["rejected"].values()),
+            )
+            bar.update(1)
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            st.update(step=step, theta=theta, opt_state=opt_state, history=history)
+            _save_checkpoint(ckpt, st)
+            _write_history(out / "history.csv", cfg, history)
+        if stop_after is not None and step >= stop_after:
+            if bar is not None:
+                bar.close()
+            raise Interrupted(f"stopped after step {step}")
+    if bar is not None:
+        bar.close()
+
+    # The initial poles are a candidate too: tuning never returns worse poles than it started from.
+    init_val = validate(theta0)
+    if init_val <= st["best_val"]:
+        st["best_val"], st["best_theta"], st["best_step"] = init_val, theta0, 0
+    best = tuner.params.poles(st["best_theta"])
+    result = {
+        "scheme": cfg.scheme,
+        "initial_poles": poles_dict(cfg.poles),
+        "best_poles": poles_dict(best),
+        "best_step": st["best_step"],
+        "best_val_loss": st["best_val"],
+        "initial_val_loss": init_val,
+        "rejected": st["rejected"],
+        "steps": cfg.steps,
+    }
+    write_json(
+        out / "best_poles.json",
+        {"scheme": cfg.scheme, "poles": poles_dict(best), "val_loss": st["best_val"], "step": st["best_step"]},
+    )
+    _write_history(out / "history.csv", cfg, history)
+    if report:
+        from .tune_report import write_report
+
+        result.update(write_report(cfg, tuner, out, history, cfg.poles, best, val_batch, val_passive))
+    write_json(out / "summary.json", result)
+    return result
