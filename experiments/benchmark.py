@@ -161,7 +161,115 @@ def _cpu() -> str:
     return f"{os.cpu_count()} cores"
 
 
-def render(single: dict, batches: list[dict], meta: dict) -> str:
+def gradient_case(mode: str, n_batch: int, repeats: int, horizon: float = 15.0) -> dict:
+    """Value, or value and gradient, of the tuning loss (configs/tune.toml, batch ``n_batch``).
+
+    ``mode``: ``value``; ``reverse`` (checkpointed scan, the default);
+    ``reverse_nockpt`` (checkpointing off); ``forward`` (jacfwd over the 5 poles).
+    Run in a fresh process so that ``ru_maxrss`` is this case's peak.
+    """
+    import resource
+
+    import jax
+    import jax.numpy as jnp
+
+    import qcar_jax.simulate as sim
+    from qcar_jax.tune import Tuner, load_tune_config
+
+    if mode == "reverse_nockpt":
+        sim.CHECKPOINT = False
+    over = {"tuning.batch_size": n_batch, "tuning.T": horizon}
+    if mode == "forward":
+        over["tuning.gradient"] = "forward"
+    cfg = load_tune_config(REPO / "configs" / "tune.toml", over)
+    tu = Tuner(cfg)
+    batch, passive = tu.batch(0)
+    theta = jnp.asarray(tu.params.theta0())
+    if mode == "value":
+        fn = tu._value
+    else:
+        fn = tu._value_and_grad
+    args = (theta, batch.cars, batch.zr, passive)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    compiled = fn.lower(*args).compile()
+    mem = compiled.memory_analysis()
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    med, ts = _median_time(lambda: fn(*args), repeats)
+    return {
+        "mode": mode,
+        "batch": n_batch,
+        "horizon_s": horizon,
+        "median_s": med,
+        "all_s": ts,
+        "first_call_s": first,
+        "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+        "rss_before_compile_gib": rss0,
+        "xla_temp_gib": (mem.temp_size_in_bytes / 2**30) if mem is not None else None,
+        "xla_args_out_gib": ((mem.argument_size_in_bytes + mem.output_size_in_bytes) / 2**30) if mem else None,
+    }
+
+
+def gradients(quick: bool, repeats: int) -> list[dict]:
+    cases = [("value", 64), ("reverse", 64), ("forward", 64), ("reverse", 256), ("reverse_nockpt", 256)]
+    if quick:
+        cases = [("value", 8), ("reverse", 8), ("forward", 8)]
+    out = []
+    for mode, n in cases:
+        cmd = [sys.executable, __file__, f"--_grad-only={mode}:{n}:{repeats}"]
+        print(f"  gradient case {mode}, batch {n} ...", flush=True)
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            out.append({"mode": mode, "batch": n, "error": res.stderr.strip().splitlines()[-1][:300]})
+        else:
+            out.append(json.loads(res.stdout.strip().splitlines()[-1]))
+        print("   ", json.dumps(out[-1]), flush=True)
+    return out
+
+
+def render_gradients(grads: list[dict]) -> list[str]:
+    L = ["## Gradients of the tuning loss (issue 3)", ""]
+    L.append("Loss: mean objective of `configs/tune.toml` (Wk-weighted comfort and tyre load vs the passive car,")
+    L.append("limit and stability penalties) over a batch of mixed roads, 15 s each, gradient w.r.t. the five")
+    L.append("log-poles. Each case in a fresh process; peak RSS includes the Python/JAX process itself.")
+    L.append("")
+    L.append("| mode | batch | median [s] | vs value | first call [s] | peak RSS [GiB] | XLA temp buffers [GiB] |")
+    L.append("|---|---|---|---|---|---|---|")
+    value = {g["batch"]: g["median_s"] for g in grads if g.get("mode") == "value" and "median_s" in g}
+    names = {
+        "value": "value only",
+        "reverse": "value + gradient, reverse mode, checkpointed scan (default)",
+        "reverse_nockpt": "value + gradient, reverse mode, no checkpointing",
+        "forward": "value + gradient, forward mode (jacfwd, 5 tangents)",
+    }
+    for g in grads:
+        if "error" in g:
+            L.append(f"| {names[g['mode']]} | {g['batch']} | failed: {g['error']} | | | | |")
+            continue
+        ratio = f"{g['median_s'] / value[g['batch']]:.1f}x" if g["batch"] in value else ""
+        temp = f"{g['xla_temp_gib']:.2f}" if g.get("xla_temp_gib") is not None else "n/a"
+        L.append(
+            f"| {names[g['mode']]} | {g['batch']} | {g['median_s']:.2f} | {ratio} | {g['first_call_s']:.1f} | "
+            f"{g['peak_rss_gib']:.2f} | {temp} |"
+        )
+    L.append("")
+    rev = [g for g in grads if g.get("mode") == "reverse" and "median_s" in g]
+    if rev and value:
+        r64 = [g for g in rev if g["batch"] in value]
+        if r64:
+            ratio = r64[0]["median_s"] / value[r64[0]["batch"]]
+            verdict = "met" if ratio <= 4 else "NOT met"
+            L.append(f"- Value and gradient at most 4x the value (batch {r64[0]['batch']}): **{verdict}** ({ratio:.1f}x).")
+        big = [g for g in rev if g["batch"] == 256]
+        if big:
+            verdict = "met" if big[0]["peak_rss_gib"] < 4 else "NOT met"
+            L.append(f"- Batch 256 under 4 GiB: **{verdict}** (peak RSS {big[0]['peak_rss_gib']:.2f} GiB).")
+    L.append("")
+    return L
+
+
+def render(single: dict, batches: list[dict], meta: dict, grads: list[dict] | None = None) -> str:
     L = ["# Benchmarks", ""]
     L.append(f"Run {meta['date']} on {meta['cpu']} (JAX backend: CPU), versions {json.dumps(meta['versions'])}.")
     L.append("Produced by `python experiments/benchmark.py`; medians of repeats within one run.")
@@ -243,6 +351,8 @@ def render(single: dict, batches: list[dict], meta: dict) -> str:
     L.append("  cores helps the mass sweep (2x) more than the road batch (1.1x). Returning full trajectories costs")
     L.append("  2.7x more than costs only (13 signals x 15 001 samples x 1024 rollouts = 1.6 GB written).")
     L.append("")
+    if grads:
+        L += render_gradients(grads)
     return "\n".join(L) + "\n"
 
 
@@ -253,16 +363,34 @@ def main() -> int:
     ap.add_argument("--devices", type=int, default=2, help="also run the batches sharded over N host devices")
     ap.add_argument("--from-json", default=None, help="only re-render the Markdown from a saved benchmarks.json")
     ap.add_argument("--_batch-only", dest="batch_only", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--_grad-only", dest="grad_only", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--only", choices=["all", "gradients"], default="all", help="run only one section")
     args = ap.parse_args()
     n_batch = 64 if args.quick else 1024
     repeats = 2 if args.quick else 5
 
     if args.from_json:
         data = json.loads(Path(args.from_json).read_text())
-        text = render(data["single"], data["batches"], data["meta"])
+        text = render(data["single"], data["batches"], data["meta"], data.get("gradients"))
         from qcar_jax.io import write_text
 
         write_text(Path(args.out), text)
+        print(text)
+        return 0
+    if args.grad_only:
+        mode, n, rep = args.grad_only.split(":")
+        print(json.dumps(gradient_case(mode, int(n), int(rep))))
+        return 0
+    if args.only == "gradients":
+        prev = json.loads(Path(args.out).with_suffix(".json").read_text())
+        print("gradients ...", flush=True)
+        prev["gradients"] = gradients(args.quick, repeats)
+        prev["meta"]["gradients_date"] = time.strftime("%Y-%m-%d")
+        text = render(prev["single"], prev["batches"], prev["meta"], prev["gradients"])
+        from qcar_jax.io import write_text
+
+        write_text(Path(args.out), text)
+        write_text(Path(args.out).with_suffix(".json"), json.dumps(prev, indent=1))
         print(text)
         return 0
     if args.batch_only:
@@ -285,14 +413,17 @@ def main() -> int:
         res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
         batches.append(json.loads(res.stdout.strip().splitlines()[-1]))
         print(json.dumps(batches[-1], indent=1))
+    print("gradients ...", flush=True)
+    grads = gradients(args.quick, repeats)
     meta = {"date": time.strftime("%Y-%m-%d"), "cpu": _cpu(), "versions": _versions()}
-    text = render(single, batches, meta)
+    text = render(single, batches, meta, grads)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     from qcar_jax.io import write_text
 
     write_text(out, text)
-    write_text(out.with_suffix(".json"), json.dumps({"single": single, "batches": batches, "meta": meta}, indent=1))
+    data = {"single": single, "batches": batches, "meta": meta, "gradients": grads}
+    write_text(out.with_suffix(".json"), json.dumps(data, indent=1))
     print(text)
     return 0
 

@@ -1,4 +1,4 @@
-"""Command line: ``qcar-jax reproduce | simulate | tune``.
+"""Command line: ``qcar-jax reproduce | simulate | tune | sweep``.
 
 Errors in the input print one line ``qcar-jax: error: ...`` and exit with
 status 2; nothing is left behind in the output directory.
@@ -69,6 +69,21 @@ def _tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    if args.distributed:  # multi-host: one process per host, coordinator from the environment
+        import jax
+
+        jax.distributed.initialize()
+    from .sweep import load_sweep_config, run_sweep
+
+    cfg = load_sweep_config(args.config)
+    runs = len(cfg.designs) * len(cfg.roads)
+    print(f"Sweep {args.config}: {cfg.n} scenarios x {runs} design/road runs into {args.out}/")
+    run_sweep(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    print((Path(args.out) / "summary.md").read_text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qcar-jax", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -92,6 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a config value (TOML syntax), e.g. --set tuning.scheme='\"lumped\"' (repeatable)",
     )
     t.set_defaults(func=_tune)
+    w = sub.add_parser("sweep", help="robustness sweep / Monte Carlo study over plants and roads")
+    w.add_argument("--config", required=True, help="TOML sweep config, e.g. configs/mc_sprung_mass.toml")
+    w.add_argument("--out", required=True, help="run directory (chunks, summary, figures)")
+    w.add_argument("--resume", action="store_true", help="skip the chunks already in --out")
+    w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first (multi-host)")
+    w.set_defaults(func=_sweep)
     return p
 
 

@@ -220,6 +220,11 @@ def _chunk_size(n: int) -> int:
     return best
 
 
+# Reverse-mode memory control (read at trace time; experiments/benchmark.py turns
+# it off to measure what checkpointing saves).
+CHECKPOINT = True
+
+
 def _checkpointed_scan(f, carry, xs, n: int):
     """``lax.scan(f, carry, xs)`` (outputs only) as a scan over chunks of ~sqrt(n) steps.
 
@@ -229,7 +234,7 @@ def _checkpointed_scan(f, carry, xs, n: int):
     cost of one extra forward pass. Forward-only use is unaffected.
     """
     c = _chunk_size(n)
-    if c == 1 or c == n:
+    if not CHECKPOINT or c == 1 or c == n:
         return jax.lax.scan(f, carry, xs)[1]
 
     @jax.checkpoint

@@ -45,7 +45,7 @@ import optax
 
 from .closed_loop import check_scheme
 from .config import _check_keys, _number
-from .costs import CostLimits
+from .costs import COST_NAMES, CostLimits
 from .evaluate import batch_objective, passive_costs
 from .io import provenance, write_json, write_text
 from .model import Poles, QuarterCar
@@ -69,6 +69,7 @@ _TUNING_KEYS = {
     "free",
     "validate_every",
     "checkpoint_every",
+    "gradient",
 }
 _OPT_KEYS = {"name", "learning_rate", "schedule", "decay_rate", "warmup_steps", "clip_norm"}
 _OBJ_KEYS = {
@@ -137,6 +138,7 @@ class TuneConfig:
     m: int
     validate_every: int
     checkpoint_every: int
+    gradient: str
     optimizer: OptimizerConfig
     objective: Objective
     scenarios: ScenarioSpec
@@ -203,6 +205,9 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
             raise ValueError(f"tuning.free: unknown pole {f!r} (allowed: {', '.join(POLE_NAMES)})")
     validate_every = _int(tun, "validate_every", "tuning", 1) if "validate_every" in tun else 10
     checkpoint_every = _int(tun, "checkpoint_every", "tuning", 1) if "checkpoint_every" in tun else 10
+    gradient = tun.get("gradient", "reverse")
+    if gradient not in ("reverse", "forward"):
+        raise ValueError(f"tuning.gradient = {gradient!r}: allowed one of reverse, forward")
     bnd_t = tun.get("bounds", {})
     _check_keys(bnd_t, "tuning.bounds", set(), set(POLE_NAMES))
     bounds = []
@@ -288,6 +293,7 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         m=m,
         validate_every=validate_every,
         checkpoint_every=checkpoint_every,
+        gradient=gradient,
         optimizer=optimizer,
         objective=objective,
         scenarios=scenarios,
@@ -373,6 +379,23 @@ def poles_dict(p: Poles) -> dict[str, float]:
 # The run
 
 
+def resolved_config(cfg: TuneConfig) -> dict[str, Any]:
+    """Every setting of ``cfg`` with the defaults filled in (JSON-able)."""
+
+    def conv(x: Any) -> Any:
+        if dataclasses.is_dataclass(x) and not isinstance(x, type):
+            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        if isinstance(x, (tuple, list)):
+            return [conv(v) for v in x]
+        if hasattr(x, "shape"):
+            return float(np.asarray(x))
+        return x
+
+    d = conv(cfg)
+    d.pop("raw")
+    return d
+
+
 def _config_hash(raw: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -384,7 +407,10 @@ def _summaries(out: dict) -> dict[str, float]:
         row[f"ratio_{k}"] = float(jnp.mean(v))
     for k in PENALTIES:
         row[f"pen_{k}"] = float(jnp.mean(out["penalties"][k]))
-    row["diverged"] = int(np.sum(np.asarray(out["costs"]["stable"]) < 0.5))
+    stable = np.asarray(out["costs"]["stable"]) > 0.5
+    row["diverged"] = int(np.sum(~stable))
+    for k in COST_NAMES:  # means over the rollouts that did not diverge
+        row[f"cost_{k}"] = float(np.mean(np.asarray(out["costs"][k])[stable])) if stable.any() else math.nan
     row["alpha_max"] = float(jnp.max(out["alpha"]))
     return row
 
@@ -406,7 +432,19 @@ class Tuner:
             out = batch_objective(self.params.poles(theta), batch, cfg.nominal, passive, **kw)
             return jnp.mean(out["total"]), out
 
-        self._value_and_grad = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+        if cfg.gradient == "reverse":  # through the checkpointed scan (the default: faster, see benchmarks)
+            self._value_and_grad = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+        else:  # forward mode: five tangents carried through the scan
+
+            def fwd(theta, cars, zr, passive):
+                def f(th):
+                    loss, out = loss_fn(th, cars, zr, passive)
+                    return loss, (loss, out)
+
+                g, (loss, out) = jax.jacfwd(f, has_aux=True)(theta)
+                return (loss, out), g
+
+            self._value_and_grad = jax.jit(fwd)
         self._value = jax.jit(loss_fn)
 
         def update(theta, grads, opt_state, scale):
@@ -477,7 +515,7 @@ def _history_columns(cfg: TuneConfig) -> list[str]:
         "alpha_max",
     ]
     cols += [f"ratio_{k}" for k, _ in cfg.objective.weights] + [f"pen_{k}" for k in PENALTIES]
-    cols += list(POLE_NAMES)
+    cols += [f"cost_{k}" for k in COST_NAMES] + list(POLE_NAMES)
     return cols
 
 
@@ -525,7 +563,13 @@ def run_tune(
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
         write_json(
-            out / "config.json", {"config_hash": chash, "config": cfg.raw, "provenance": provenance(cfg.raw, cfg.seed)}
+            out / "config.json",
+            {
+                "config_hash": chash,
+                "config": cfg.raw,
+                "resolved": resolved_config(cfg),
+                "provenance": provenance(cfg.raw, cfg.seed),
+            },
         )
 
     tuner = Tuner(cfg)

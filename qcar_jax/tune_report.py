@@ -40,7 +40,8 @@ def validation_table(cfg, poles: Poles, val_batch, val_passive) -> dict[str, Any
     for k in PENALTIES:
         row[f"pen_{k}"] = float(np.mean(out["penalties"][k]))
     for k, _ in cfg.objective.weights:
-        row[f"ratio_{k}"] = float(np.mean(out["ratios"][k]))
+        v = np.asarray(out["ratios"][k])
+        row[f"ratio_{k}"] = float(np.mean(v[stable])) if stable.any() else float("nan")
     row["diverged"] = int((~stable).sum())
     row["n"] = int(stable.size)
     lim = cfg.objective.limits
@@ -158,8 +159,9 @@ def write_report(cfg, tuner, out: Path, history, initial: Poles, best: Poles, va
     lines = [
         f"# Tuning result ({cfg.scheme} scheme)",
         "",
-        f"Validation set: {init_row['n']} scenarios (seed {cfg.validation_seed}); costs are means over the",
-        "scenarios that did not diverge; ratios are per-scenario cost / passive cost, averaged.",
+        f"Validation set: {init_row['n']} scenarios (seed {cfg.validation_seed}); costs and ratios (per-scenario",
+        "cost / passive cost) are means over the scenarios that did not diverge (`diverged` counts the others);",
+        "penalties and the objective are means over all of them.",
         "",
         f"Initial poles: {_poles_str(initial)}  ",
         f"Tuned poles:   {_poles_str(best)}",

@@ -311,3 +311,24 @@ def test_diverging_scenarios_give_a_finite_penalty_and_a_gradient_towards_stabil
     # a small step against the gradient lowers the largest abscissa
     _, out2, _ = tu.value_and_grad(theta - 1e-3 * g / np.linalg.norm(g), batch, passive)
     assert np.mean(np.asarray(out2["alpha"])) < np.mean(alpha)
+
+
+def test_tuning_from_the_paper_poles_reaches_poles_stable_from_150_to_400_kg(tmp_path):
+    """configs/tune_robust.toml, shrunk: the paper's poles are unstable for almost every
+    mass in 150-400 kg; the stability term must lead the tuner to poles stable for all."""
+    d = tomllib.loads((ROOT / "configs" / "tune_robust.toml").read_text())
+    d["tuning"].update(steps=50, batch_size=6, T=2.0, validate_every=10, checkpoint_every=50)
+    d["objective"]["t_start"] = 0.2
+    d["scenarios"]["roads"] = [
+        {"kind": "iso8608", "classes": ["C"], "speeds": [20.0]},
+        {"kind": "bump", "heights": [0.03, -0.03], "lengths": [0.2]},
+    ]
+    d["validation"] = {"size": 6, "seed": 1}
+    cfg = T.parse_tune_config(d)
+    r = T.run_tune(cfg, tmp_path / "run", progress=False, report=False)
+    masses = np.linspace(150.0, 400.0, 101)
+    car = q.QuarterCar.paper()
+    a_paper = np.asarray(q.stability.abscissa_over_mass(car, car, q.Poles.paper(), "model", masses))
+    a_tuned = np.asarray(q.stability.abscissa_over_mass(car, car, q.Poles(**r["best_poles"]), "model", masses))
+    assert np.mean(a_paper > 0) > 0.9  # the starting point: unstable almost everywhere
+    assert np.all(a_tuned < 0), a_tuned.max()

@@ -1,0 +1,665 @@
+"""Robustness sweeps and Monte Carlo studies: ``qcar-jax sweep --config FILE --out DIR [--resume]``.
+
+A sweep runs every *design* (the passive car, the paper's poles, tuned poles
+from ``configs/tuned_poles.json``, any poles given) under each scheme on
+every *scenario*: a plant (fields perturbed on a grid or drawn at random;
+the controller and observer keep the nominal values) on each configured
+road. For each rollout it records every cost of :mod:`qcar_jax.costs`,
+whether it stayed bounded, whether each limit was exceeded, and the
+spectral abscissa of the loop linearised at rest.
+
+Scale: scenarios go through one jitted, vmapped function in chunks of
+``chunk_size`` (memory bounded whatever ``n``), the chunk's batch axis sharded
+over every available device with ``jax.sharding`` (Mesh + NamedSharding);
+each finished chunk is written atomically to ``DIR/chunks/`` and a killed run
+keeps them (``--resume`` skips them). Diverging rollouts are counted and
+reported, their costs left out of the statistics.
+
+The measured flat output (and the whole controller model) uses the nominal
+sprung mass (``flat_mass = "nominal"``, the realistic case) or the plant's
+true one (``"true"``: a load sensor or an on-line mass estimate), to show how
+much of the fragility comes from that one number.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import tempfile
+import time
+import tomllib
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .config import _check_keys, _number
+from .costs import COST_NAMES, all_costs
+from .io import provenance, write_json, write_text
+from .model import Poles, QuarterCar
+from .roads import ISO8608_CLASSES, SampledRoad, iso8608, paper
+from .scenarios import CAR_FIELDS, Distribution
+from .simulate import _simulate
+from .stability import closed_loop_abscissa
+
+__all__ = ["SweepConfig", "parse_sweep_config", "load_sweep_config", "run_sweep", "load_results", "POLE_NAMES"]
+
+POLE_NAMES = tuple(f.name for f in dataclasses.fields(Poles))
+_SWEEP_KEYS = {"kind", "n", "seed", "chunk_size", "T", "dt", "m", "flat_mass", "t_start", "rattle_space", "force_limit"}
+RECORDED = tuple(COST_NAMES) + ("stable", "alpha", "over_force", "over_rattle", "lifts_off")
+
+
+@dataclasses.dataclass(frozen=True)
+class Design:
+    name: str
+    scheme: str  # "passive", "model" or "lumped"
+    poles: tuple[tuple[str, float], ...]
+
+    @property
+    def key(self) -> str:
+        return self.name if self.scheme == "passive" else f"{self.name}/{self.scheme}"
+
+    def pole_obj(self) -> Poles:
+        return Poles(**dict(self.poles))
+
+
+@dataclasses.dataclass(frozen=True)
+class RoadSpec:
+    """A road every scenario is run on: ``paper`` or ``iso8608`` (own realisation per scenario)."""
+
+    name: str
+    kind: str
+    road_class: str = ""
+    speed: float = 0.0
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    car: QuarterCar
+    nominal: QuarterCar
+    kind: str  # "grid" | "montecarlo"
+    n: int  # number of plants (montecarlo) or grid points
+    seed: int
+    chunk_size: int
+    T: float
+    dt: float
+    m: int
+    flat_mass: str
+    t_start: float
+    rattle_space: float
+    force_limit: float
+    perturb: tuple[tuple[str, Distribution], ...]  # montecarlo: plant fields
+    grid: tuple[tuple[str, tuple[float, ...]], ...]  # grid: ("car.ms", values), up to two axes
+    roads: tuple[RoadSpec, ...]
+    designs: tuple[Design, ...]
+    raw: dict[str, Any]
+
+
+def _tuned_poles(base_dir: Path, path: str | None) -> dict[str, dict[str, float]]:
+    p = (base_dir / path) if path else None
+    if p is None or not p.is_file():
+        return {}
+    return json.loads(p.read_text())
+
+
+def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> SweepConfig:
+    """Validate a parsed TOML dictionary (errors name the key and the allowed values)."""
+    base_dir = Path(base_dir)
+    _check_keys(data, "config", {"car", "sweep", "roads", "designs"}, {"nominal", "meta"})
+    car_t = data["car"]
+    _check_keys(car_t, "car", set(CAR_FIELDS), set())
+    car = QuarterCar(**{k: _number(car_t, k, "car") for k in CAR_FIELDS})
+    nom_t = data.get("nominal", {})
+    _check_keys(nom_t, "nominal", set(), set(CAR_FIELDS))
+    nominal = car.replace(**{k: _number(nom_t, k, "nominal") for k in nom_t}) if nom_t else car
+
+    sw = data["sweep"]
+    _check_keys(sw, "sweep", {"kind", "seed"}, (_SWEEP_KEYS - {"kind", "seed"}) | {"perturb", "grid"})
+    kind = sw["kind"]
+    if kind not in ("grid", "montecarlo"):
+        raise ValueError(f"sweep.kind = {kind!r}: allowed one of grid, montecarlo")
+    seed = sw["seed"]
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"sweep.seed = {seed!r}: allowed: integer >= 0")
+
+    def integer(key: str, default: int, low: int) -> int:
+        v = sw.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ValueError(f"sweep.{key} = {v!r}: allowed: integer >= {low}")
+        return v
+
+    def number(key: str, default: float, low: float, inclusive: bool = False) -> float:
+        v = _number(sw, key, "sweep") if key in sw else default
+        if v < low or (v == low and not inclusive):
+            raise ValueError(f"sweep.{key} = {v:g}: allowed range is {'[' if inclusive else '('}{low:g}, inf)")
+        return v
+
+    chunk = integer("chunk_size", 256, 1)
+    T = number("T", 15.0, 0.0)
+    dt = number("dt", 1e-3, 0.0)
+    if dt > T / 2 or abs(round(T / dt) * dt - T) > 1e-9 * T:
+        raise ValueError(f"sweep.dt = {dt:g}: T = {T:g} s must be a whole multiple of dt (and dt <= T / 2)")
+    m = integer("m", 4, 2)
+    flat_mass = sw.get("flat_mass", "nominal")
+    if flat_mass not in ("nominal", "true"):
+        raise ValueError(f"sweep.flat_mass = {flat_mass!r}: allowed one of nominal, true")
+    t_start = number("t_start", 0.5, 0.0, inclusive=True)
+    if t_start >= T:
+        raise ValueError(f"sweep.t_start = {t_start:g}: must be below sweep.T = {T:g} s")
+    rattle = number("rattle_space", 0.12, 0.0)
+    force = number("force_limit", 3000.0, 0.0)
+
+    perturb: list[tuple[str, Distribution]] = []
+    grid: list[tuple[str, tuple[float, ...]]] = []
+    if kind == "montecarlo":
+        if "grid" in sw:
+            raise ValueError("sweep.grid: only for kind = 'grid' (use sweep.perturb for montecarlo)")
+        n = integer("n", 1000, 1)
+        pt = sw.get("perturb", {})
+        if not isinstance(pt, dict) or not pt:
+            raise ValueError("sweep.perturb: montecarlo needs at least one field = {dist = ...}")
+        for name, t in pt.items():
+            if name not in CAR_FIELDS:
+                raise ValueError(f"sweep.perturb.{name}: unknown car field (allowed: {', '.join(CAR_FIELDS)})")
+            d = Distribution.parse(f"sweep.perturb.{name}", t)
+            lo, _ = d.support()
+            positive = name in ("ms", "mu", "ks", "kt")
+            if lo < 0 or (positive and lo <= 0):
+                raise ValueError(
+                    f"sweep.perturb.{name}: the distribution reaches {lo:g}; {name} must stay "
+                    + ("positive" if positive else "non-negative")
+                    + " (use uniform, truncnormal or lognormal)"
+                )
+            perturb.append((name, d))
+    else:
+        if "perturb" in sw:
+            raise ValueError("sweep.perturb: only for kind = 'montecarlo' (use sweep.grid for grids)")
+        if "n" in sw:
+            raise ValueError("sweep.n: not used by kind = 'grid' (the grid's size is the product of its axes)")
+        gt = sw.get("grid", {})
+        if not isinstance(gt, dict) or not 1 <= len(gt) <= 2:
+            raise ValueError('sweep.grid: needs one or two axes, e.g. "car.ms" = {low = 150.0, high = 400.0, num = 26}')
+        for axis, spec in gt.items():
+            grid.append((axis, _grid_values(axis, spec)))
+        n = int(np.prod([len(v) for _, v in grid]))
+
+    roads_t = data["roads"]
+    if not isinstance(roads_t, list) or not roads_t:
+        raise ValueError("roads: must be a non-empty list of road tables")
+    roads = tuple(_road_spec(f"roads[{i}]", r) for i, r in enumerate(roads_t))
+    if len({r.name for r in roads}) != len(roads):
+        raise ValueError("roads: names must be unique")
+
+    des_t = data["designs"]
+    _check_keys(des_t, "designs", {"schemes", "poles"}, {"tuned_file", "passive"})
+    schemes = des_t["schemes"]
+    if not isinstance(schemes, list) or not schemes or any(s not in ("model", "lumped") for s in schemes):
+        raise ValueError(f"designs.schemes = {schemes!r}: a non-empty list of model, lumped")
+    tuned = _tuned_poles(base_dir, des_t.get("tuned_file"))
+    designs: list[Design] = []
+    if des_t.get("passive", True):
+        designs.append(Design("passive", "passive", tuple(_paper_poles().items())))
+    poles_t = des_t["poles"]
+    if not isinstance(poles_t, dict) or not poles_t:
+        raise ValueError('designs.poles: a table of name = "paper" | "tuned:<key>" | {wc, zc, wo, zo, po}')
+    for name, spec in poles_t.items():
+        for s in schemes:
+            designs.append(Design(name, s, tuple(_design_poles(f"designs.poles.{name}", spec, s, tuned).items())))
+    return SweepConfig(
+        car=car,
+        nominal=nominal,
+        kind=kind,
+        n=n,
+        seed=seed,
+        chunk_size=chunk,
+        T=T,
+        dt=dt,
+        m=m,
+        flat_mass=flat_mass,
+        t_start=t_start,
+        rattle_space=rattle,
+        force_limit=force,
+        perturb=tuple(perturb),
+        grid=tuple(grid),
+        roads=roads,
+        designs=tuple(designs),
+        raw=data,
+    )
+
+
+def _paper_poles() -> dict[str, float]:
+    p = Poles.paper()
+    return {k: float(getattr(p, k)) for k in POLE_NAMES}
+
+
+def _design_poles(where: str, spec: Any, scheme: str, tuned: dict) -> dict[str, float]:
+    if spec == "paper":
+        return _paper_poles()
+    if isinstance(spec, str) and spec.startswith("tuned"):
+        suffix = spec[len("tuned") :]
+        key = scheme + suffix.replace(":", "_") if suffix in ("", ":robust") else None
+        if key is None:
+            raise ValueError(f'{where} = {spec!r}: allowed "tuned" or "tuned:robust"')
+        if key not in tuned:
+            raise ValueError(
+                f"{where} = {spec!r}: no {key!r} entry in designs.tuned_file (run experiments/tune_poles.py)"
+            )
+        return {k: float(tuned[key][k]) for k in POLE_NAMES}
+    if isinstance(spec, dict):
+        _check_keys(spec, where, set(POLE_NAMES), set())
+        p = {k: _number(spec, k, where) for k in POLE_NAMES}
+        Poles(**p)  # validates
+        return p
+    raise ValueError(f'{where} = {spec!r}: allowed "paper", "tuned", "tuned:robust" or a table of the five poles')
+
+
+def _grid_values(axis: str, spec: Any) -> tuple[float, ...]:
+    where = f"sweep.grid.{axis}"
+    table, _, field = axis.partition(".")
+    allowed_fields = POLE_NAMES if table == "poles" else CAR_FIELDS
+    if table not in ("car", "nominal", "poles") or field not in allowed_fields:
+        raise ValueError(
+            f"{where}: unknown axis (allowed: car.<field>, nominal.<field> with field one of "
+            f"{', '.join(CAR_FIELDS)}; poles.<pole> with pole one of {', '.join(POLE_NAMES)})"
+        )
+    if not isinstance(spec, dict):
+        raise ValueError(f"{where}: must be {{values = [...]}} or {{low, high, num[, log]}}")
+    if "values" in spec:
+        _check_keys(spec, where, {"values"}, set())
+        vals = spec["values"]
+        if not isinstance(vals, list) or not vals:
+            raise ValueError(f"{where}.values: must be a non-empty list of numbers")
+        vals = [_number({"v": v}, "v", f"{where}.values") for v in vals]
+    else:
+        _check_keys(spec, where, {"low", "high", "num"}, {"log"})
+        lo, hi = _number(spec, "low", where), _number(spec, "high", where)
+        num = spec["num"]
+        if isinstance(num, bool) or not isinstance(num, int) or num < 1:
+            raise ValueError(f"{where}.num = {num!r}: allowed: integer >= 1")
+        if not lo <= hi:
+            raise ValueError(f"{where}.high = {hi:g}: must be >= low = {lo:g}")
+        if spec.get("log", False):
+            if lo <= 0:
+                raise ValueError(f"{where}.low = {lo:g}: a log grid needs low > 0")
+            vals = list(np.geomspace(lo, hi, num))
+        else:
+            vals = list(np.linspace(lo, hi, num))
+    positive = field in ("ms", "mu", "ks", "kt") or table == "poles"
+    for v in vals:
+        if (positive and v <= 0) or v < 0:
+            raise ValueError(f"{where}: value {v:g} out of range ({field} must be {'> 0' if positive else '>= 0'})")
+    return tuple(float(v) for v in vals)
+
+
+def _road_spec(where: str, t: Any) -> RoadSpec:
+    if not isinstance(t, dict) or "kind" not in t:
+        raise ValueError(f"{where}.kind: missing key (one of paper, iso8608)")
+    kind = t["kind"]
+    if kind == "paper":
+        _check_keys(t, where, {"kind"}, {"name"})
+        return RoadSpec(name=t.get("name", "paper road"), kind="paper")
+    if kind == "iso8608":
+        _check_keys(t, where, {"kind", "road_class", "speed"}, {"name", "seed"})
+        c = t["road_class"]
+        if not isinstance(c, str) or c.upper() not in ISO8608_CLASSES:
+            raise ValueError(f"{where}.road_class = {c!r}: allowed one of A, B, C, D, E, F, G, H")
+        v = _number(t, "speed", where)
+        if v <= 0:
+            raise ValueError(f"{where}.speed = {v:g}: allowed range is (0, inf) m/s")
+        seed = t.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"{where}.seed = {seed!r}: allowed: integer >= 0")
+        return RoadSpec(
+            name=t.get("name", f"ISO {c.upper()} {v:g} m/s"), kind=kind, road_class=c.upper(), speed=v, seed=seed
+        )
+    raise ValueError(f"{where}.kind = {kind!r}: allowed one of paper, iso8608")
+
+
+def load_sweep_config(path: str | Path) -> SweepConfig:
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"config: no such file {str(path)!r}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"config: {path}: not valid TOML ({e})") from None
+    return parse_sweep_config(data, base_dir=path.parent)  # designs.tuned_file is relative to the config
+
+
+# ---------------------------------------------------------------------------
+# Scenarios
+
+
+def scenario_table(cfg: SweepConfig) -> dict[str, np.ndarray]:
+    """Per-scenario values of every swept field: ``{"car.ms": (n,), ..., "nominal.*", "poles.*"}``.
+
+    Montecarlo: drawn from ``cfg.seed`` (one key per field); grid: the
+    Cartesian product of the axes (first axis slowest).
+    """
+    out: dict[str, np.ndarray] = {}
+    if cfg.kind == "montecarlo":
+        keys = jax.random.split(jax.random.PRNGKey(cfg.seed), len(cfg.perturb))
+        for (name, dist), k in zip(cfg.perturb, keys, strict=True):
+            out[f"car.{name}"] = dist.sample(k, cfg.n)
+    else:
+        mesh = np.meshgrid(*[np.asarray(v) for _, v in cfg.grid], indexing="ij")
+        for (axis, _), g in zip(cfg.grid, mesh, strict=True):
+            out[axis] = g.ravel()
+    return out
+
+
+def _field_arrays(cfg: SweepConfig, table: dict[str, np.ndarray], idx: np.ndarray):
+    """(cars, nominals, pole overrides) as dicts of arrays for scenarios ``idx``."""
+    n = len(idx)
+    car = {k: np.full(n, float(getattr(cfg.car, k))) for k in CAR_FIELDS}
+    nom = {k: np.full(n, float(getattr(cfg.nominal, k))) for k in CAR_FIELDS}
+    pol: dict[str, np.ndarray] = {}
+    for key, vals in table.items():
+        t, _, f = key.partition(".")
+        {"car": car, "nominal": nom, "poles": pol}[t][f] = vals[idx]
+    if cfg.flat_mass == "true":
+        nom["ms"] = car["ms"].copy()
+    return car, nom, pol
+
+
+def _as_car(d: dict[str, jax.Array]) -> QuarterCar:
+    return jax.tree.unflatten(jax.tree.structure(QuarterCar.paper()), [d[k] for k in CAR_FIELDS])
+
+
+def _as_poles(base: dict[str, float], over: dict[str, jax.Array], n: int) -> Poles:
+    leaves = [over[k] if k in over else jnp.full(n, base[k]) for k in POLE_NAMES]
+    return jax.tree.unflatten(jax.tree.structure(Poles.paper()), leaves)
+
+
+@partial(jax.jit, static_argnames=("road", "T", "dt"))
+def _road_chunk(indices: jax.Array, *, road: RoadSpec, T: float, dt: float) -> jax.Array:
+    n_t = int(round(T / dt)) + 1
+    if road.kind == "paper":
+        z = paper().evaluate(jnp.arange(n_t) * dt)[0]
+        return jnp.broadcast_to(z, (indices.shape[0], n_t))
+    base = jax.random.PRNGKey(road.seed)
+
+    def one(i):
+        return iso8608(jax.random.fold_in(base, i), road.road_class, road.speed, T, dt=dt).zr[:n_t]
+
+    return jax.vmap(one)(indices)
+
+
+@partial(jax.jit, static_argnames=("scheme", "dt", "m", "t_start", "rattle", "force"))
+def _evaluate(cars, noms, poles, zr, *, scheme, dt, m, t_start, rattle, force):
+    def one(car, nom, p, z):
+        road = SampledRoad(t=jnp.arange(z.shape[-1]) * dt, zr=z, spacing=dt, start=0.0)
+        tr = _simulate(car, nom, p, road, scheme=scheme, n_save=z.shape[-1] - 1, n_sub=1, h=dt, m=m)
+        c = all_costs(tr, car, t_start)
+        c["alpha"] = closed_loop_abscissa(car, nom, p, scheme, m)
+        c["over_force"] = (c["peak_force"] > force).astype(jnp.float64)
+        c["over_rattle"] = (c["peak_travel"] > rattle).astype(jnp.float64)
+        c["lifts_off"] = (c["lift_off"] > 0).astype(jnp.float64)
+        return c
+
+    return jax.vmap(one)(cars, noms, poles, zr)
+
+
+# ---------------------------------------------------------------------------
+# The run
+
+
+def _hash(raw: dict) -> str:
+    return hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    with os.fdopen(fd, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def run_sweep(
+    cfg: SweepConfig,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after_chunks: int | None = None,
+    report: bool = True,
+) -> dict[str, Any]:
+    """Run (or resume) a sweep into ``out_dir``; returns the summary dictionary."""
+    out = Path(out_dir)
+    chash = _hash(cfg.raw)
+    if resume:
+        meta = out / "config.json"
+        prev = json.loads(meta.read_text()).get("config_hash") if meta.is_file() else None
+        if prev != chash:
+            raise ValueError(f"--resume: {out} holds no sweep of this config (hash {prev} != {chash})")
+    elif out.exists() and any(out.iterdir()):
+        raise ValueError(f"--out {str(out)!r}: exists and is not empty (use --resume, or a new directory)")
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
+    if not resume:
+        write_json(
+            out / "config.json", {"config_hash": chash, "config": cfg.raw, "provenance": provenance(cfg.raw, cfg.seed)}
+        )
+
+    table = scenario_table(cfg)
+    _save_npz(out / "scenarios.npz", {k.replace(".", "__"): v for k, v in table.items()})
+    devices = jax.devices()
+    mesh = Mesh(np.array(devices), ("batch",))
+    shard = NamedSharding(mesh, PartitionSpec("batch"))
+    nd = len(devices)
+    chunk = int(math.ceil(cfg.chunk_size / nd) * nd)  # a multiple of the device count
+    n_chunks = int(math.ceil(cfg.n / chunk))
+    done = {int(p.stem.split("_")[1]) for p in (out / "chunks").glob("chunk_*.npz")}
+    todo = [c for c in range(n_chunks) if c not in done]
+    n_runs = len(cfg.designs) * len(cfg.roads)
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    bar = (
+        tqdm(total=n_chunks * chunk * n_runs, initial=len(done) * chunk * n_runs, unit="rollout", disable=not progress)
+        if tqdm
+        else None
+    )
+    t_start = time.perf_counter()
+    simulated = 0
+    for count, c in enumerate(todo):
+        idx = np.arange(c * chunk, (c + 1) * chunk)
+        valid = idx < cfg.n
+        idx_c = np.minimum(idx, cfg.n - 1)  # pad the last chunk by repeating the last scenario
+        car_d, nom_d, pol_d = _field_arrays(cfg, table, idx_c)
+        put = partial(jax.device_put, device=shard)
+        cars = _as_car({k: put(jnp.asarray(v)) for k, v in car_d.items()})
+        noms = _as_car({k: put(jnp.asarray(v)) for k, v in nom_d.items()})
+        arrays: dict[str, np.ndarray] = {"index": idx[valid]}
+        for road in cfg.roads:
+            zr = put(_road_chunk(jnp.asarray(idx_c), road=road, T=cfg.T, dt=cfg.dt))
+            for des in cfg.designs:
+                poles = _as_poles(dict(des.poles), {k: put(jnp.asarray(v)) for k, v in pol_d.items()}, chunk)
+                res = _evaluate(
+                    cars,
+                    noms,
+                    poles,
+                    zr,
+                    scheme=des.scheme,
+                    dt=cfg.dt,
+                    m=cfg.m,
+                    t_start=cfg.t_start,
+                    rattle=cfg.rattle_space,
+                    force=cfg.force_limit,
+                )
+                for k in RECORDED:
+                    arrays[f"{road.name}|{des.key}|{k}"] = np.asarray(res[k])[valid]
+                simulated += chunk
+                if bar is not None:
+                    bar.update(chunk)
+        _save_npz(out / "chunks" / f"chunk_{c:05d}.npz", arrays)
+        if stop_after_chunks is not None and count + 1 >= stop_after_chunks:
+            if bar is not None:
+                bar.close()
+            raise SweepInterrupted(f"stopped after {count + 1} chunks")
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - t_start
+    results = load_results(out)
+    summary = summarize(cfg, results)
+    summary["run"] = {
+        "devices": nd,
+        "device_kind": devices[0].platform,
+        "chunk_size": chunk,
+        "chunks": n_chunks,
+        "rollouts_this_call": simulated,
+        "wall_s_this_call": wall,
+        "scenario_s_per_wall_s": simulated * cfg.T / wall if wall > 0 and simulated else None,
+    }
+    write_json(out / "summary.json", summary)
+    write_text(out / "summary.md", summary_markdown(cfg, summary))
+    _write_csv(out / "summary.csv", summary)
+    if report:
+        from .sweep_plots import sweep_figures
+
+        sweep_figures(cfg, results, table, out)
+    return summary
+
+
+class SweepInterrupted(Exception):
+    """Raised by ``run_sweep(stop_after_chunks=...)`` to simulate a killed run (tests)."""
+
+
+def load_results(out_dir: str | Path) -> dict[str, np.ndarray]:
+    """Concatenate every finished chunk: ``{"road|design|quantity": (n,)}`` ordered by scenario index."""
+    files = sorted((Path(out_dir) / "chunks").glob("chunk_*.npz"))
+    parts: dict[str, list[np.ndarray]] = {}
+    for f in files:
+        with np.load(f) as z:
+            for k in z.files:
+                parts.setdefault(k, []).append(z[k])
+    res = {k: np.concatenate(v) for k, v in parts.items()}
+    if "index" in res:
+        order = np.argsort(res["index"])
+        res = {k: v[order] for k, v in res.items()}
+    return res
+
+
+STAT_COSTS = (
+    "rms_acc",
+    "wk_rms_acc",
+    "vdv",
+    "rms_tyre",
+    "peak_tyre",
+    "rms_travel",
+    "peak_travel",
+    "rms_force",
+    "peak_force",
+    "rms_power",
+)
+
+
+def summarize(cfg: SweepConfig, res: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Per road and design: mean / p5 / p50 / p95 / max of each cost over the bounded rollouts; rates."""
+    rows = []
+    for road in cfg.roads:
+        for des in cfg.designs:
+            pre = f"{road.name}|{des.key}|"
+            if pre + "stable" not in res:
+                continue
+            st = res[pre + "stable"] > 0.5
+            n = int(st.size)
+            row: dict[str, Any] = {
+                "road": road.name,
+                "design": des.key,
+                "n": n,
+                "diverged_rate": float(1 - st.mean()) if n else math.nan,
+                "linearly_unstable_rate": float(np.mean(res[pre + "alpha"] >= 0)) if n else math.nan,
+                "over_force_rate": float(np.mean(res[pre + "over_force"][st])) if st.any() else math.nan,
+                "over_rattle_rate": float(np.mean(res[pre + "over_rattle"][st])) if st.any() else math.nan,
+                "lift_off_rate": float(np.mean(res[pre + "lifts_off"][st])) if st.any() else math.nan,
+            }
+            for k in STAT_COSTS:
+                v = res[pre + k][st]
+                for sname, fn in (
+                    ("mean", np.mean),
+                    ("p5", lambda x: np.percentile(x, 5)),
+                    ("p50", np.median),
+                    ("p95", lambda x: np.percentile(x, 95)),
+                    ("max", np.max),
+                ):
+                    row[f"{k}_{sname}"] = float(fn(v)) if v.size else math.nan
+            rows.append(row)
+    return {"rows": rows, "n_scenarios": cfg.n, "completed": int(len(res.get("index", [])))}
+
+
+def summary_markdown(cfg: SweepConfig, summary: dict[str, Any]) -> str:
+    L = [f"# Sweep summary ({cfg.kind}, {summary['completed']} of {cfg.n} scenarios)", ""]
+    if cfg.kind == "montecarlo":
+        L.append(
+            "Plant: "
+            + ", ".join(f"{n} ~ {d.kind}({', '.join(f'{k}={v:g}' for k, v in d.params)})" for n, d in cfg.perturb)
+        )
+    else:
+        L.append("Grid: " + ", ".join(f"{a} in [{min(v):g}, {max(v):g}] ({len(v)} values)" for a, v in cfg.grid))
+    L.append(
+        f"; the controller assumes ms = {float(cfg.nominal.ms):g} kg"
+        + (" (flat output with the plant's true mass)" if cfg.flat_mass == "true" else "")
+        + f". Costs from t = {cfg.t_start:g} s of {cfg.T:g} s, over the rollouts that stayed bounded."
+    )
+    L.append("")
+    L.append(
+        "| road | design | diverged | lin. unstable | > force limit | > rattle space | lifts off | "
+        "Wk RMS zs'' mean (p5/p50/p95) | RMS tyre ratio mean (p5/p50/p95) | peak force p95 [N] | peak travel p95 [m] |"
+    )
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in summary["rows"]:
+        rates = [r[k] for k in ("diverged_rate", "linearly_unstable_rate", "over_force_rate", "over_rattle_rate")]
+        rates.append(r["lift_off_rate"])
+        cells = [r["road"], r["design"]] + [_pct(x) for x in rates]
+        cells += [_stats(r, "wk_rms_acc"), _stats(r, "rms_tyre"), _num(r["peak_force_p95"], "{:.0f}")]
+        cells.append(_num(r["peak_travel_p95"], "{:.3f}"))
+        L.append("| " + " | ".join(cells) + " |")
+    run = summary.get("run", {})
+    if run.get("scenario_s_per_wall_s"):
+        L.append("")
+        L.append(
+            f"This call: {run['rollouts_this_call']} rollouts in {run['wall_s_this_call']:.1f} s on {run['devices']} "
+            f"{run['device_kind']} device(s), chunks of {run['chunk_size']}: "
+            f"{run['scenario_s_per_wall_s']:.0f} simulated s per wall s."
+        )
+    return "\n".join(L) + "\n"
+
+
+def _pct(x: float) -> str:
+    return "-" if not np.isfinite(x) else f"{100 * x:.1f} %"
+
+
+def _num(x: float, f: str) -> str:
+    return "-" if not np.isfinite(x) else f.format(x)
+
+
+def _stats(r: dict, k: str, f: str = "{:.3g}") -> str:
+    if not np.isfinite(r[f"{k}_mean"]):
+        return "-"
+    q = "/".join(f.format(r[f"{k}_{s}"]) for s in ("p5", "p50", "p95"))
+    return f"{f.format(r[k + '_mean'])} ({q})"
+
+
+def _write_csv(path: Path, summary: dict[str, Any]) -> None:
+    import csv
+    import io
+
+    rows = summary["rows"]
+    if not rows:
+        write_text(path, "")
+        return
+    s = io.StringIO()
+    w = csv.DictWriter(s, fieldnames=list(rows[0]))
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.8g}" if isinstance(v, float) else v) for k, v in r.items()})
+    write_text(path, s.getvalue())

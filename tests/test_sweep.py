@@ -1,0 +1,198 @@
+"""Sweeps: config validation, results against direct simulation, chunking, resume, sharding."""
+
+import copy
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import qcar_jax as q
+from qcar_jax import sweep as S
+from qcar_jax.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+BASE = {
+    "car": {"ms": 216.75, "mu": 28.85, "ks": 21700.0, "cs": 1200.0, "kt": 184000.0, "kns": 2170.0, "cns": 120.0},
+    "sweep": {
+        "kind": "montecarlo",
+        "n": 7,
+        "seed": 3,
+        "chunk_size": 3,
+        "T": 1.5,
+        "t_start": 0.2,
+        "perturb": {"ms": {"dist": "uniform", "low": 150.0, "high": 400.0}},
+    },
+    "roads": [{"kind": "iso8608", "road_class": "C", "speed": 20.0, "seed": 2}, {"kind": "paper"}],
+    "designs": {"schemes": ["model"], "poles": {"slow": {"wc": 4.0, "zc": 0.7, "wo": 80.0, "zo": 3.0, "po": 80.0}}},
+}
+
+
+def cfg_of(edit=None):
+    d = copy.deepcopy(BASE)
+    if edit:
+        edit(d)
+    return S.parse_sweep_config(d, base_dir=ROOT / "configs")
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda d: d["sweep"].update(kind="lhs"), r"sweep\.kind"),
+        (lambda d: d["sweep"].update(chunk=3), r"sweep\.chunk: unknown key"),
+        (lambda d: d["sweep"]["perturb"].update(mass={"dist": "uniform", "low": 1, "high": 2}), r"perturb\.mass"),
+        (lambda d: d["sweep"]["perturb"].update(ms={"dist": "normal", "mean": 200.0, "std": 0.0}), r"perturb\.ms\.std"),
+        (lambda d: d["sweep"]["perturb"].update(ms={"dist": "normal", "mean": 200.0, "std": 20.0}), r"perturb\.ms"),
+        (lambda d: d["sweep"]["perturb"].update(ms={"dist": "lognormal", "median": -1.0, "sigma": 0.1}), r"median"),
+        (lambda d: d["sweep"]["perturb"].update(ms={"dist": "beta", "a": 1}), r"perturb\.ms\.dist"),
+        (lambda d: d["sweep"].update(kind="grid", grid={"car.ms": {"low": -5.0, "high": 300.0, "num": 3}}), r"car\.ms"),
+        (lambda d: d["sweep"].update(kind="grid", grid={"car.mass": {"values": [1.0]}}), r"grid\.car\.mass"),
+        (lambda d: d["sweep"].update(flat_mass="estimated"), r"sweep\.flat_mass"),
+        (lambda d: d["designs"]["poles"].update(bad={"wc": 1.0}), r"designs\.poles\.bad"),
+        (lambda d: d["designs"]["poles"].update(t="tuned:robust"), r"tuned_file"),
+        (lambda d: d.update(roads=[]), r"roads: must be a non-empty"),
+        (lambda d: d["roads"][0].update(road_class="Q"), r"roads\[0\]\.road_class"),
+    ],
+)
+def test_bad_config_names_the_field(edit, match):
+    d = copy.deepcopy(BASE)
+    edit(d)
+    if d["sweep"]["kind"] == "grid":
+        d["sweep"].pop("n", None)
+        d["sweep"].pop("perturb", None)
+    with pytest.raises(ValueError, match=match):
+        S.parse_sweep_config(d)
+
+
+def test_cli_bad_config_exit_2_no_directory(tmp_path, capsys):
+    p = tmp_path / "bad.toml"
+    p.write_text(
+        (ROOT / "configs" / "mc_sprung_mass.toml").read_text().replace('dist = "uniform"', 'dist = "uniformly"')
+    )
+    assert main(["sweep", "--config", str(p), "--out", str(tmp_path / "o")]) == 2
+    assert "sweep.perturb.ms.dist" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_results_equal_direct_simulation_and_costs(tmp_path):
+    cfg = cfg_of()
+    summ = S.run_sweep(cfg, tmp_path / "run", progress=False, report=False)
+    res = S.load_results(tmp_path / "run")
+    table = S.scenario_table(cfg)
+    assert summ["completed"] == 7 and np.array_equal(res["index"], np.arange(7))
+    car = q.QuarterCar.paper()
+    slow = q.Poles(wc=4.0, zc=0.7, wo=80.0, zo=3.0, po=80.0)
+    for i in (0, 4, 6):  # across chunks (chunk size 3)
+        plant = car.replace(ms=float(table["car.ms"][i]))
+        road = q.roads.iso8608(jax.random.fold_in(jax.random.PRNGKey(2), i), "C", 20.0, 1.5)
+        tr = q.simulate(plant, slow, road, scheme="model", T=1.5, nominal=car)
+        c = q.costs.all_costs(tr, plant, 0.2)
+        for k in ("wk_rms_acc", "rms_tyre", "peak_force", "stable"):
+            got = res[f"ISO C 20 m/s|slow/model|{k}"][i]
+            assert got == pytest.approx(float(c[k]), rel=1e-9, abs=1e-12), k
+        a = float(q.stability.closed_loop_abscissa(plant, car, slow, "model"))
+        assert res["ISO C 20 m/s|slow/model|alpha"][i] == pytest.approx(a, rel=1e-9)
+        t = np.arange(1501) * 1e-3  # sweeps sample the paper road on the 1 ms grid
+        sampled = q.roads.from_samples(t, np.asarray(q.roads.paper().evaluate(t)[0]))
+        p = q.simulate(plant, slow, sampled, scheme="passive", T=1.5, nominal=car)
+        assert res["paper road|passive|rms_acc"][i] == pytest.approx(float(q.costs.rms_acceleration(p, 0.2)), rel=1e-9)
+    # the masses were drawn from the seed, inside the range
+    assert np.all((table["car.ms"] >= 150) & (table["car.ms"] <= 400)) and np.unique(table["car.ms"]).size == 7
+
+
+def test_flat_mass_true_gives_the_controller_the_plant_mass(tmp_path):
+    cfg = cfg_of(lambda d: d["sweep"].update(flat_mass="true", n=2, chunk_size=2))
+    S.run_sweep(cfg, tmp_path / "run", progress=False, report=False)
+    res = S.load_results(tmp_path / "run")
+    table = S.scenario_table(cfg)
+    car = q.QuarterCar.paper()
+    plant = car.replace(ms=float(table["car.ms"][1]))
+    a = float(q.stability.closed_loop_abscissa(plant, plant, q.Poles(4.0, 0.7, 80.0, 3.0, 80.0), "model"))
+    assert res["paper road|slow/model|alpha"][1] == pytest.approx(a, rel=1e-9)
+
+
+def test_diverging_scenarios_are_counted_not_crashing(tmp_path):
+    cfg = cfg_of(lambda d: d["designs"]["poles"].update(paper="paper"))
+    summ = S.run_sweep(cfg, tmp_path / "run", progress=False, report=False)
+    rows = {(r["road"], r["design"]): r for r in summ["rows"]}
+    r = rows[("paper road", "paper/model")]
+    assert r["diverged_rate"] > 0.5  # the paper's poles on 150-400 kg bodies
+    assert np.isfinite(r["wk_rms_acc_mean"]) or r["diverged_rate"] == 1.0
+    assert rows[("paper road", "passive")]["diverged_rate"] == 0.0
+
+
+def test_kill_and_resume_gives_the_same_results(tmp_path):
+    cfg = cfg_of()
+    S.run_sweep(cfg, tmp_path / "full", progress=False, report=False)
+    with pytest.raises(S.SweepInterrupted):
+        S.run_sweep(cfg, tmp_path / "killed", progress=False, report=False, stop_after_chunks=2)
+    assert len(list((tmp_path / "killed" / "chunks").glob("chunk_*.npz"))) == 2  # kept what it finished
+    with pytest.raises(ValueError, match="not empty"):
+        S.run_sweep(cfg, tmp_path / "killed", progress=False, report=False)
+    S.run_sweep(cfg, tmp_path / "killed", resume=True, progress=False, report=False)
+    a, b = S.load_results(tmp_path / "full"), S.load_results(tmp_path / "killed")
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_grid_sweep_writes_summary_and_figures(tmp_path):
+    def edit(d):
+        d["sweep"] = {
+            "kind": "grid",
+            "seed": 0,
+            "chunk_size": 4,
+            "T": 1.0,
+            "t_start": 0.1,
+            "grid": {"car.ms": {"low": 200.0, "high": 240.0, "num": 3}, "poles.wo": {"values": [80.0, 120.0]}},
+        }
+
+    cfg = cfg_of(edit)
+    assert cfg.n == 6
+    S.run_sweep(cfg, tmp_path / "run", progress=False)
+    out = tmp_path / "run"
+    for name in ("summary.md", "summary.csv", "summary.json", "cdf_comfort_road_holding.png", "stability_map.png"):
+        assert (out / name).is_file(), name
+    assert (out / "stability_map.png").stat().st_size > 10_000
+    table = S.scenario_table(cfg)
+    np.testing.assert_array_equal(table["poles.wo"], [80.0, 120.0] * 3)
+    res = S.load_results(out)
+    # the swept pole reaches the controller: the linearised abscissa depends on it
+    a = res["paper road|slow/model|alpha"]
+    car = q.QuarterCar.paper()
+    want = float(
+        q.stability.closed_loop_abscissa(car.replace(ms=220.0), car, q.Poles(4.0, 0.7, 120.0, 3.0, 80.0), "model")
+    )
+    assert a[3] == pytest.approx(want, rel=1e-9)
+
+
+SHARD_SCRIPT = """
+import json, sys
+import numpy as np, jax
+import qcar_jax.sweep as S
+sys.path.insert(0, {tests!r})
+from test_sweep import cfg_of
+S.run_sweep(cfg_of(), {out!r}, progress=False, report=False)
+print(json.dumps({{"devices": len(jax.devices())}}))
+"""
+
+
+def test_four_host_devices_give_identical_results(tmp_path):
+    outs = {}
+    for nd in (1, 4):
+        out = tmp_path / f"d{nd}"
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={nd}")
+        code = SHARD_SCRIPT.format(tests=str(ROOT / "tests"), out=str(out))
+        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        assert json.loads(r.stdout.strip().splitlines()[-1])["devices"] == nd
+        outs[nd] = S.load_results(out)
+        summ = json.loads((out / "summary.json").read_text())
+        assert summ["run"]["devices"] == nd
+    assert outs[1].keys() == outs[4].keys()
+    for k in outs[1]:
+        np.testing.assert_allclose(outs[1][k], outs[4][k], rtol=1e-12, atol=0, err_msg=k)
