@@ -260,7 +260,8 @@ def render_gradients(grads: list[dict]) -> list[str]:
         if r64:
             ratio = r64[0]["median_s"] / value[r64[0]["batch"]]
             verdict = "met" if ratio <= 4 else "NOT met"
-            L.append(f"- Value and gradient at most 4x the value (batch {r64[0]['batch']}): **{verdict}** ({ratio:.1f}x).")
+            n = r64[0]["batch"]
+            L.append(f"- Value and gradient at most 4x the value (batch {n}): **{verdict}** ({ratio:.1f}x).")
         big = [g for g in rev if g["batch"] == 256]
         if big:
             verdict = "met" if big[0]["peak_rss_gib"] < 4 else "NOT met"
