@@ -270,7 +270,81 @@ def render_gradients(grads: list[dict]) -> list[str]:
     return L
 
 
-def render(single: dict, batches: list[dict], meta: dict, grads: list[dict] | None = None) -> str:
+def sweep_speed(quick: bool) -> list[dict]:
+    """Monte Carlo sweeps (qcar_jax.sweep): ms ~ U(150, 400), one ISO C road at 20 m/s, 15 s,
+    one design (poles 4/0.7/80/3/80, model scheme; no passive reference run), costs of every rollout.
+    10 000 rollouts at the default chunk size, then the scaling with the chunk size on 2048."""
+    import shutil
+    import tempfile
+
+    from qcar_jax.sweep import parse_sweep_config, run_sweep
+
+    base = {
+        "car": {"ms": 216.75, "mu": 28.85, "ks": 21700.0, "cs": 1200.0, "kt": 184000.0, "kns": 2170.0, "cns": 120.0},
+        "sweep": {
+            "kind": "montecarlo",
+            "seed": 0,
+            "T": 15.0,
+            "perturb": {"ms": {"dist": "uniform", "low": 150.0, "high": 400.0}},
+        },
+        "roads": [{"kind": "iso8608", "road_class": "C", "speed": 20.0}],
+        "designs": {
+            "schemes": ["model"],
+            "passive": False,
+            "poles": {"slow": {"wc": 4.0, "zc": 0.7, "wo": 80.0, "zo": 3.0, "po": 80.0}},
+        },
+    }
+    cases = [(10_000, 512)] + [(2048, c) for c in (128, 256, 512, 1024, 2048)]
+    if quick:
+        cases = [(256, 64), (256, 128)]
+    out = []
+    for n, chunk in cases:
+        d = json.loads(json.dumps(base))
+        d["sweep"].update(n=n, chunk_size=chunk)
+        cfg = parse_sweep_config(d)
+        tmp = Path(tempfile.mkdtemp(prefix="qcar_sweep_bench_"))
+        try:
+            t0 = time.perf_counter()
+            summ = run_sweep(cfg, tmp / "run", progress=False, report=False)
+            wall = time.perf_counter() - t0
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        row = {"n": n, "chunk": chunk, "wall_s": wall, "scenario_s_per_wall_s": n * 15.0 / wall}
+        row["diverged_rate"] = summ["rows"][0]["diverged_rate"]
+        print("   ", json.dumps(row), flush=True)
+        out.append(row)
+    return out
+
+
+def render_sweeps(rows: list[dict]) -> list[str]:
+    L = ["## Monte Carlo sweeps (issue 4)", ""]
+    L.append(
+        "`qcar_jax.sweep.run_sweep`: ms ~ U(150, 400) kg, own ISO 8608 class C road (20 m/s) per sample, 15 s each,"
+    )
+    L.append(
+        "poles 4/0.7/80/3/80 (model scheme), every cost of `qcar_jax.costs` plus the linearised abscissa per rollout;"
+    )
+    L.append(
+        "wall time of the whole call (compilation of the chunk function, about 3 s, included), chunks written to disk."
+    )
+    L.append("")
+    L.append("| rollouts | chunk size | wall [s] | simulated s per wall s | diverged |")
+    L.append("|---|---|---|---|---|")
+    for r in rows:
+        L.append(
+            f"| {r['n']} | {r['chunk']} | {r['wall_s']:.1f} | {r['scenario_s_per_wall_s']:.0f} | "
+            f"{100 * r['diverged_rate']:.1f} % |"
+        )
+    big = [r for r in rows if r["n"] >= 10_000]
+    if big:
+        verdict = "met" if big[0]["wall_s"] < 60 else "NOT met"
+        L.append("")
+        L.append(f"- 10 000 15-s Monte Carlo rollouts in under 60 s: **{verdict}** ({big[0]['wall_s']:.1f} s).")
+    L.append("")
+    return L
+
+
+def render(single: dict, batches: list[dict], meta: dict, grads: list[dict] | None = None, sweeps=None) -> str:
     L = ["# Benchmarks", ""]
     L.append(f"Run {meta['date']} on {meta['cpu']} (JAX backend: CPU), versions {json.dumps(meta['versions'])}.")
     L.append("Produced by `python experiments/benchmark.py`; medians of repeats within one run.")
@@ -354,6 +428,8 @@ def render(single: dict, batches: list[dict], meta: dict, grads: list[dict] | No
     L.append("")
     if grads:
         L += render_gradients(grads)
+    if sweeps:
+        L += render_sweeps(sweeps)
     return "\n".join(L) + "\n"
 
 
@@ -365,14 +441,14 @@ def main() -> int:
     ap.add_argument("--from-json", default=None, help="only re-render the Markdown from a saved benchmarks.json")
     ap.add_argument("--_batch-only", dest="batch_only", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--_grad-only", dest="grad_only", default="", help=argparse.SUPPRESS)
-    ap.add_argument("--only", choices=["all", "gradients"], default="all", help="run only one section")
+    ap.add_argument("--only", choices=["all", "gradients", "sweeps"], default="all", help="run only one section")
     args = ap.parse_args()
     n_batch = 64 if args.quick else 1024
     repeats = 2 if args.quick else 5
 
     if args.from_json:
         data = json.loads(Path(args.from_json).read_text())
-        text = render(data["single"], data["batches"], data["meta"], data.get("gradients"))
+        text = render(data["single"], data["batches"], data["meta"], data.get("gradients"), data.get("sweeps"))
         from qcar_jax.io import write_text
 
         write_text(Path(args.out), text)
@@ -382,12 +458,17 @@ def main() -> int:
         mode, n, rep = args.grad_only.split(":")
         print(json.dumps(gradient_case(mode, int(n), int(rep))))
         return 0
-    if args.only == "gradients":
+    if args.only in ("gradients", "sweeps"):
         prev = json.loads(Path(args.out).with_suffix(".json").read_text())
-        print("gradients ...", flush=True)
-        prev["gradients"] = gradients(args.quick, repeats)
-        prev["meta"]["gradients_date"] = time.strftime("%Y-%m-%d")
-        text = render(prev["single"], prev["batches"], prev["meta"], prev["gradients"])
+        print(f"{args.only} ...", flush=True)
+        if args.only == "gradients":
+            prev["gradients"] = gradients(args.quick, repeats)
+        else:
+            import qcar_jax  # noqa: F401
+
+            prev["sweeps"] = sweep_speed(args.quick)
+        prev["meta"][f"{args.only}_date"] = time.strftime("%Y-%m-%d")
+        text = render(prev["single"], prev["batches"], prev["meta"], prev.get("gradients"), prev.get("sweeps"))
         from qcar_jax.io import write_text
 
         write_text(Path(args.out), text)
@@ -416,14 +497,16 @@ def main() -> int:
         print(json.dumps(batches[-1], indent=1))
     print("gradients ...", flush=True)
     grads = gradients(args.quick, repeats)
+    print("sweeps ...", flush=True)
+    sweeps = sweep_speed(args.quick)
     meta = {"date": time.strftime("%Y-%m-%d"), "cpu": _cpu(), "versions": _versions()}
-    text = render(single, batches, meta, grads)
+    text = render(single, batches, meta, grads, sweeps)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     from qcar_jax.io import write_text
 
     write_text(out, text)
-    data = {"single": single, "batches": batches, "meta": meta, "gradients": grads}
+    data = {"single": single, "batches": batches, "meta": meta, "gradients": grads, "sweeps": sweeps}
     write_text(out.with_suffix(".json"), json.dumps(data, indent=1))
     print(text)
     return 0

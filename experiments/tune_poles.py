@@ -59,14 +59,18 @@ COLUMNS = [
 ]
 
 
-def simulated_mass_range(poles: q.Poles, scheme: str, step: float = 2.0, lo: float = 50.0, hi: float = 700.0):
-    """The contiguous ms interval around nominal over which 15-s paper-road rollouts stay bounded."""
+def simulated_mass_range(
+    poles: q.Poles, scheme: str, step: float = 2.0, lo: float = 50.0, hi: float = 700.0, T: float = 60.0
+):
+    """The contiguous ms interval around nominal over which 60-s rollouts (the paper road's
+    bump and dip, then 45 s of the paper road's sines) stay bounded: long enough that an
+    instability growing at 0.25 /s leaves the bounds."""
     car = q.QuarterCar.paper()
     grid = np.arange(lo, hi + step / 2, step)
     road = q.roads.paper()
 
     def one(ms):
-        return q.simulate(car.replace(ms=ms), poles, road, scheme=scheme, T=15.0, nominal=car).stable
+        return q.simulate(car.replace(ms=ms), poles, road, scheme=scheme, T=T, nominal=car).stable
 
     stable = np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(grid)))
     i0 = int(np.argmin(np.abs(grid - car.ms)))
@@ -130,7 +134,7 @@ def main() -> int:
     lines.append("Produced by `python experiments/tune_poles.py`; validation sets and costs as in each run's")
     lines.append("`summary.md` (means over non-diverged scenarios; objective and penalties over all).")
     lines.append("Stable mass range: the interval of sprung masses around 216.75 kg over which the loop linearised")
-    lines.append("at rest is stable (4001-point scan), and over which 15-s paper-road rollouts stay bounded")
+    lines.append("at rest is stable (4001-point scan), and over which 60-s paper-road rollouts stay bounded")
     lines.append("(2 kg grid, 50-700 kg); the controller always assumes 216.75 kg.")
     lines.append("")
     for cfg_name in ("tune", "tune_robust"):

@@ -70,10 +70,14 @@ def _tune(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    if args.distributed:  # multi-host: one process per host, coordinator from the environment
+    if args.distributed:  # multi-host: the same command on every host
         import jax
 
-        jax.distributed.initialize()
+        kw = {}
+        if args.coordinator:
+            kw = dict(coordinator_address=args.coordinator, num_processes=args.num_processes)
+            kw["process_id"] = args.process_id
+        jax.distributed.initialize(**kw)  # no arguments: detected from Slurm, Open MPI or a TPU pod
     from .sweep import load_sweep_config, run_sweep
 
     cfg = load_sweep_config(args.config)
@@ -113,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--resume", action="store_true", help="skip the chunks already in --out")
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first (multi-host)")
+    w.add_argument("--coordinator", default=None, help="with --distributed: host:port of process 0")
+    w.add_argument("--num-processes", type=int, default=None, help="with --coordinator: number of processes")
+    w.add_argument("--process-id", type=int, default=None, help="with --coordinator: this process's index")
     w.set_defaults(func=_sweep)
     return p
 

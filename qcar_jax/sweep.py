@@ -96,7 +96,9 @@ class SweepConfig:
     t_start: float
     rattle_space: float
     force_limit: float
-    perturb: tuple[tuple[str, Distribution], ...]  # montecarlo: plant fields
+    perturb: tuple[
+        tuple[str, Distribution], ...
+    ]  # montecarlo: ("car.ms", dist), ("nominal.kt", ...), ("poles.wo", ...)
     grid: tuple[tuple[str, tuple[float, ...]], ...]  # grid: ("car.ms", values), up to two axes
     roads: tuple[RoadSpec, ...]
     designs: tuple[Design, ...]
@@ -167,18 +169,24 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         if not isinstance(pt, dict) or not pt:
             raise ValueError("sweep.perturb: montecarlo needs at least one field = {dist = ...}")
         for name, t in pt.items():
-            if name not in CAR_FIELDS:
-                raise ValueError(f"sweep.perturb.{name}: unknown car field (allowed: {', '.join(CAR_FIELDS)})")
+            table_name, _, field = name.rpartition(".")
+            table_name = table_name or "car"
+            allowed = POLE_NAMES if table_name == "poles" else CAR_FIELDS
+            if table_name not in ("car", "nominal", "poles") or field not in allowed:
+                raise ValueError(
+                    f"sweep.perturb.{name}: unknown field (allowed: a car field {', '.join(CAR_FIELDS)}, "
+                    "or nominal.<car field>, or poles.<pole>)"
+                )
             d = Distribution.parse(f"sweep.perturb.{name}", t)
             lo, _ = d.support()
-            positive = name in ("ms", "mu", "ks", "kt")
+            positive = field in ("ms", "mu", "ks", "kt") or table_name == "poles"
             if lo < 0 or (positive and lo <= 0):
                 raise ValueError(
                     f"sweep.perturb.{name}: the distribution reaches {lo:g}; {name} must stay "
                     + ("positive" if positive else "non-negative")
                     + " (use uniform, truncnormal or lognormal)"
                 )
-            perturb.append((name, d))
+            perturb.append((f"{table_name}.{field}", d))
     else:
         if "perturb" in sw:
             raise ValueError("sweep.perturb: only for kind = 'montecarlo' (use sweep.grid for grids)")
@@ -348,7 +356,7 @@ def scenario_table(cfg: SweepConfig) -> dict[str, np.ndarray]:
     if cfg.kind == "montecarlo":
         keys = jax.random.split(jax.random.PRNGKey(cfg.seed), len(cfg.perturb))
         for (name, dist), k in zip(cfg.perturb, keys, strict=True):
-            out[f"car.{name}"] = dist.sample(k, cfg.n)
+            out[name] = dist.sample(k, cfg.n)
     else:
         mesh = np.meshgrid(*[np.asarray(v) for _, v in cfg.grid], indexing="ij")
         for (axis, _), g in zip(cfg.grid, mesh, strict=True):
@@ -416,6 +424,21 @@ def _hash(raw: dict) -> str:
     return hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def _put(x: Any, sharding: NamedSharding) -> jax.Array:
+    """A global array sharded along the batch axis; every process holds the same ``x``
+    (scenarios are generated deterministically), so each takes its own shards from it."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+
+def _gather(res: dict[str, jax.Array]) -> dict[str, np.ndarray]:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        res = multihost_utils.process_allgather(res, tiled=True)
+    return {k: np.asarray(v) for k, v in res.items()}
+
+
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     with os.fdopen(fd, "wb") as f:
@@ -475,7 +498,7 @@ def run_sweep(
         valid = idx < cfg.n
         idx_c = np.minimum(idx, cfg.n - 1)  # pad the last chunk by repeating the last scenario
         car_d, nom_d, pol_d = _field_arrays(cfg, table, idx_c)
-        put = partial(jax.device_put, device=shard)
+        put = partial(_put, sharding=shard)
         cars = _as_car({k: put(jnp.asarray(v)) for k, v in car_d.items()})
         noms = _as_car({k: put(jnp.asarray(v)) for k, v in nom_d.items()})
         arrays: dict[str, np.ndarray] = {"index": idx[valid]}
@@ -495,12 +518,14 @@ def run_sweep(
                     rattle=cfg.rattle_space,
                     force=cfg.force_limit,
                 )
+                res = _gather(res)
                 for k in RECORDED:
-                    arrays[f"{road.name}|{des.key}|{k}"] = np.asarray(res[k])[valid]
+                    arrays[f"{road.name}|{des.key}|{k}"] = res[k][valid]
                 simulated += chunk
                 if bar is not None:
                     bar.update(chunk)
-        _save_npz(out / "chunks" / f"chunk_{c:05d}.npz", arrays)
+        if jax.process_index() == 0:  # multi-host: every process computes its shards, one writes
+            _save_npz(out / "chunks" / f"chunk_{c:05d}.npz", arrays)
         if stop_after_chunks is not None and count + 1 >= stop_after_chunks:
             if bar is not None:
                 bar.close()
@@ -600,7 +625,7 @@ def summary_markdown(cfg: SweepConfig, summary: dict[str, Any]) -> str:
     L = [f"# Sweep summary ({cfg.kind}, {summary['completed']} of {cfg.n} scenarios)", ""]
     if cfg.kind == "montecarlo":
         L.append(
-            "Plant: "
+            "Drawn: "
             + ", ".join(f"{n} ~ {d.kind}({', '.join(f'{k}={v:g}' for k, v in d.params)})" for n, d in cfg.perturb)
         )
     else:

@@ -9,8 +9,9 @@ computes the passive car's costs on it (the normaliser), the mean objective
 mode through the checkpointed rollout), and proposes an optax update. The
 update is then tried on the same batch: it is **rejected** (never applied,
 reported in ``history.csv``) if the loss or the gradient is not finite, or if
-the trial poles make more rollouts of the batch diverge than the current
-ones do; after a rejection the step is halved (and grows back by 2x per
+the trial poles make more scenarios of the batch unstable (rollout diverged,
+or linearised loop unstable: a slow instability can stay in bounds for the
+whole horizon) than the current ones do; after a rejection the step is halved (and grows back by 2x per
 accepted step, up to 1). A fixed validation set is evaluated every
 ``validate_every`` steps; the poles best on it are kept.
 
@@ -415,6 +416,13 @@ def _summaries(out: dict) -> dict[str, float]:
     return row
 
 
+def _n_unstable(out: dict) -> int:
+    """Scenarios whose rollout diverged or whose linearised loop is unstable (a slow
+    instability may stay inside the bounds for the whole horizon)."""
+    bad = (np.asarray(out["costs"]["stable"]) < 0.5) | (np.asarray(out["alpha"]) >= 0)
+    return int(np.sum(bad))
+
+
 class Tuner:
     """The jitted pieces of a tuning run for one config (shapes fixed: no retracing)."""
 
@@ -616,10 +624,9 @@ def run_tune(
         else:
             trial, new_state = tuner._update(theta, g, opt_state, st["step_scale"])
             t_loss, t_out = tuner.value(trial, batch, passive)
-            t_div = int(np.sum(np.asarray(t_out["costs"]["stable"]) < 0.5))
             if not np.isfinite(float(t_loss)) or not np.all(np.isfinite(np.asarray(trial))):
                 reason = "non-finite"
-            elif t_div > row["diverged"]:
+            elif _n_unstable(t_out) > _n_unstable(outb):
                 reason = "unstable"
         row["step_scale"] = st["step_scale"]
         if reason:

@@ -1,6 +1,7 @@
 """Tuning: config validation, the gradient it follows, rejection of bad steps, resume."""
 
 import copy
+import dataclasses
 import csv
 import json
 import tomllib
@@ -162,12 +163,11 @@ def test_tuning_gradient_matches_finite_differences_at_paper_and_random_poles():
         candidates.append(q.Poles(**{k: float(np.exp(rng.uniform(np.log(a), np.log(b)))) for k, (a, b) in box.items()}))
     checked = 0
     for P in candidates:
-        # theta for these poles: rebuild the parameterisation around them (same bounds)
-        dd = copy.deepcopy(d)
-        dd["poles"] = {k: float(getattr(P, k)) for k in T.POLE_NAMES}
-        tu = T.Tuner(T.parse_tune_config(dd)) if P is not candidates[0] else tuner
-        theta = jnp.asarray(tu.params.theta0())
-        g, errs = _fd_check(tu, theta, batch, passive)
+        # theta of these poles under the same bounds (all poles free: one Tuner serves all)
+        init = tuple(float(getattr(P, k)) for k in T.POLE_NAMES)
+        theta = jnp.asarray(dataclasses.replace(tuner.params, init=init).theta0())
+        assert tuner.params.poles(theta).wc == pytest.approx(float(P.wc))
+        g, errs = _fd_check(tuner, theta, batch, passive)
         if errs is None:
             continue  # diverging, or stability term active: the gradient must still be finite (checked above)
         assert max(errs) <= 1e-3, (P, errs)
