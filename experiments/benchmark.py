@@ -270,7 +270,7 @@ def render_gradients(grads: list[dict]) -> list[str]:
     return L
 
 
-def sweep_speed(quick: bool) -> list[dict]:
+def sweep_speed(quick: bool, devices: int = 1) -> list[dict]:
     """Monte Carlo sweeps (qcar_jax.sweep): ms ~ U(150, 400), one ISO C road at 20 m/s, 15 s,
     one design (poles 4/0.7/80/3/80, model scheme; no passive reference run), costs of every rollout.
     10 000 rollouts at the default chunk size, then the scaling with the chunk size on 2048."""
@@ -298,6 +298,8 @@ def sweep_speed(quick: bool) -> list[dict]:
     if quick:
         cases = [(256, 64), (256, 128)]
     out = []
+    if devices > 1:
+        cases = cases[:1]
     for n, chunk in cases:
         d = json.loads(json.dumps(base))
         d["sweep"].update(n=n, chunk_size=chunk)
@@ -309,11 +311,26 @@ def sweep_speed(quick: bool) -> list[dict]:
             wall = time.perf_counter() - t0
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+        import jax
+
         row = {"n": n, "chunk": chunk, "wall_s": wall, "scenario_s_per_wall_s": n * 15.0 / wall}
+        row["devices"] = len(jax.devices())
         row["diverged_rate"] = summ["rows"][0]["diverged_rate"]
         print("   ", json.dumps(row), flush=True)
         out.append(row)
     return out
+
+
+def _sweep_devices(quick: bool, devices: int) -> list[dict]:
+    if devices < 2:
+        return []
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    cmd = [sys.executable, __file__, f"--_sweep-only={devices}"] + (["--quick"] if quick else [])
+    print(f"  sweep on {devices} host devices ...", flush=True)
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    rows = json.loads(res.stdout.strip().splitlines()[-1])
+    print("   ", json.dumps(rows), flush=True)
+    return rows
 
 
 def render_sweeps(rows: list[dict]) -> list[str]:
@@ -328,18 +345,27 @@ def render_sweeps(rows: list[dict]) -> list[str]:
         "wall time of the whole call (compilation of the chunk function, about 3 s, included), chunks written to disk."
     )
     L.append("")
-    L.append("| rollouts | chunk size | wall [s] | simulated s per wall s | diverged |")
-    L.append("|---|---|---|---|---|")
+    L.append("| host devices | rollouts | chunk size | wall [s] | simulated s per wall s | diverged |")
+    L.append("|---|---|---|---|---|---|")
     for r in rows:
         L.append(
-            f"| {r['n']} | {r['chunk']} | {r['wall_s']:.1f} | {r['scenario_s_per_wall_s']:.0f} | "
-            f"{100 * r['diverged_rate']:.1f} % |"
+            f"| {r.get('devices', 1)} | {r['n']} | {r['chunk']} | {r['wall_s']:.1f} | "
+            f"{r['scenario_s_per_wall_s']:.0f} | {100 * r['diverged_rate']:.1f} % |"
         )
-    big = [r for r in rows if r["n"] >= 10_000]
+    big = sorted((r for r in rows if r["n"] >= 10_000), key=lambda r: r["wall_s"])
     if big:
         verdict = "met" if big[0]["wall_s"] < 60 else "NOT met"
         L.append("")
-        L.append(f"- 10 000 15-s Monte Carlo rollouts in under 60 s: **{verdict}** ({big[0]['wall_s']:.1f} s).")
+        L.append(
+            f"- 10 000 15-s Monte Carlo rollouts in under 60 s: **{verdict}** ({big[0]['wall_s']:.1f} s with "
+            f"{big[0].get('devices', 1)} host device(s); "
+            + ", ".join(f"{r['wall_s']:.1f} s with {r.get('devices', 1)}" for r in big[1:])
+            + ")."
+        )
+        L.append(
+            "  On a CPU, one JAX device per core (`XLA_FLAGS=--xla_force_host_platform_device_count=2` here) lets the"
+        )
+        L.append("  sweep shard each chunk over the cores; with one device XLA runs the scan on about one core.")
     L.append("")
     return L
 
@@ -441,6 +467,7 @@ def main() -> int:
     ap.add_argument("--from-json", default=None, help="only re-render the Markdown from a saved benchmarks.json")
     ap.add_argument("--_batch-only", dest="batch_only", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--_grad-only", dest="grad_only", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--_sweep-only", dest="sweep_only", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--only", choices=["all", "gradients", "sweeps"], default="all", help="run only one section")
     args = ap.parse_args()
     n_batch = 64 if args.quick else 1024
@@ -454,6 +481,11 @@ def main() -> int:
         write_text(Path(args.out), text)
         print(text)
         return 0
+    if args.sweep_only:
+        import qcar_jax  # noqa: F401
+
+        print(json.dumps(sweep_speed(args.quick, devices=args.sweep_only)))
+        return 0
     if args.grad_only:
         mode, n, rep = args.grad_only.split(":")
         print(json.dumps(gradient_case(mode, int(n), int(rep))))
@@ -466,7 +498,7 @@ def main() -> int:
         else:
             import qcar_jax  # noqa: F401
 
-            prev["sweeps"] = sweep_speed(args.quick)
+            prev["sweeps"] = sweep_speed(args.quick) + _sweep_devices(args.quick, args.devices)
         prev["meta"][f"{args.only}_date"] = time.strftime("%Y-%m-%d")
         text = render(prev["single"], prev["batches"], prev["meta"], prev.get("gradients"), prev.get("sweeps"))
         from qcar_jax.io import write_text
@@ -498,7 +530,7 @@ def main() -> int:
     print("gradients ...", flush=True)
     grads = gradients(args.quick, repeats)
     print("sweeps ...", flush=True)
-    sweeps = sweep_speed(args.quick)
+    sweeps = sweep_speed(args.quick) + _sweep_devices(args.quick, args.devices)
     meta = {"date": time.strftime("%Y-%m-%d"), "cpu": _cpu(), "versions": _versions()}
     text = render(single, batches, meta, grads, sweeps)
     out = Path(args.out)

@@ -15,13 +15,17 @@ one number. Writes each run directory, and the headline figure and table to
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import tomllib
 from pathlib import Path
 
-from qcar_jax.io import write_text
-from qcar_jax.sweep import parse_sweep_config, run_sweep
+# One JAX device per core, before JAX starts: the sweep shards each chunk over them.
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+
+from qcar_jax.io import write_text  # noqa: E402
+from qcar_jax.sweep import parse_sweep_config, run_sweep  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -23,6 +23,7 @@ Each tuning run takes a few minutes on a 2-core CPU (``docs/benchmarks.md``).
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import time
@@ -35,10 +36,24 @@ import numpy as np
 import qcar_jax as q
 from qcar_jax.io import provenance, write_json, write_text
 from qcar_jax.stability import stable_mass_range
-from qcar_jax.tune import POLE_NAMES, load_tune_config, run_tune
+from qcar_jax.tune import POLE_NAMES, Tuner, load_tune_config, run_tune
+from qcar_jax.tune_report import validation_table
 
 REPO = Path(__file__).resolve().parents[1]
+_PAPER = {k: float(getattr(q.Poles.paper(), k)) for k in ("wc", "zc", "wo", "zo", "po")}
 RUNS = [("tune", "model"), ("tune", "lumped"), ("tune_robust", "model"), ("tune_robust", "lumped")]
+# The lumped scheme cannot be stabilised above ~300 kg by any poles in the tuning box (a random
+# search of 4000 pole sets found 302 kg as the best upper end, every one unstable somewhere in
+# 150-400 kg), and drawing masses it cannot stabilise drives the tuner to poles that are slightly
+# unstable everywhere. Started from the paper's poles, its tuning on 150-290 kg also ended
+# unstable everywhere (against the box edge, wo ~ po ~ 30); so it starts from the pole set of that
+# random search with the widest stable range (100-302 kg) and draws ms from 150-290 kg.
+OVERRIDES = {
+    ("tune_robust", "lumped"): {
+        "scenarios.perturb": {"ms": {"dist": "uniform", "low": 150.0, "high": 290.0}},
+        "poles": {"wc": 15.0, "zc": 0.382, "wo": 30.73, "zo": 14.37, "po": 43.70},
+    }
+}
 COLUMNS = [
     ("objective", "objective", "{:.3g}"),
     ("ratio_wk_rms_acc", "Wk comfort / passive", "{:.3f}"),
@@ -92,17 +107,27 @@ def main() -> int:
     ap.add_argument("--resume", action="store_true", help="continue runs that have a checkpoint")
     ap.add_argument("--tuned-json", default=str(REPO / "configs" / "tuned_poles.json"))
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--runs", nargs="*", default=None, help="re-run only these (tune_robust_lumped ...), keep others")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    results, tuned, timings = {}, {}, {}
+    results, tuned, timings, cfgs, overs = {}, {}, {}, {}, {}
     for cfg_name, scheme in RUNS:
-        over = {"tuning.scheme": scheme}
+        run_dir = out / f"{cfg_name}_{scheme}"
+        key = scheme if cfg_name == "tune" else f"{scheme}_robust"
+        if args.runs is not None and f"{cfg_name}_{scheme}" not in args.runs:
+            prev = json.loads((run_dir / "summary.json").read_text())  # keep an earlier run
+            results[key], tuned[key] = prev, prev["best_poles"]
+            timings[f"{cfg_name}_{scheme}"] = prev.get("wall_s", float("nan"))
+            cfgs[key], overs[key] = cfg_name, {"tuning.scheme": scheme, **OVERRIDES.get((cfg_name, scheme), {})}
+            print(f"== {cfg_name} / {scheme}: kept {run_dir}", flush=True)
+            continue
+        over = {"tuning.scheme": scheme, **OVERRIDES.get((cfg_name, scheme), {})}
+        cfgs[key], overs[key] = cfg_name, over
         if args.steps is not None:
             over["tuning.steps"] = args.steps
         cfg = load_tune_config(REPO / "configs" / f"{cfg_name}.toml", over)
-        run_dir = out / f"{cfg_name}_{scheme}"
         resume = args.resume and (run_dir / "checkpoint.npz").is_file()
         if not resume and run_dir.exists():
             shutil.rmtree(run_dir)
@@ -110,7 +135,6 @@ def main() -> int:
         t0 = time.perf_counter()
         r = run_tune(cfg, run_dir, resume=resume, progress=not args.quiet)
         timings[f"{cfg_name}_{scheme}"] = time.perf_counter() - t0
-        key = scheme if cfg_name == "tune" else f"{scheme}_robust"
         tuned[key] = r["best_poles"]
         results[key] = r
         print(f"   {timings[f'{cfg_name}_{scheme}']:.0f} s; best poles {r['best_poles']}", flush=True)
@@ -123,7 +147,20 @@ def main() -> int:
     ranges = {}
     for key, r in results.items():
         scheme = r["scheme"]
-        for label, pd in (("paper", r["initial_poles"]), ("tuned", r["best_poles"])):
+        rows = [("paper", "paper", r["initial_poles"])]
+        if r["initial_poles"] != _PAPER:  # tuning started elsewhere: score the paper's poles too
+            cfg = load_tune_config(REPO / "configs" / f"{cfgs[key]}.toml", overs[key])
+            tu = Tuner(cfg)
+            vb, vp = tu.validation_batch()
+            row = validation_table(cfg, q.Poles.paper(), vb, vp)
+            row.pop("_per_scenario")
+            r["validation"]["paper"] = row
+            rows = [("paper", "paper", _PAPER), ("start", "initial", r["initial_poles"])]
+        else:
+            r["validation"]["paper"] = r["validation"]["initial"]
+        rows.append(("tuned", "tuned", r["best_poles"]))
+        r["table_rows"] = rows
+        for label, _, pd in rows:
             P = q.Poles(**pd)
             lin = stable_mass_range(car, car, P, scheme)
             sim = simulated_mass_range(P, scheme)
@@ -147,10 +184,7 @@ def main() -> int:
         for scheme in ("model", "lumped"):
             key = scheme if cfg_name == "tune" else f"{scheme}_robust"
             r = results[key]
-            for label, vkey, pd in (
-                ("paper", "initial", r["initial_poles"]),
-                ("tuned", "tuned", r["best_poles"]),
-            ):
+            for label, vkey, pd in r["table_rows"]:
                 v = r["validation"][vkey]
                 rg = ranges[f"{key}/{label}"]
                 cells = [scheme, label] + [f"{pd[k]:.4g}" for k in POLE_NAMES]
@@ -167,9 +201,11 @@ def main() -> int:
             key = scheme if cfg_name == "tune" else f"{scheme}_robust"
             r = results[key]
             lines.append("")
+            gain = 1 - r["validation"]["tuned"]["objective"] / r["validation"]["paper"]["objective"]
             lines.append(
-                f"{scheme}: validation objective {r['validation']['initial']['objective']:.4g} (paper) -> "
-                f"{r['validation']['tuned']['objective']:.4g} (tuned), {100 * r['improvement']:.1f} % lower; "
+                f"{scheme}: validation objective {r['validation']['paper']['objective']:.4g} (paper) -> "
+                f"{r['validation']['tuned']['objective']:.4g} (tuned), "
+                f"{100 * gain:.1f} % lower; "
                 f"{r['rejected']['non-finite']} non-finite and {r['rejected']['unstable']} destabilising steps "
                 "rejected; "
                 f"tuning took {timings[f'{cfg_name}_{scheme}']:.0f} s."

@@ -24,6 +24,7 @@ much of the fragility comes from that one number.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -401,13 +402,30 @@ def _road_chunk(indices: jax.Array, *, road: RoadSpec, T: float, dt: float) -> j
     return jax.vmap(one)(indices)
 
 
-@partial(jax.jit, static_argnames=("scheme", "dt", "m", "t_start", "rattle", "force"))
+@functools.lru_cache(maxsize=32)
+def _sharded_evaluate(mesh: Mesh, scheme: str, dt: float, m: int, t_start: float, rattle: float, force: float):
+    """``_evaluate`` as one jitted ``shard_map`` over the batch axis: every device runs the
+    vmapped rollouts of its own slice, with no cross-device communication (letting the
+    partitioner shard it instead inserted collectives around the eigenvalue custom call,
+    which deadlocked XLA's CPU devices). The spectral abscissa is computed apart
+    (:func:`_alpha`): LAPACK's eigenvalue routine deadlocked when two host CPU devices
+    called it at once."""
+    spec = PartitionSpec("batch")
+    fn = partial(_evaluate, scheme=scheme, dt=dt, m=m, t_start=t_start, rattle=rattle, force=force)
+    sharded = jax.shard_map(fn, mesh=mesh, in_specs=(spec, spec, spec, spec), out_specs=spec, check_vma=False)
+    return jax.jit(sharded)
+
+
+@partial(jax.jit, static_argnames=("scheme", "m"))
+def _alpha(cars, noms, poles, *, scheme, m):
+    return jax.vmap(lambda c, n, p: closed_loop_abscissa(c, n, p, scheme, m))(cars, noms, poles)
+
+
 def _evaluate(cars, noms, poles, zr, *, scheme, dt, m, t_start, rattle, force):
     def one(car, nom, p, z):
         road = SampledRoad(t=jnp.arange(z.shape[-1]) * dt, zr=z, spacing=dt, start=0.0)
         tr = _simulate(car, nom, p, road, scheme=scheme, n_save=z.shape[-1] - 1, n_sub=1, h=dt, m=m)
         c = all_costs(tr, car, t_start)
-        c["alpha"] = closed_loop_abscissa(car, nom, p, scheme, m)
         c["over_force"] = (c["peak_force"] > force).astype(jnp.float64)
         c["over_rattle"] = (c["peak_travel"] > rattle).astype(jnp.float64)
         c["lifts_off"] = (c["lift_off"] > 0).astype(jnp.float64)
@@ -506,19 +524,12 @@ def run_sweep(
             zr = put(_road_chunk(jnp.asarray(idx_c), road=road, T=cfg.T, dt=cfg.dt))
             for des in cfg.designs:
                 poles = _as_poles(dict(des.poles), {k: put(jnp.asarray(v)) for k, v in pol_d.items()}, chunk)
-                res = _evaluate(
-                    cars,
-                    noms,
-                    poles,
-                    zr,
-                    scheme=des.scheme,
-                    dt=cfg.dt,
-                    m=cfg.m,
-                    t_start=cfg.t_start,
-                    rattle=cfg.rattle_space,
-                    force=cfg.force_limit,
+                f = _sharded_evaluate(mesh, des.scheme, cfg.dt, cfg.m, cfg.t_start, cfg.rattle_space, cfg.force_limit)
+                res = _gather(f(cars, noms, poles, zr))
+                host_poles = _as_poles(dict(des.poles), {k: jnp.asarray(v) for k, v in pol_d.items()}, chunk)
+                res["alpha"] = np.asarray(
+                    _alpha(_as_car(car_d), _as_car(nom_d), host_poles, scheme=des.scheme, m=cfg.m)
                 )
-                res = _gather(res)
                 for k in RECORDED:
                     arrays[f"{road.name}|{des.key}|{k}"] = res[k][valid]
                 simulated += chunk

@@ -580,6 +580,7 @@ def run_tune(
             },
         )
 
+    t_call = time.perf_counter()
     tuner = Tuner(cfg)
     theta0 = jnp.asarray(tuner.params.theta0())
     val_batch, val_passive = tuner.validation_batch()
@@ -678,6 +679,7 @@ def run_tune(
         "initial_val_loss": init_val,
         "rejected": st["rejected"],
         "steps": cfg.steps,
+        "wall_s": time.perf_counter() - t_call,  # this call (a resumed run: since the resume)
     }
     write_json(
         out / "best_poles.json",
