@@ -35,7 +35,7 @@ import numpy as np
 
 import qcar_jax as q
 from qcar_jax.io import provenance, write_json, write_text
-from qcar_jax.stability import stable_mass_range
+from qcar_jax.stability import contiguous_interval, stable_mass_range
 from qcar_jax.tune import POLE_NAMES, Tuner, load_tune_config, run_tune
 from qcar_jax.tune_report import validation_table
 
@@ -88,16 +88,7 @@ def simulated_mass_range(
         return q.simulate(car.replace(ms=ms), poles, road, scheme=scheme, T=T, nominal=car).stable
 
     stable = np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(grid)))
-    i0 = int(np.argmin(np.abs(grid - car.ms)))
-    if not stable[i0]:
-        return float("nan"), float("nan"), stable.mean()
-    a = i0
-    while a > 0 and stable[a - 1]:
-        a -= 1
-    b = i0
-    while b < len(grid) - 1 and stable[b + 1]:
-        b += 1
-    return float(grid[a]), float(grid[b]), float(stable.mean())
+    return (*contiguous_interval(grid, stable, car.ms), float(stable.mean()))
 
 
 def main() -> int:

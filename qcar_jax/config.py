@@ -84,18 +84,28 @@ def _number(table: dict[str, Any], key: str, where: str) -> float:
     return float(v)
 
 
-def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
-    """Validate a parsed TOML dictionary into a :class:`RunConfig`."""
-    _check_keys(data, "config", _TOP, _TOP_OPTIONAL)
+def parse_cars(data: dict[str, Any]) -> tuple[QuarterCar, QuarterCar]:
+    """``[car]`` (every field) and the optional ``[nominal]`` (any subset; the rest from ``[car]``)."""
     car_t = data["car"]
     _check_keys(car_t, "car", set(_CAR_FIELDS), set())
     car = QuarterCar(**{k: _number(car_t, k, "car") for k in _CAR_FIELDS})
     nom_t = data.get("nominal", {})
     _check_keys(nom_t, "nominal", set(), set(_CAR_FIELDS))
     nominal = car.replace(**{k: _number(nom_t, k, "nominal") for k in nom_t}) if nom_t else car
-    pol_t = data["poles"]
-    _check_keys(pol_t, "poles", set(_POLE_FIELDS), set())
-    poles = Poles(**{k: _number(pol_t, k, "poles") for k in _POLE_FIELDS})
+    return car, nominal
+
+
+def parse_poles(pol_t: dict[str, Any], where: str = "poles") -> Poles:
+    """A table of the five poles, every one required."""
+    _check_keys(pol_t, where, set(_POLE_FIELDS), set())
+    return Poles(**{k: _number(pol_t, k, where) for k in _POLE_FIELDS})
+
+
+def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
+    """Validate a parsed TOML dictionary into a :class:`RunConfig`."""
+    _check_keys(data, "config", _TOP, _TOP_OPTIONAL)
+    car, nominal = parse_cars(data)
+    poles = parse_poles(data["poles"])
 
     road_t = data["road"]
     if not isinstance(road_t, dict) or "kind" not in road_t:

@@ -32,6 +32,7 @@ __all__ = [
     "closed_loop_eigenvalues",
     "abscissa_over_mass",
     "stable_mass_range",
+    "contiguous_interval",
 ]
 
 
@@ -112,14 +113,21 @@ def stable_mass_range(
     grid = ms0 * np.geomspace(factors[0], factors[1], n)
     grid = np.sort(np.append(grid, ms0))
     alpha = np.asarray(abscissa_over_mass(plant, nominal, poles, scheme, grid, m))
-    i0 = int(np.searchsorted(grid, ms0))
-    stable = alpha < 0
-    if not stable[i0]:
+    return contiguous_interval(grid, alpha < 0, ms0)
+
+
+def contiguous_interval(grid, ok, x0: float) -> tuple[float, float]:
+    """The run of ``ok`` around the grid point nearest ``x0``: (first, last) grid values, nan if not ok there."""
+    import numpy as np
+
+    grid, ok = np.asarray(grid), np.asarray(ok, dtype=bool)
+    i0 = int(np.argmin(np.abs(grid - x0)))
+    if not ok[i0]:
         return float("nan"), float("nan")
     lo = i0
-    while lo > 0 and stable[lo - 1]:
+    while lo > 0 and ok[lo - 1]:
         lo -= 1
     hi = i0
-    while hi < len(grid) - 1 and stable[hi + 1]:
+    while hi < len(grid) - 1 and ok[hi + 1]:
         hi += 1
     return float(grid[lo]), float(grid[hi])

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .config import _check_keys, _number
+from .config import _check_keys, _number, parse_cars, parse_poles
 from .costs import COST_NAMES, all_costs
 from .io import provenance, write_json, write_text
 from .model import Poles, QuarterCar
@@ -117,12 +117,7 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
     """Validate a parsed TOML dictionary (errors name the key and the allowed values)."""
     base_dir = Path(base_dir)
     _check_keys(data, "config", {"car", "sweep", "roads", "designs"}, {"nominal", "meta"})
-    car_t = data["car"]
-    _check_keys(car_t, "car", set(CAR_FIELDS), set())
-    car = QuarterCar(**{k: _number(car_t, k, "car") for k in CAR_FIELDS})
-    nom_t = data.get("nominal", {})
-    _check_keys(nom_t, "nominal", set(), set(CAR_FIELDS))
-    nominal = car.replace(**{k: _number(nom_t, k, "nominal") for k in nom_t}) if nom_t else car
+    car, nominal = parse_cars(data)
 
     sw = data["sweep"]
     _check_keys(sw, "sweep", {"kind", "seed"}, (_SWEEP_KEYS - {"kind", "seed"}) | {"perturb", "grid"})
@@ -263,10 +258,8 @@ def _design_poles(where: str, spec: Any, scheme: str, tuned: dict) -> dict[str, 
             )
         return {k: float(tuned[key][k]) for k in POLE_NAMES}
     if isinstance(spec, dict):
-        _check_keys(spec, where, set(POLE_NAMES), set())
-        p = {k: _number(spec, k, where) for k in POLE_NAMES}
-        Poles(**p)  # validates
-        return p
+        p = parse_poles(spec, where)
+        return {k: float(getattr(p, k)) for k in POLE_NAMES}
     raise ValueError(f'{where} = {spec!r}: allowed "paper", "tuned", "tuned:robust" or a table of the five poles')
 
 

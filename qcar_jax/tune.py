@@ -45,7 +45,7 @@ import numpy as np
 import optax
 
 from .closed_loop import check_scheme
-from .config import _check_keys, _number
+from .config import _check_keys, _number, parse_cars, parse_poles
 from .costs import COST_NAMES, CostLimits
 from .evaluate import batch_objective, passive_costs
 from .io import provenance, write_json, write_text
@@ -167,15 +167,8 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         {"car", "poles", "tuning", "objective", "scenarios"},
         {"nominal", "meta", "optimizer", "validation"},
     )
-    car_t = data["car"]
-    _check_keys(car_t, "car", set(_CAR_FIELDS), set())
-    car = QuarterCar(**{k: _number(car_t, k, "car") for k in _CAR_FIELDS})
-    nom_t = data.get("nominal", {})
-    _check_keys(nom_t, "nominal", set(), set(_CAR_FIELDS))
-    nominal = car.replace(**{k: _number(nom_t, k, "nominal") for k in nom_t}) if nom_t else car
-    pol_t = data["poles"]
-    _check_keys(pol_t, "poles", set(POLE_NAMES), set())
-    poles = Poles(**{k: _number(pol_t, k, "poles") for k in POLE_NAMES})
+    car, nominal = parse_cars(data)
+    poles = parse_poles(data["poles"])
 
     tun = data["tuning"]
     _check_keys(
