@@ -634,11 +634,11 @@ def summary_markdown(cfg: SweepConfig, summary: dict[str, Any]) -> str:
         )
     else:
         L.append("Grid: " + ", ".join(f"{a} in [{min(v):g}, {max(v):g}] ({len(v)} values)" for a, v in cfg.grid))
-    L.append(
-        f"; the controller assumes ms = {float(cfg.nominal.ms):g} kg"
-        + (" (flat output with the plant's true mass)" if cfg.flat_mass == "true" else "")
-        + f". Costs from t = {cfg.t_start:g} s of {cfg.T:g} s, over the rollouts that stayed bounded."
-    )
+    L[-1] += (
+        "; the controller is given each plant's true ms (flat_mass = true)"
+        if cfg.flat_mass == "true"
+        else f"; the controller assumes ms = {float(cfg.nominal.ms):g} kg"
+    ) + f". Costs from t = {cfg.t_start:g} s of {cfg.T:g} s, over the rollouts that stayed bounded."
     L.append("")
     L.append(
         "| road | design | diverged | lin. unstable | > force limit | > rattle space | lifts off | "
