@@ -1,8 +1,8 @@
 """Tuning: config validation, the gradient it follows, rejection of bad steps, resume."""
 
 import copy
-import dataclasses
 import csv
+import dataclasses
 import json
 import tomllib
 from pathlib import Path
