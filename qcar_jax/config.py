@@ -154,16 +154,20 @@ def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
     return cfg
 
 
-def load_config(path: str | Path) -> RunConfig:
-    """Read and validate a TOML configuration file."""
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; a missing file or bad TOML is a ``ValueError`` naming the file."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"config: no such file {str(path)!r}")
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"config: {path}: not valid TOML ({e})") from None
-    return parse_config(data, base_dir=path.parent)
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Read and validate a TOML configuration file."""
+    return parse_config(read_toml(path), base_dir=Path(path).parent)
 
 
 def build_road(spec: dict[str, Any], T: float, base_dir: Path | str = ".") -> Any:

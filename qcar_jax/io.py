@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["atomic_dir", "save_trajectory", "provenance", "write_json", "write_text"]
+__all__ = ["atomic_dir", "save_trajectory", "provenance", "write_json", "write_text", "open_run_dir", "config_hash"]
 
 TRAJECTORY_COLUMNS = (
     "t",
@@ -131,3 +131,33 @@ def provenance(config: Any = None, seed: Any = None) -> dict[str, Any]:
         "config": config,
         "seed": seed,
     }
+
+
+def config_hash(raw: Any) -> str:
+    """A short stable hash of a parsed config (what ``--resume`` checks)."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def open_run_dir(out: Path, raw: Any, seed: Any, resume: bool, extra: dict[str, Any] | None = None) -> None:
+    """Prepare a resumable run directory (tuning, sweeps).
+
+    New run: ``out`` must be absent or empty; ``out/config.json`` (config, its hash,
+    provenance and ``extra``) is written atomically. ``resume``: ``out/config.json``
+    must have been written by the same config. Errors are ``ValueError`` naming ``out``.
+    """
+    out = Path(out)
+    h = config_hash(raw)
+    meta = out / "config.json"
+    if resume:
+        prev = json.loads(meta.read_text()).get("config_hash") if meta.is_file() else None
+        if prev != h:
+            raise ValueError(f"--resume: {out}/config.json was made by a different config (hash {prev} != {h})")
+        return
+    if out.exists() and any(out.iterdir()):
+        raise ValueError(
+            f"--out {str(out)!r}: exists and is not empty (use --resume to continue a run, or a new directory)"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(meta, {"config_hash": h, "config": raw, **(extra or {}), "provenance": provenance(raw, seed)})

@@ -18,6 +18,8 @@ inactive there (the usual case) contributes exactly nothing.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 
@@ -85,10 +87,13 @@ def abscissa_over_mass(
     plant: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, ms: jax.Array, m: int = 4
 ) -> jax.Array:
     """Spectral abscissa for each sprung mass in ``ms`` (the other plant fields from ``plant``)."""
-    ms = jnp.asarray(ms, dtype=jnp.float64)
-    return jax.jit(
-        jax.vmap(lambda x: closed_loop_abscissa(_with_ms(plant, x), nominal, poles, scheme, m)), static_argnums=()
-    )(ms)
+    return _abscissa_over_mass(plant, nominal, poles, jnp.asarray(ms, dtype=jnp.float64), scheme=scheme, m=m)
+
+
+@partial(jax.jit, static_argnames=("scheme", "m"))
+def _abscissa_over_mass(plant, nominal, poles, ms, *, scheme, m):
+    # compiled once per (scheme, m, grid shape), not on every call
+    return jax.vmap(lambda x: closed_loop_abscissa(_with_ms(plant, x), nominal, poles, scheme, m))(ms)
 
 
 def stable_mass_range(

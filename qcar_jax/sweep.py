@@ -25,13 +25,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import json
 import math
 import os
 import tempfile
 import time
-import tomllib
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -41,9 +39,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .config import _check_keys, _number, parse_cars, parse_poles
+from .config import _check_keys, _number, parse_cars, parse_poles, read_toml
 from .costs import COST_NAMES, all_costs
-from .io import provenance, write_json, write_text
+from .io import open_run_dir, write_json, write_text
 from .model import Poles, QuarterCar
 from .roads import ISO8608_CLASSES, SampledRoad, iso8608, paper
 from .scenarios import CAR_FIELDS, Distribution
@@ -326,14 +324,9 @@ def _road_spec(where: str, t: Any) -> RoadSpec:
 
 
 def load_sweep_config(path: str | Path) -> SweepConfig:
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"config: no such file {str(path)!r}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"config: {path}: not valid TOML ({e})") from None
-    return parse_sweep_config(data, base_dir=path.parent)  # designs.tuned_file is relative to the config
+    return parse_sweep_config(
+        read_toml(path), base_dir=Path(path).parent
+    )  # designs.tuned_file is relative to the config
 
 
 # ---------------------------------------------------------------------------
@@ -431,10 +424,6 @@ def _evaluate(cars, noms, poles, zr, *, scheme, dt, m, t_start, rattle, force):
 # The run
 
 
-def _hash(raw: dict) -> str:
-    return hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
 def _put(x: Any, sharding: NamedSharding) -> jax.Array:
     """A global array sharded along the batch axis; every process holds the same ``x``
     (scenarios are generated deterministically), so each takes its own shards from it."""
@@ -468,19 +457,8 @@ def run_sweep(
 ) -> dict[str, Any]:
     """Run (or resume) a sweep into ``out_dir``; returns the summary dictionary."""
     out = Path(out_dir)
-    chash = _hash(cfg.raw)
-    if resume:
-        meta = out / "config.json"
-        prev = json.loads(meta.read_text()).get("config_hash") if meta.is_file() else None
-        if prev != chash:
-            raise ValueError(f"--resume: {out} holds no sweep of this config (hash {prev} != {chash})")
-    elif out.exists() and any(out.iterdir()):
-        raise ValueError(f"--out {str(out)!r}: exists and is not empty (use --resume, or a new directory)")
-    (out / "chunks").mkdir(parents=True, exist_ok=True)
-    if not resume:
-        write_json(
-            out / "config.json", {"config_hash": chash, "config": cfg.raw, "provenance": provenance(cfg.raw, cfg.seed)}
-        )
+    open_run_dir(out, cfg.raw, cfg.seed, resume)
+    (out / "chunks").mkdir(exist_ok=True)
 
     table = scenario_table(cfg)
     _save_npz(out / "scenarios.npz", {k.replace(".", "__"): v for k, v in table.items()})

@@ -28,14 +28,12 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import io as _io
 import json
 import math
 import os
 import tempfile
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +43,10 @@ import numpy as np
 import optax
 
 from .closed_loop import check_scheme
-from .config import _check_keys, _number, parse_cars, parse_poles
+from .config import _check_keys, _number, parse_cars, parse_poles, read_toml
 from .costs import COST_NAMES, CostLimits
 from .evaluate import batch_objective, passive_costs
-from .io import provenance, write_json, write_text
+from .io import open_run_dir, write_json, write_text
 from .model import Poles, QuarterCar
 from .objective import PENALTIES, WEIGHTABLE, Objective
 from .scenarios import Batch, ScenarioSpec, draw
@@ -304,13 +302,7 @@ def _spec_table(t: dict[str, Any]) -> dict[str, Any]:
 
 def load_tune_config(path: str | Path, overrides: dict[str, Any] | None = None) -> TuneConfig:
     """Read and validate a tuning TOML file; ``overrides`` = {"table.key": value} applied first."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"config: no such file {str(path)!r}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"config: {path}: not valid TOML ({e})") from None
+    data = read_toml(path)
     for dotted, value in (overrides or {}).items():
         *heads, last = dotted.split(".")
         t = data
@@ -388,10 +380,6 @@ def resolved_config(cfg: TuneConfig) -> dict[str, Any]:
     d = conv(cfg)
     d.pop("raw")
     return d
-
-
-def _config_hash(raw: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def _summaries(out: dict) -> dict[str, float]:
@@ -546,32 +534,9 @@ def run_tune(
     """Run (or resume) a tuning run into ``out_dir``; returns the summary dictionary."""
     out = Path(out_dir)
     ckpt = out / "checkpoint.npz"
-    chash = _config_hash(cfg.raw)
-    if resume:
-        if not ckpt.is_file():
-            raise ValueError(f"--resume: no checkpoint in {str(out)!r} (start without --resume)")
-        prev = (
-            json.loads((out / "config.json").read_text()).get("config_hash")
-            if (out / "config.json").is_file()
-            else None
-        )
-        if prev != chash:
-            raise ValueError(f"--resume: {out}/config.json was made by a different config (hash {prev} != {chash})")
-    elif out.exists() and any(out.iterdir()):
-        raise ValueError(
-            f"--out {str(out)!r}: exists and is not empty (use --resume to continue a run, or a new directory)"
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    if not resume:
-        write_json(
-            out / "config.json",
-            {
-                "config_hash": chash,
-                "config": cfg.raw,
-                "resolved": resolved_config(cfg),
-                "provenance": provenance(cfg.raw, cfg.seed),
-            },
-        )
+    if resume and not ckpt.is_file():
+        raise ValueError(f"--resume: no checkpoint in {str(out)!r} (start without --resume)")
+    open_run_dir(out, cfg.raw, cfg.seed, resume, extra={"resolved": resolved_config(cfg)})
 
     t_call = time.perf_counter()
     tuner = Tuner(cfg)
