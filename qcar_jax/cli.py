@@ -1,4 +1,4 @@
-"""Command line: ``qcar-jax reproduce | simulate | tune | sweep``.
+"""Command line: ``qcar-jax reproduce | simulate | tune | sweep | bench``.
 
 Errors in the input print one line ``qcar-jax: error: ...`` and exit with
 status 2; nothing is left behind in the output directory.
@@ -88,6 +88,12 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(args: argparse.Namespace) -> int:
+    from .bench.harness import bench
+
+    return bench(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qcar-jax", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -121,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--num-processes", type=int, default=None, help="with --coordinator: number of processes")
     w.add_argument("--process-id", type=int, default=None, help="with --coordinator: this process's index")
     w.set_defaults(func=_sweep)
+    b = sub.add_parser("bench", help="benchmark against SciPy, python-control, diffrax and derivative-free tuning")
+    from .bench.harness import add_arguments
+
+    add_arguments(b)
+    b.set_defaults(func=_bench)
     return p
 
 

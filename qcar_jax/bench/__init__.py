@@ -1,0 +1,1 @@
+"""Benchmarks of qcar_jax against other ways of doing the same job."""

@@ -1,0 +1,933 @@
+"""The benchmark harness: every measurement of ``docs/benchmarks.md``, in one run.
+
+    python experiments/benchmark.py [--only SECTION[,SECTION]] [--out docs/benchmarks.md]
+    qcar-jax bench                  # the quick version (< 2 min), printed
+    qcar-jax bench --full           # what docs/benchmarks.md reports
+
+Sections (each a function returning JSON-able rows, each with a renderer):
+
+- ``solvers``: one paper rollout, both schemes, qcar_jax vs SciPy Radau / LSODA,
+  python-control and diffrax, each at the tolerance that reaches 0.1 % of the
+  peak force and body displacement of a tight reference (:mod:`.solvers`);
+- ``batches``: throughput for batch sizes 1 to 4096 and horizons 2.5 to 40 s,
+  per-scenario matrices, full trajectories, and sharded over host devices;
+- ``profile``: where a step's time goes (the step rebuilt piece by piece);
+- ``gradients``: value vs value-and-gradient (reverse, checkpointed or not;
+  forward) for batch 1, 64 and 256, each in a fresh process (peak memory);
+- ``compile``: compile time of the rollout, its gradient and a tuning step, and
+  the number of recompiles across calls with other poles, roads and cars;
+- ``limits``: FLOPs per step (XLA's count and by hand) against the measured
+  time and this CPU's float64 GEMM rate; memory per scenario in a batch;
+- ``dfo``: gradient tuning vs Nelder-Mead, CMA-ES and random search (:mod:`.dfo`);
+- ``sweeps``: Monte Carlo sweeps of 10 000 rollouts, chunk-size scaling.
+
+Times are medians of repeats within one run (the machine may be shared);
+ratios are taken between numbers of the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["SECTIONS", "QUICK_SECTIONS", "run", "render", "main"]
+
+SECTIONS = ("solvers", "batches", "profile", "gradients", "compile", "limits", "dfo", "sweeps")
+QUICK_SECTIONS = ("solvers", "batches", "profile", "gradients", "compile", "limits")
+SLOW = (4.0, 0.7, 80.0, 3.0, 80.0)  # moderate poles that stay bounded on rough roads (wc, zc, wo, zo, po)
+
+
+def config_path(name: str) -> Path:
+    """``configs/NAME`` of this clone: from the working directory, or beside the package (editable install)."""
+    for root in (Path.cwd(), Path(__file__).resolve().parents[2]):
+        p = root / "configs" / name
+        if p.is_file():
+            return p
+    raise FileNotFoundError(f"configs/{name} not found: run the benchmark from the root of a qcar_jax clone")
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def median_time(f: Callable[[], Any], repeats: int) -> tuple[float, list[float]]:
+    """Median wall time of ``f()`` (blocked until ready) over ``repeats`` calls."""
+    import jax
+
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), ts
+
+
+def _first_and_median(f: Callable[[], Any], repeats: int) -> dict:
+    import jax
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(f())
+    first = time.perf_counter() - t0
+    med, ts = median_time(f, repeats)
+    return {"first_call_s": first, "median_s": med, "all_s": ts}
+
+
+def _child(spec: str, env_devices: int | None = None, quick: bool = False) -> Any:
+    """Run ``--_child spec`` of this module in a fresh process; its last stdout line is JSON."""
+    env = dict(os.environ)
+    if env_devices:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={env_devices}"
+    cmd = [sys.executable, "-m", "qcar_jax.bench.harness", "--_child", spec] + (["--quick"] if quick else [])
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if res.returncode != 0:
+        lines = (res.stderr.strip() or "no output").splitlines()
+        return {"error": lines[-1][:300], "spec": spec}
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+# ---------------------------------------------------------------------------
+# Batches
+
+
+def _iso_costs(tr):
+    import jax.numpy as jnp
+
+    w = ((tr.t >= 0.5) & tr.ok).astype(jnp.float64)
+    n = jnp.sum(w)
+    return {
+        "rms_acc": jnp.sqrt(jnp.sum(w * tr.zs_ddot**2) / n),
+        "rms_tyre": jnp.sqrt(jnp.sum(w * (tr.zu - tr.zr) ** 2) / n),
+        "max_travel": jnp.max(w * jnp.abs(tr.zs - tr.zu)),
+        "stable": tr.ok[-1],
+    }
+
+
+def _iso_roads(n: int, horizon: float, seed: int = 0):
+    import jax
+
+    import qcar_jax as q
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    return jax.jit(jax.vmap(lambda k: q.roads.iso8608(k, "C", 20.0, horizon)))(keys)
+
+
+def batch_case(case: str, n: int, horizon: float, repeats: int, devices: int = 1) -> dict:
+    """One batched measurement. ``case``: ``roads`` (ISO C roads, one car, costs only),
+    ``masses`` (per-scenario sprung masses 0.8-1.0 x, paper road and poles, costs only) or
+    ``full`` (ISO roads, whole Trajectory returned)."""
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    import qcar_jax as q
+
+    car = q.QuarterCar.paper()
+    slow = q.Poles(*SLOW)
+    if case == "masses":
+        arg = jnp.linspace(0.8, 1.0, n) * car.ms
+        fn = lambda m: _iso_costs(  # noqa: E731
+            q.simulate(car.replace(ms=m), q.Poles.paper(), q.roads.paper(), scheme="model", T=horizon, nominal=car)
+        )
+    else:
+        arg = _iso_roads(n, horizon)
+        if case == "roads":
+            fn = lambda r: _iso_costs(q.simulate(car, slow, r, scheme="model", T=horizon))  # noqa: E731
+        else:
+            fn = lambda r: q.simulate(car, slow, r, scheme="model", T=horizon)  # noqa: E731
+    if devices > 1:
+        mesh = Mesh(np.array(jax.devices()[:devices]), ("batch",))
+        arg = jax.device_put(arg, NamedSharding(mesh, PartitionSpec("batch")))
+    f = jax.jit(jax.vmap(fn))
+    row = {"case": case, "batch": n, "horizon_s": horizon, "devices": devices}
+    row |= _first_and_median(lambda: f(arg), repeats)
+    row["rollouts_per_s"] = n / row["median_s"]
+    row["sim_s_per_wall_s"] = n * horizon / row["median_s"]
+    row["ns_per_scenario_step"] = 1e9 * row["median_s"] / (n * round(horizon / 1e-3))
+    if case == "masses":
+        row["stable_fraction"] = float(np.mean(np.asarray(f(arg)["stable"])))
+    return row
+
+
+def batches(quick: bool, devices: int = 2) -> list[dict]:
+    if quick:
+        plan = [("roads", n, 3.0) for n in (1, 16, 128)]
+    else:
+        plan = [("roads", n, 15.0) for n in (1, 4, 16, 64, 256, 1024, 4096)]
+        plan += [("roads", 256, T) for T in (2.5, 5.0, 10.0, 20.0, 40.0)]
+        plan += [("masses", 1024, 15.0), ("full", 1024, 15.0)]
+    rows = []
+    for case, n, T in plan:
+        reps = 2 if quick else (3 if n * T >= 4096 * 15 else 5)
+        _log(f"  batch {case} {n} x {T:g} s ...")
+        rows.append(batch_case(case, n, T, reps))
+    if devices > 1 and not quick:
+        for case, n in (("roads", 1024), ("roads", 4096), ("masses", 1024)):
+            _log(f"  batch {case} {n} sharded over {devices} host devices ...")
+            rows.append(_child(f"batch:{case}:{n}:15.0:3:{devices}", env_devices=devices))
+    return rows
+
+
+def render_batches(rows: list[dict]) -> list[str]:
+    L = ["## Batches: throughput against batch size and horizon", ""]
+    L.append("Rollouts reduced inside the same jit to RMS body acceleration, RMS tyre deflection, peak")
+    L.append("travel and stability (t >= 0.5 s; the scan's unused outputs are dropped). `roads`: ISO 8608 class C")
+    L.append(f"roads at 20 m/s, one car, poles {'/'.join(f'{v:g}' for v in SLOW)}; `masses`: sprung mass 0.8-1.0 x")
+    L.append("nominal with the paper road and poles (every scenario its own matrices); `full`: `roads` returning")
+    L.append("the whole Trajectory. Devices > 1: the batch axis sharded over host CPU devices (one per core).")
+    L.append("")
+    L.append(
+        "| case | devices | batch | horizon [s] | median [s] | first call [s] | rollouts / s | simulated s / wall s "
+        "| ns per scenario-step |"
+    )
+    L.append("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        if "error" in r:
+            L.append(f"| {r['spec']} | failed: {r['error']} |||||||")
+            continue
+        L.append(
+            f"| {r['case']} | {r['devices']} | {r['batch']} | {r['horizon_s']:g} | {r['median_s']:.3g} | "
+            f"{r['first_call_s']:.2f} | {r['rollouts_per_s']:.0f} | {r['sim_s_per_wall_s']:.0f} | "
+            f"{r['ns_per_scenario_step']:.0f} |"
+        )
+    L.append("")
+    one = [r for r in rows if r.get("case") == "roads" and r.get("devices") == 1 and r["horizon_s"] == 15.0]
+    if len(one) >= 3:
+        best = max(one, key=lambda r: r["sim_s_per_wall_s"])
+        single = min(one, key=lambda r: r["batch"])
+        L.append(
+            f"- Batching pays up to batch {best['batch']}: {best['sim_s_per_wall_s']:.0f} simulated s per wall s, "
+            f"{best['sim_s_per_wall_s'] / single['sim_s_per_wall_s']:.0f}x batch {single['batch']}'s "
+            f"{single['sim_s_per_wall_s']:.0f}."
+        )
+        big = max(one, key=lambda r: r["batch"])
+        if big is not best:
+            L.append(
+                f"  At batch {big['batch']} it falls to {big['sim_s_per_wall_s']:.0f} "
+                f"({big['ns_per_scenario_step']:.0f} ns per scenario-step against {best['ns_per_scenario_step']:.0f}):"
+                " the batched state no longer fits in the per-core caches (see the profile and limits below)."
+            )
+    hor = sorted((r for r in rows if r.get("case") == "roads" and r.get("batch") == 256), key=lambda r: r["horizon_s"])
+    if len(hor) >= 3:
+        L.append(
+            "- Time grows linearly with the horizon (batch 256): "
+            + ", ".join(f"{r['horizon_s']:g} s -> {r['median_s']:.2f} s" for r in hor)
+            + f"; ns per scenario-step {min(r['ns_per_scenario_step'] for r in hor):.0f}"
+            f"-{max(r['ns_per_scenario_step'] for r in hor):.0f}."
+        )
+    L.append("")
+    return L
+
+
+# ---------------------------------------------------------------------------
+# Profile: the step rebuilt piece by piece
+
+
+def _rebuilt_step(car, poles, h: float = 1e-3):
+    """The step of ``simulate`` rebuilt from its pieces, for a batch (rows = scenarios).
+
+    Returns ``(step(level), n_state, n_hist, d)`` (``d``: the balancing, zs = d[0] X[:, 0]);
+    ``step(level)`` is a scan body on carry ``(X (B, N), hist (B, 4), ok (B,))`` and input ``zr4 (B, 4)``; level 0: the
+    matrix-vector product only; 1: + the scalar nonlinearity and its history; 2: + the
+    bound checks and freeze (what ``simulate`` does per step).
+    """
+    import jax.numpy as jnp
+
+    from qcar_jax.closed_loop import closed_loop
+    from qcar_jax.integrators import ROAD_NODES, balance, etd_weights, step_matrix
+
+    cl = closed_loop(car, car, poles, "model")
+    N = cl.A.shape[0]
+    Tm, Ti = cl.error_coordinates()
+    A_y = Tm @ cl.A @ Ti
+    d = jnp.exp2(balance(A_y))
+    A_bal = A_y * d[None, :] / d[:, None]
+    sm = step_matrix(etd_weights(A_bal, (Tm @ cl.b_nl) / d, (Tm @ cl.b_road) / d, h), d)
+
+    def nl(dd, dv):
+        return cl.kns * jnp.clip(dd, -10, 10) ** 3 + cl.cns * jnp.clip(dv, -1e3, 1e3) * jnp.abs(dv)
+
+    def make(level):
+        def step(carry, zr4):
+            X, hist, ok = carry
+            o = jnp.concatenate([X, zr4, hist], axis=1) @ sm.G.T
+            if level == 0:
+                return (o[:, :N], hist, ok), None
+            Xc = o[:, :N] + sm.g_new[None, :] * nl(o[:, N], o[:, N + 1])[:, None]
+            zs, zu = d[0] * Xc[:, 0], d[2] * Xc[:, 2]
+            new_hist = jnp.concatenate([hist[:, 1:], nl(zs - zu, d[1] * Xc[:, 1] - d[3] * Xc[:, 3])[:, None]], 1)
+            if level == 1:
+                return (Xc, new_hist, ok), None
+            good = ok & jnp.isfinite(jnp.sum(Xc, 1)) & (jnp.abs(zs - zu) <= 1.0) & (jnp.abs(zu - zr4[:, -1]) <= 1.0)
+            good = good & (jnp.abs(zs) <= 10.0) & (jnp.maximum(jnp.abs(Xc[:, 1]), jnp.abs(Xc[:, 3])) <= 100.0)
+            return (jnp.where(good[:, None], Xc, X), jnp.where(good[:, None], new_hist, hist), good), None
+
+        return step
+
+    return make, N, len(ROAD_NODES), d
+
+
+def step_profile(quick: bool, batch: int | None = None, horizon: float | None = None) -> list[dict]:
+    """Time per scenario-step of the rollout's pieces (:func:`_rebuilt_step`), batch ``B``,
+    then the whole rollout with costs and with full trajectories."""
+    import jax
+    import jax.numpy as jnp
+
+    import qcar_jax as q
+    from qcar_jax.integrators import ROAD_NODES
+
+    B, T = (64, 3.0) if quick else (256, 15.0)
+    B, T = batch or B, horizon or T
+    n = round(T / 1e-3)
+    car, poles = q.QuarterCar.paper(), q.Poles(*SLOW)
+    make, N, nh, _ = _rebuilt_step(car, poles)
+    roads = _iso_roads(B, T)
+    zr = jax.vmap(lambda r: q.roads.on_grid(r, 1e-3, n, ROAD_NODES)[0])(roads)  # (B, n, 4)
+    zr = jnp.swapaxes(zr, 0, 1)  # (n, B, 4)
+    carry0 = (jnp.zeros((B, N)), jnp.zeros((B, nh)), jnp.ones(B, bool))
+
+    def scan_of(level):
+        step = make(level)
+        return jax.jit(lambda z: jax.lax.scan(step, carry0, z)[0])
+
+    levels = [scan_of(k) for k in range(3)]
+    full_costs = jax.jit(jax.vmap(lambda r: _iso_costs(q.simulate(car, poles, r, scheme="model", T=T))))
+    full_traj = jax.jit(jax.vmap(lambda r: q.simulate(car, poles, r, scheme="model", T=T)))
+    pieces = [
+        ("matrix-vector product (15 x 21) only", lambda: levels[0](zr)),
+        ("+ scalar nonlinearity and its history", lambda: levels[1](zr)),
+        ("+ bound checks and freeze (the step of simulate)", lambda: levels[2](zr)),
+        ("simulate, outputs reduced to costs", lambda: full_costs(roads)),
+        ("simulate, full Trajectory returned", lambda: full_traj(roads)),
+    ]
+    rows = []
+    for name, f in pieces:
+        r = _first_and_median(f, 3 if quick else 5)
+        r |= {"piece": name, "batch": B, "horizon_s": T, "ns_per_scenario_step": 1e9 * r["median_s"] / (B * n)}
+        rows.append(r)
+    return rows
+
+
+def render_profile(rows: list[dict]) -> list[str]:
+    B, T = rows[0]["batch"], rows[0]["horizon_s"]
+    L = ["## Where a step's time goes", ""]
+    L.append(f"The rollout's step rebuilt piece by piece (batch {B}, {T:g} s, one device), each level including")
+    L.append("the previous one; the same matrices as `simulate`.")
+    L.append("")
+    L.append("| piece | median [s] | ns per scenario-step | share of the full rollout |")
+    L.append("|---|---|---|---|")
+    full = rows[3]["ns_per_scenario_step"]
+    prev = 0.0
+    for r in rows:
+        ns = r["ns_per_scenario_step"]
+        share = f"{100 * (ns - prev) / full:+.0f} %" if r is not rows[-1] else "-"
+        L.append(f"| {r['piece']} | {r['median_s']:.3g} | {ns:.0f} | {share} |")
+        prev = ns
+    L.append("")
+    return L
+
+
+# ---------------------------------------------------------------------------
+# Gradients
+
+
+def gradient_case(mode: str, n_batch: int, repeats: int, horizon: float = 15.0) -> dict:
+    """Value, or value and gradient, of the tuning loss (configs/tune.toml, batch ``n_batch``).
+
+    ``mode``: ``value``; ``reverse`` (checkpointed scan, the default);
+    ``reverse_nockpt`` (checkpointing off); ``forward`` (jacfwd over the 5 poles).
+    Run in a fresh process so that ``ru_maxrss`` is this case's peak.
+    """
+    import resource
+
+    import jax.numpy as jnp
+
+    import qcar_jax.simulate as sim
+    from qcar_jax.tune import Tuner, load_tune_config
+
+    if mode == "reverse_nockpt":
+        sim.CHECKPOINT = False
+    over = {"tuning.batch_size": n_batch, "tuning.T": horizon}
+    if mode == "forward":
+        over["tuning.gradient"] = "forward"
+    cfg = load_tune_config(config_path("tune.toml"), over)
+    tu = Tuner(cfg)
+    batch, passive = tu.batch(0)
+    theta = jnp.asarray(tu.params.theta0())
+    fn = tu._value if mode == "value" else tu._value_and_grad
+    args = (theta, batch.cars, batch.zr, passive)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    compiled = fn.lower(*args).compile()
+    mem = compiled.memory_analysis()
+    row = {"mode": mode, "batch": n_batch, "horizon_s": horizon}
+    row |= _first_and_median(lambda: fn(*args), repeats)
+    row["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    row["rss_before_compile_gib"] = rss0
+    row["xla_temp_gib"] = (mem.temp_size_in_bytes / 2**30) if mem is not None else None
+    return row
+
+
+def gradients(quick: bool, repeats: int = 5) -> list[dict]:
+    if quick:
+        return [gradient_case(m, 4, 2, horizon=3.0) for m in ("value", "reverse", "forward")]
+    cases = [(m, n) for n in (1, 64) for m in ("value", "reverse", "forward")]
+    cases += [("reverse", 256), ("reverse_nockpt", 256)]
+    out = []
+    for mode, n in cases:
+        _log(f"  gradient {mode}, batch {n} ...")
+        out.append(_child(f"grad:{mode}:{n}:{repeats}"))
+    return out
+
+
+GRAD_NAMES = {
+    "value": "value only",
+    "reverse": "value + gradient, reverse mode, checkpointed scan (default)",
+    "reverse_nockpt": "value + gradient, reverse mode, no checkpointing",
+    "forward": "value + gradient, forward mode (jacfwd, 5 tangents)",
+}
+
+
+def render_gradients(grads: list[dict]) -> list[str]:
+    L = ["## Gradients of the tuning loss", ""]
+    T = grads[0].get("horizon_s", 15.0)
+    L.append("Loss: mean objective of `configs/tune.toml` (Wk-weighted comfort and tyre load vs the passive car,")
+    L.append(f"limit and stability penalties) over a batch of mixed roads, {T:g} s each, gradient w.r.t. the five")
+    L.append("log-poles. Each case in a fresh process (full run); peak RSS includes the Python/JAX process itself.")
+    L.append("")
+    L.append("| mode | batch | median [s] | vs value | first call [s] | peak RSS [GiB] | XLA temp buffers [GiB] |")
+    L.append("|---|---|---|---|---|---|---|")
+    value = {g["batch"]: g["median_s"] for g in grads if g.get("mode") == "value" and "median_s" in g}
+    for g in grads:
+        if "error" in g:
+            L.append(f"| {g['spec']} | failed: {g['error']} | | | | | |")
+            continue
+        ratio = f"{g['median_s'] / value[g['batch']]:.1f}x" if g["batch"] in value else ""
+        temp = f"{g['xla_temp_gib']:.2f}" if g.get("xla_temp_gib") is not None else "n/a"
+        L.append(
+            f"| {GRAD_NAMES[g['mode']]} | {g['batch']} | {g['median_s']:.3g} | {ratio} | {g['first_call_s']:.1f} | "
+            f"{g['peak_rss_gib']:.2f} | {temp} |"
+        )
+    L.append("")
+    for n in sorted(value):
+        rev = [g for g in grads if g.get("mode") == "reverse" and g.get("batch") == n]
+        if rev:
+            ratio = rev[0]["median_s"] / value[n]
+            L.append(f"- Batch {n}: value and gradient {ratio:.1f}x the value (target <= 4x at batch 64).")
+    big = [g for g in grads if g.get("mode") == "reverse" and g.get("batch") == 256]
+    if big:
+        verdict = "met" if big[0]["peak_rss_gib"] < 4 else "NOT met"
+        L.append(f"- Batch 256 under 4 GiB: **{verdict}** (peak RSS {big[0]['peak_rss_gib']:.2f} GiB).")
+    L.append("")
+    return L
+
+
+# ---------------------------------------------------------------------------
+# Compile times and recompiles
+
+
+def compile_times(quick: bool, horizon: float | None = None, tuning: bool = True) -> dict:
+    """Lowering + compilation of the rollout, the tuning loss's gradient and a tuning step,
+    and how many cache entries calls with other poles, cars and roads add (0 expected)."""
+    import jax
+    import jax.numpy as jnp
+
+    import qcar_jax as q
+    from qcar_jax.simulate import _simulate
+    from qcar_jax.tune import Tuner, load_tune_config
+
+    T = horizon or (3.0 if quick else 15.0)
+    car, poles = q.QuarterCar.paper(), q.Poles.paper()
+    roads = _iso_roads(4, T, seed=1)
+    road = jax.tree.map(lambda a: a[0], roads)
+    rows = []
+
+    def timed(name, jitted, *args, **kw):
+        t0 = time.perf_counter()
+        lowered = jitted.lower(*args, **kw)
+        t1 = time.perf_counter()
+        lowered.compile()
+        t2 = time.perf_counter()
+        rows.append({"what": name, "trace_lower_s": t1 - t0, "compile_s": t2 - t1})
+
+    n_save = round(T / 1e-3)
+    kw = dict(scheme="model", n_save=n_save, n_sub=1, h=1e-3, m=4)
+    timed(f"rollout ({T:g} s, one scenario)", _simulate, car, car, poles, road, **kw)
+    if tuning:
+        over = {"tuning.batch_size": 8, "tuning.T": T, "objective.t_start": min(0.5, T / 4)}
+        cfg = load_tune_config(config_path("tune.toml"), over)
+        tu = Tuner(cfg)
+        batch, passive = tu.batch(0)
+        theta = jnp.asarray(tu.params.theta0())
+        timed(f"tuning loss, value (batch 8, {T:g} s)", tu._value, theta, batch.cars, batch.zr, passive)
+        timed(
+            f"tuning loss, value + gradient (batch 8, {T:g} s)",
+            tu._value_and_grad,
+            theta,
+            batch.cars,
+            batch.zr,
+            passive,
+        )
+        (loss, out), g = tu._value_and_grad(theta, batch.cars, batch.zr, passive)
+        opt_state = tu.opt.init(theta)
+        timed("optimizer update (optax)", tu._update, theta, g, opt_state, 1.0)
+
+    # Recompiles: calls with other values of the same shapes.
+    calls = 0
+    jax.block_until_ready(q.simulate(car, poles, road, scheme="model", T=T, nominal=car).zs)
+    before = _simulate._cache_size()
+    for k in range(4):
+        c = car.replace(ms=200.0 + 20 * k, kt=1.8e5 + 1e3 * k)
+        p = poles.replace(wc=5.0 + k, zo=3.0 + k)
+        r = jax.tree.map(lambda a, k=k: a[k], roads)
+        jax.block_until_ready(q.simulate(c, p, r, scheme="model", T=T, nominal=car).zs)
+        calls += 1
+    sim_new = _simulate._cache_size() - before
+    grad_new = None
+    if tuning:
+        before = tu._value_and_grad._cache_size()
+        for k in range(1, 4):
+            b, pas = tu.batch(k)
+            jax.block_until_ready(tu._value_and_grad(theta + 0.1 * k, b.cars, b.zr, pas))
+        grad_new = tu._value_and_grad._cache_size() - before
+    return {
+        "rows": rows,
+        "retrace": {
+            "simulate_calls": calls,
+            "simulate_new_compiles": sim_new,
+            "gradient_calls": 3 if tuning else 0,
+            "gradient_new_compiles": grad_new,
+        },
+    }
+
+
+def render_compile(res: dict) -> list[str]:
+    L = ["## Compile time and recompiles", ""]
+    L.append("| function | trace + lower [s] | XLA compile [s] |")
+    L.append("|---|---|---|")
+    for r in res["rows"]:
+        L.append(f"| {r['what']} | {r['trace_lower_s']:.2f} | {r['compile_s']:.2f} |")
+    rt = res["retrace"]
+    L.append("")
+    L.append(
+        f"Recompiles: {rt['simulate_calls']} further rollouts with other poles, cars and roads of the same shape added "
+        f"{rt['simulate_new_compiles']} compilations; {rt['gradient_calls']} tuning gradients on other batches and "
+        f"poles added {rt['gradient_new_compiles'] or 0} (`tests/test_retrace.py` asserts 0). Cars, poles and roads "
+        "are pytrees of arrays; only the scheme, the step counts and m are static."
+    )
+    L.append("")
+    return L
+
+
+# ---------------------------------------------------------------------------
+# Limits: FLOPs and memory
+
+
+def _gemm_gflops() -> float:
+    import jax
+    import jax.numpy as jnp
+
+    n = 2048
+    f = jax.jit(lambda a, b: a @ b)
+    a = jnp.ones((n, n))
+    med, _ = median_time(lambda: f(a, a), 5)
+    jax.block_until_ready(f(a, a))
+    return 2 * n**3 / med / 1e9
+
+
+def limits(quick: bool, batch_rows: list[dict] | None = None, horizon: float | None = None) -> dict:
+    """FLOPs per scenario-step (XLA's cost analysis of one step, and counted by hand) against
+    the measured time; memory per scenario of the compiled batched rollout."""
+    import jax
+    import jax.numpy as jnp
+
+    import qcar_jax as q
+
+    T = horizon or (3.0 if quick else 15.0)
+    car, poles = q.QuarterCar.paper(), q.Poles(*SLOW)
+    # XLA's cost analysis counts a while loop's body once, whatever its trip count, so the
+    # FLOPs of one step come from the step body compiled on its own (one scenario).
+    make, N, nh, _ = _rebuilt_step(car, poles)
+    carry1 = (jnp.zeros((1, N)), jnp.zeros((1, nh)), jnp.ones(1, bool))
+    ca = jax.jit(make(2)).lower(carry1, jnp.zeros((1, 4))).compile().cost_analysis()
+    ca = ca[0] if isinstance(ca, list | tuple) else ca
+    step_flops = float(ca.get("flops", float("nan")))
+    K = N + 4 + nh  # the step matrix is (N + 2) x K: state, road nodes, history
+    by_hand = 2 * (N + 2) * K + 40  # the matrix-vector product + the nonlinearity, checks and history
+    mem = []
+    for n in (64,) if quick else (64, 256, 1024):
+        roads = _iso_roads(n, T)
+        for case, fn in (
+            ("costs", lambda r: _iso_costs(q.simulate(car, poles, r, scheme="model", T=T))),
+            ("full", lambda r: q.simulate(car, poles, r, scheme="model", T=T)),
+        ):
+            ma = jax.jit(jax.vmap(fn)).lower(roads).compile().memory_analysis()
+            if ma is None:
+                continue
+            mem.append(
+                {
+                    "case": case,
+                    "batch": n,
+                    "horizon_s": T,
+                    "temp_bytes": int(ma.temp_size_in_bytes),
+                    "arg_bytes": int(ma.argument_size_in_bytes),
+                    "out_bytes": int(ma.output_size_in_bytes),
+                }
+            )
+        del roads
+    best = None
+    if batch_rows:
+        ok = [r for r in batch_rows if r.get("case") == "roads" and r.get("devices") == 1]
+        if ok:
+            best = min(ok, key=lambda r: r["ns_per_scenario_step"])
+    return {
+        "xla_flops_step": step_flops,
+        "by_hand_flops_per_step": by_hand,
+        "gemm_gflops": _gemm_gflops(),
+        "best_batch_row": best,
+        "memory": mem,
+        "devices": len(jax.devices()),
+        "jnp_float": str(jnp.zeros(1).dtype),
+    }
+
+
+def render_limits(res: dict) -> list[str]:
+    L = ["## Limits: arithmetic and memory", ""]
+    per_step = res["xla_flops_step"]
+    L.append(
+        f"- FLOPs per scenario-step: XLA's cost analysis of the step counts {per_step:.0f} (by hand: the 15 x 21 "
+        f"matrix-vector product is 630, about {res['by_hand_flops_per_step']:.0f} with the nonlinearity, the checks "
+        "and the history); the outputs formed per saved sample for the costs add a few hundred more."
+    )
+    best = res.get("best_batch_row")
+    gemm = res["gemm_gflops"]
+    if best:
+        rate = per_step / best["ns_per_scenario_step"]  # flop per ns = GFLOP/s
+        L.append(
+            f"- Best measured step: {best['ns_per_scenario_step']:.0f} ns per scenario-step (batch {best['batch']}, "
+            f"one device) = {rate:.2f} GFLOP/s, against {gemm:.1f} GFLOP/s for a float64 2048 x 2048 matrix product "
+            f"(XLA, both cores) on this CPU: **{100 * rate / gemm:.1f} %** of what it can do on dense work."
+        )
+        L.append(
+            "  The step is a chain of small dependent operations per scenario (a 15 x 21 product, a cubic, a few "
+            "comparisons), executed by XLA's CPU backend as a sequence of batched kernels per iteration of a while "
+            "loop: memory traffic of the (batch x 21) state and per-kernel overhead bound it, not arithmetic."
+        )
+    if res["memory"]:
+        L.append("")
+        L.append(
+            "| returned | batch | horizon [s] | XLA temp [MiB] | output [MiB] | temp + output per scenario [KiB] |"
+        )
+        L.append("|---|---|---|---|---|---|")
+        for m in res["memory"]:
+            per = (m["temp_bytes"] + m["out_bytes"]) / m["batch"] / 1024
+            L.append(
+                f"| {m['case']} | {m['batch']} | {m['horizon_s']:g} | {m['temp_bytes'] / 2**20:.1f} | "
+                f"{m['out_bytes'] / 2**20:.1f} | {per:.0f} |"
+            )
+        L.append("")
+        L.append(
+            "Costs only, a scenario's memory is its road samples (4 nodes per step, 8 B each) and the costs' "
+            "per-sample intermediates; a full Trajectory adds 13 signals + 8 flat-output columns per sample."
+        )
+    L.append("")
+    return L
+
+
+# ---------------------------------------------------------------------------
+# Sweeps
+
+
+def sweep_speed(quick: bool) -> list[dict]:
+    """Monte Carlo sweeps (qcar_jax.sweep): ms ~ U(150, 400), own ISO C road at 20 m/s, 15 s,
+    one design (moderate poles, model scheme; no passive run), every cost of each rollout.
+    10 000 rollouts at chunk 512, then the chunk-size scaling on 2048."""
+    import shutil
+    import tempfile
+
+    import jax
+
+    from qcar_jax.sweep import parse_sweep_config, run_sweep
+
+    wc, zc, wo, zo, po = SLOW
+    base = {
+        "car": {"ms": 216.75, "mu": 28.85, "ks": 21700.0, "cs": 1200.0, "kt": 184000.0, "kns": 2170.0, "cns": 120.0},
+        "sweep": {
+            "kind": "montecarlo",
+            "seed": 0,
+            "T": 15.0,
+            "perturb": {"ms": {"dist": "uniform", "low": 150.0, "high": 400.0}},
+        },
+        "roads": [{"kind": "iso8608", "road_class": "C", "speed": 20.0}],
+        "designs": {
+            "schemes": ["model"],
+            "passive": False,
+            "poles": {"slow": {"wc": wc, "zc": zc, "wo": wo, "zo": zo, "po": po}},
+        },
+    }
+    cases = [(10_000, 512)] + [(2048, c) for c in (128, 256, 512, 1024, 2048)]
+    if quick:
+        cases = [(256, 64), (256, 128)]
+    if len(jax.devices()) > 1:
+        cases = cases[:1]
+    out = []
+    for n, chunk in cases:
+        d = json.loads(json.dumps(base))
+        d["sweep"].update(n=n, chunk_size=chunk)
+        cfg = parse_sweep_config(d)
+        tmp = Path(tempfile.mkdtemp(prefix="qcar_sweep_bench_"))
+        try:
+            t0 = time.perf_counter()
+            summ = run_sweep(cfg, tmp / "run", progress=False, report=False)
+            wall = time.perf_counter() - t0
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        row = {"n": n, "chunk": chunk, "wall_s": wall, "scenario_s_per_wall_s": n * 15.0 / wall}
+        row["devices"] = len(jax.devices())
+        row["diverged_rate"] = summ["rows"][0]["diverged_rate"]
+        _log("    " + json.dumps(row))
+        out.append(row)
+    return out
+
+
+def sweeps(quick: bool, devices: int = 2) -> list[dict]:
+    rows = sweep_speed(quick)
+    if devices > 1:
+        _log(f"  sweep on {devices} host devices ...")
+        got = _child("sweep", env_devices=devices, quick=quick)
+        rows += got if isinstance(got, list) else [got]
+    return rows
+
+
+def render_sweeps(rows: list[dict]) -> list[str]:
+    L = ["## Monte Carlo sweeps", ""]
+    L.append("`qcar_jax.sweep.run_sweep`: ms ~ U(150, 400) kg, own ISO 8608 class C road (20 m/s) per sample, 15 s,")
+    L.append(f"poles {'/'.join(f'{v:g}' for v in SLOW)} (model scheme), every cost of `qcar_jax.costs` and the")
+    L.append(
+        "linearised abscissa per rollout; wall time of the whole call (chunk compilation included), chunks on disk."
+    )
+    L.append("")
+    L.append("| host devices | rollouts | chunk size | wall [s] | simulated s per wall s | diverged |")
+    L.append("|---|---|---|---|---|---|")
+    for r in rows:
+        if "error" in r:
+            L.append(f"| failed: {r['error']} ||||||")
+            continue
+        L.append(
+            f"| {r.get('devices', 1)} | {r['n']} | {r['chunk']} | {r['wall_s']:.1f} | "
+            f"{r['scenario_s_per_wall_s']:.0f} | {100 * r['diverged_rate']:.1f} % |"
+        )
+    big = sorted((r for r in rows if r.get("n", 0) >= 10_000), key=lambda r: r["wall_s"])
+    if big:
+        verdict = "met" if big[0]["wall_s"] < 60 else "NOT met"
+        L.append("")
+        L.append(
+            f"- 10 000 15-s Monte Carlo rollouts in under 60 s: **{verdict}** ("
+            + "; ".join(f"{r['wall_s']:.1f} s with {r.get('devices', 1)} host device(s)" for r in big)
+            + "). On a CPU, one JAX device per core (`XLA_FLAGS=--xla_force_host_platform_device_count=2`) lets "
+            "the sweep shard each chunk over the cores; with one device XLA runs the scan on about one core."
+        )
+    L.append("")
+    return L
+
+
+# ---------------------------------------------------------------------------
+# Driver
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for pkg in ("qcar_jax", "jax", "jaxlib", "numpy", "scipy", "optax", "diffrax", "control", "cma"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip() + f", {os.cpu_count()} cores"
+    except OSError:
+        pass
+    return f"{platform.processor() or 'CPU'}, {os.cpu_count()} cores"
+
+
+def _section(name: str, quick: bool, devices: int, data: dict) -> Any:
+    if name == "solvers":
+        from .solvers import solver_comparison
+
+        return solver_comparison(quick=quick)
+    if name == "batches":
+        return batches(quick, devices)
+    if name == "profile":
+        return step_profile(quick)
+    if name == "gradients":
+        return gradients(quick)
+    if name == "compile":
+        return compile_times(quick)
+    if name == "limits":
+        return limits(quick, data.get("batches"))
+    if name == "dfo":
+        from .dfo import dfo_comparison
+
+        return dfo_comparison(quick=quick)
+    if name == "sweeps":
+        return sweeps(quick, devices)
+    raise ValueError(f"section = {name!r}; allowed: {', '.join(SECTIONS)}")
+
+
+def run(sections: tuple[str, ...], quick: bool, devices: int = 2, data: dict | None = None) -> dict:
+    """Measure ``sections`` (into ``data``, which may hold earlier results of other sections)."""
+    import jax
+
+    import qcar_jax  # noqa: F401  (float64)
+
+    data = dict(data or {})
+    meta = dict(data.get("meta", {}))
+    for name in sections:
+        _log(f"{name} ...")
+        t0 = time.perf_counter()
+        data[name] = _section(name, quick, devices, data)
+        meta.setdefault("section_dates", {})[name] = time.strftime("%Y-%m-%d")
+        meta.setdefault("section_wall_s", {})[name] = time.perf_counter() - t0
+    meta |= {
+        "date": time.strftime("%Y-%m-%d"),
+        "cpu": _cpu(),
+        "backend": jax.default_backend(),
+        "versions": _versions(),
+        "quick": quick,
+    }
+    data["meta"] = meta
+    return data
+
+
+def render(data: dict) -> str:
+    meta = data["meta"]
+    L = ["# Benchmarks", ""]
+    L.append(
+        f"Run {meta['date']} on {meta['cpu']} (JAX backend: {meta.get('backend', 'cpu').upper()}); versions: "
+        + ", ".join(f"{k} {v}" for k, v in meta["versions"].items() if v)
+        + "."
+    )
+    how = "`qcar-jax bench` (quick version)" if meta.get("quick") else "`python experiments/benchmark.py`"
+    L.append(f"Produced by {how}; medians of repeats within one run; the machine may be shared, so compare")
+    L.append("numbers of one run (ratios), not across runs.")
+    dates = meta.get("section_dates", {})
+    if len(set(dates.values())) > 1:
+        L.append("Sections measured on: " + ", ".join(f"{k} {v}" for k, v in dates.items()) + ".")
+    L.append("")
+    renderers: dict[str, Callable[[Any], list[str]]] = {
+        "batches": render_batches,
+        "profile": render_profile,
+        "gradients": render_gradients,
+        "compile": render_compile,
+        "limits": render_limits,
+        "sweeps": render_sweeps,
+    }
+    for name in SECTIONS:
+        if name not in data:
+            continue
+        if name == "solvers":
+            from .solvers import render_solver_table
+
+            L += render_solver_table(data[name])
+            L.append("")
+        elif name == "dfo":
+            from .dfo import render_dfo_table
+
+            L += render_dfo_table(data[name])
+            L.append("")
+        else:
+            L += renderers[name](data[name])
+    for extra in data.get("extra_markdown", []):
+        L += [extra, ""]
+    return "\n".join(L).rstrip() + "\n"
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    """The options of ``qcar-jax bench`` (also used by ``experiments/benchmark.py``)."""
+    ap.add_argument("--full", action="store_true", help="the full benchmark (tens of minutes) instead of the quick one")
+    ap.add_argument("--only", default=None, help=f"comma-separated sections of: {', '.join(SECTIONS)}")
+    ap.add_argument("--out", default=None, help="write the Markdown here (and the results as JSON beside it)")
+    ap.add_argument("--devices", type=int, default=min(2, os.cpu_count() or 1), help="host devices for sharded rows")
+    ap.add_argument("--from-json", default=None, help="only re-render the Markdown from a saved JSON")
+
+
+def bench(args: argparse.Namespace) -> int:
+    """Run the sections asked for, print the report, and write it (atomically) if ``--out``."""
+    from qcar_jax.io import write_text
+
+    out = Path(args.out) if args.out else None
+    if args.from_json:
+        data = json.loads(Path(args.from_json).read_text())
+        text = render(data)
+        if out:
+            write_text(out, text)
+        print(text)
+        return 0
+    quick = not args.full
+    if args.only:
+        sections = tuple(s.strip() for s in args.only.split(",") if s.strip())
+        bad = [s for s in sections if s not in SECTIONS]
+        if bad or not sections:
+            raise ValueError(f"--only = {args.only!r}: allowed: comma-separated sections of {', '.join(SECTIONS)}")
+    else:
+        sections = QUICK_SECTIONS if quick else SECTIONS
+    if args.devices < 1:
+        raise ValueError(f"--devices = {args.devices}: must be >= 1")
+    prev = {}
+    if out and args.only and out.with_suffix(".json").is_file():
+        prev = json.loads(out.with_suffix(".json").read_text())
+    data = run(sections, quick, args.devices, prev)
+    text = render(data)
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_text(out.with_suffix(".json"), json.dumps(data, indent=1, default=float))
+        write_text(out, text)
+    print(text)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m qcar_jax.bench.harness", description="Benchmark harness.")
+    add_arguments(ap)
+    ap.add_argument("--_child", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--quick", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args._child:
+        import qcar_jax  # noqa: F401
+
+        kind, *rest = args._child.split(":")
+        if kind == "grad":
+            mode, n, rep = rest
+            print(json.dumps(gradient_case(mode, int(n), int(rep))))
+        elif kind == "batch":
+            case, n, T, rep, dev = rest
+            print(json.dumps(batch_case(case, int(n), float(T), int(rep), int(dev))))
+        elif kind == "sweep":
+            print(json.dumps(sweep_speed(args.quick)))
+        else:
+            raise SystemExit(f"unknown child {args._child!r}")
+        return 0
+    try:
+        return bench(args)
+    except ValueError as e:
+        print(f"qcar-jax bench: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

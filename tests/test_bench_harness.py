@@ -1,0 +1,83 @@
+"""The benchmark harness runs on tiny cases and reports what it measured (no timing assertions)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from qcar_jax import cli
+from qcar_jax.bench import harness as H
+
+
+def test_batch_case_rows_are_consistent():
+    r = H.batch_case("roads", 2, 0.05, repeats=1)
+    assert r["batch"] == 2 and r["devices"] == 1 and r["median_s"] > 0
+    assert math.isclose(r["rollouts_per_s"], 2 / r["median_s"])
+    assert math.isclose(r["sim_s_per_wall_s"], 2 * 0.05 / r["median_s"])
+    assert math.isclose(r["ns_per_scenario_step"], 1e9 * r["median_s"] / (2 * 50))
+    m = H.batch_case("masses", 3, 0.05, repeats=1)
+    assert 0.0 <= m["stable_fraction"] <= 1.0
+
+
+def test_rebuilt_step_matches_simulate():
+    """The profile times the real step: the rebuilt step (level 2) reproduces simulate's states."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import qcar_jax as q
+    from qcar_jax.integrators import ROAD_NODES
+
+    car, poles = q.QuarterCar.paper(), q.Poles(*H.SLOW)
+    road = jax.tree.map(lambda a: a[0], H._iso_roads(1, 0.2))
+    tr = q.simulate(car, poles, road, scheme="model", T=0.2)
+    make, N, nh, d = H._rebuilt_step(car, poles)
+    zr = q.roads.on_grid(road, 1e-3, 200, ROAD_NODES)[0][:, None, :]  # (n, 1, 4)
+    carry = (jnp.zeros((1, N)), jnp.zeros((1, nh)), jnp.ones(1, bool))
+    step = make(2)
+    zs = []
+    for k in range(200):
+        carry, _ = step(carry, zr[k])
+        zs.append(carry[0][0, 0])
+    # The plant rows of the error coordinates are the identity: zs = d[0] * Xb[0].
+    zs = float(d[0]) * np.asarray(zs)
+    ref = np.asarray(tr.zs[1:])
+    np.testing.assert_allclose(zs, ref, rtol=1e-9, atol=1e-12 * np.max(np.abs(ref)))
+
+
+def test_profile_limits_compile_tiny():
+    rows = H.step_profile(quick=True, batch=2, horizon=0.05)
+    assert [r["piece"] for r in rows][:1] == ["matrix-vector product (15 x 21) only"] and len(rows) == 5
+    assert all(r["median_s"] > 0 for r in rows)
+    lim = H.limits(quick=True, horizon=0.05)
+    # At least the matrix-vector product (2 x 15 x 21 flops) is counted.
+    assert lim["xla_flops_step"] >= 2 * 15 * 21
+    assert lim["gemm_gflops"] > 0
+    assert {m["case"] for m in lim["memory"]} <= {"costs", "full"}
+    full = [m for m in lim["memory"] if m["case"] == "full"]
+    costs = [m for m in lim["memory"] if m["case"] == "costs"]
+    if full and costs:  # a full trajectory returns more than a few costs
+        assert full[0]["out_bytes"] > costs[0]["out_bytes"]
+    comp = H.compile_times(quick=True, horizon=0.05, tuning=False)  # the tuner's jits: tests/test_retrace.py
+    assert comp["retrace"]["simulate_new_compiles"] == 0 and comp["rows"][0]["compile_s"] > 0
+    text = H.render({"meta": _meta(), "profile": rows, "limits": lim, "compile": comp})
+    for head in ("## Where a step's time goes", "## Limits", "## Compile time"):
+        assert head in text
+    json.dumps({"profile": rows, "limits": lim, "compile": comp})  # JSON-able
+
+
+def _meta():
+    return {"date": "today", "cpu": "cpu", "versions": {"jax": "x"}, "quick": True}
+
+
+def test_cli_rejects_unknown_section(capsys):
+    assert cli.main(["bench", "--only", "solvers,nope"]) == 2
+    assert "--only" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("devices", [0])
+def test_cli_rejects_bad_devices(devices, capsys):
+    assert cli.main(["bench", "--only", "limits", "--devices", str(devices)]) == 2
+    assert "--devices" in capsys.readouterr().err
