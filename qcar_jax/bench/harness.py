@@ -848,7 +848,10 @@ def render(data: dict) -> str:
         elif name == "dfo":
             from .dfo import render_dfo_table
 
+            L += ["## Gradient-based vs derivative-free tuning of the same objective", ""]
             L += render_dfo_table(data[name])
+            if data.get("dfo_figure"):
+                L += ["", f"Figure: `{data['dfo_figure']}` (incumbent objective vs rollouts and wall time)."]
             L.append("")
         else:
             L += renderers[name](data[name])
@@ -892,6 +895,11 @@ def bench(args: argparse.Namespace) -> int:
     if out and args.only and out.with_suffix(".json").is_file():
         prev = json.loads(out.with_suffix(".json").read_text())
     data = run(sections, quick, args.devices, prev)
+    if out and "dfo" in data:
+        from .dfo import plot_dfo
+
+        plot_dfo(data["dfo"], out.parent / "figures" / "bench_dfo.png")
+        data["dfo_figure"] = "figures/bench_dfo.png"
     text = render(data)
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
