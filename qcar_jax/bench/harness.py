@@ -214,7 +214,8 @@ def render_batches(rows: list[dict]) -> list[str]:
             L.append(
                 f"  At batch {big['batch']} it falls to {big['sim_s_per_wall_s']:.0f} "
                 f"({big['ns_per_scenario_step']:.0f} ns per scenario-step against {best['ns_per_scenario_step']:.0f}):"
-                " the batched state no longer fits in the per-core caches (see the profile and limits below)."
+                " the working set grows with the batch (about 2.8 MiB of XLA buffers per 15-s scenario, see the"
+                " memory table below), so each step streams more memory than the caches hold."
             )
     hor = sorted((r for r in rows if r.get("case") == "roads" and r.get("batch") == 256), key=lambda r: r["horizon_s"])
     if len(hor) >= 3:
@@ -340,6 +341,20 @@ def render_profile(rows: list[dict]) -> list[str]:
 # Gradients
 
 
+def _peak_rss_gib() -> float:
+    """This process's peak resident set [GiB]: VmHWM (reset by exec, unlike ru_maxrss, which
+    Linux carries over from the parent's fork)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 2**20
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
 def gradient_case(mode: str, n_batch: int, repeats: int, horizon: float = 15.0) -> dict:
     """Value, or value and gradient, of the tuning loss (configs/tune.toml, batch ``n_batch``).
 
@@ -347,8 +362,6 @@ def gradient_case(mode: str, n_batch: int, repeats: int, horizon: float = 15.0) 
     ``reverse_nockpt`` (checkpointing off); ``forward`` (jacfwd over the 5 poles).
     Run in a fresh process so that ``ru_maxrss`` is this case's peak.
     """
-    import resource
-
     import jax.numpy as jnp
 
     import qcar_jax.simulate as sim
@@ -365,12 +378,12 @@ def gradient_case(mode: str, n_batch: int, repeats: int, horizon: float = 15.0) 
     theta = jnp.asarray(tu.params.theta0())
     fn = tu._value if mode == "value" else tu._value_and_grad
     args = (theta, batch.cars, batch.zr, passive)
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    rss0 = _peak_rss_gib()
     compiled = fn.lower(*args).compile()
     mem = compiled.memory_analysis()
     row = {"mode": mode, "batch": n_batch, "horizon_s": horizon}
     row |= _first_and_median(lambda: fn(*args), repeats)
-    row["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    row["peak_rss_gib"] = _peak_rss_gib()
     row["rss_before_compile_gib"] = rss0
     row["xla_temp_gib"] = (mem.temp_size_in_bytes / 2**30) if mem is not None else None
     return row
@@ -828,6 +841,8 @@ def render(data: dict) -> str:
     dates = meta.get("section_dates", {})
     if len(set(dates.values())) > 1:
         L.append("Sections measured on: " + ", ".join(f"{k} {v}" for k, v in dates.items()) + ".")
+    for k, v in meta.get("section_notes", {}).items():
+        L.append(f"Section {k}: {v}.")
     L.append("")
     renderers: dict[str, Callable[[Any], list[str]]] = {
         "batches": render_batches,
