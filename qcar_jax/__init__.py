@@ -7,12 +7,19 @@ from ._x64 import enable_x64, require_x64
 
 enable_x64()
 
-from . import costs, gains, objective, roads, scenarios, stability  # noqa: E402
+from . import baselines, costs, gains, objective, riccati, roads, scenarios, stability  # noqa: E402
+from .baselines import LQG, KalmanNoise, LQRWeights, Skyhook  # noqa: E402
 from .closed_loop import SCHEMES, closed_loop  # noqa: E402
 from .model import Poles, QuarterCar  # noqa: E402
 from .simulate import Trajectory, simulate  # noqa: E402
 
 __all__ = [
+    "KalmanNoise",
+    "LQG",
+    "LQRWeights",
+    "Skyhook",
+    "baselines",
+    "riccati",
     "Poles",
     "QuarterCar",
     "SCHEMES",

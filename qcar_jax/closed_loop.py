@@ -14,6 +14,14 @@ exactly and only the scalar ``nl`` and the road by polynomials in time.
 
 The plant uses ``car``; the controller and observer use ``nominal``,
 including the measured flat output y = ms_nom zs + mu_nom zu.
+
+The baseline controllers of :mod:`qcar_jax.baselines` ("skyhook",
+"skyhook_semi", "lqr", "lqg") are assembled in the same form, with their
+parameter pytree in place of the poles: LQR also feeds the road back
+(u = F X + F_road zr, through the tyre deflection), folded into ``b_road``;
+the semi-active skyhook's clipped force acts along the suspension like the
+plant nonlinearity and is added to it by the integrator (``semi``); LQG's
+controller state is the Kalman filter's estimate [zs, zs', zu, zu', zr].
 """
 
 from __future__ import annotations
@@ -24,12 +32,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from .baselines import BASELINES, kalman_gain, kalman_problem, lqr_gain
 from .gains import controller_alpha, design_coefficients, n_disturbance_states, observer_gains
 from .model import Poles, QuarterCar
 
-__all__ = ["SCHEMES", "ClosedLoop", "closed_loop", "check_scheme"]
+__all__ = ["SCHEMES", "CHAPTER_SCHEMES", "ClosedLoop", "closed_loop", "check_scheme"]
 
-SCHEMES = ("model", "lumped", "passive")
+CHAPTER_SCHEMES = ("model", "lumped", "passive")
+SCHEMES = CHAPTER_SCHEMES + BASELINES
 N_PLANT = 4
 
 
@@ -55,6 +65,8 @@ class ClosedLoop:
     b_nom: jax.Array  # nominal b = kt / mu [1/kg]
     c_y: jax.Array  # y = c_y @ X with the nominal masses, (N,)
     S: jax.Array  # (n_obs, 4): linear part of the true observer state, z_true ~ S @ x_plant
+    F_road: jax.Array  # u = F @ X + F_road * zr (non-zero for "lqr" only) [N/m]
+    semi: jax.Array  # (2,) [c_sky, c_ground] of the clipped skyhook force ("skyhook_semi"; else 0) [N s/m]
 
     def error_coordinates(self) -> tuple[jax.Array, jax.Array]:
         """``(Tm, Ti)`` with ``Y = Tm @ X = [x; z - S x]`` and ``X = Ti @ Y``.
@@ -73,8 +85,14 @@ class ClosedLoop:
 
 
 def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, m: int = 4) -> ClosedLoop:
-    """Assemble the closed loop of ``scheme`` for plant ``car`` and model ``nominal``."""
+    """Assemble the closed loop of ``scheme`` for plant ``car`` and model ``nominal``.
+
+    ``poles`` is a :class:`~qcar_jax.Poles` for the chapter's schemes and the
+    baseline's parameters (:data:`qcar_jax.baselines.PARAMS`) otherwise.
+    """
     check_scheme(scheme)
+    if scheme in BASELINES:
+        return _baseline_loop(car, nominal, poles, scheme)
     r = n_disturbance_states(m)
     n_obs = 4 + r
     N = N_PLANT + n_obs
@@ -142,4 +160,67 @@ def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str,
         b_nom=b_nom,
         c_y=c_y,
         S=S,
+        F_road=jnp.zeros(()),
+        semi=jnp.zeros(2),
+    )
+
+
+def _baseline_loop(car: QuarterCar, nominal: QuarterCar, params: Any, scheme: str) -> ClosedLoop:
+    """The loop of a baseline controller (see :mod:`qcar_jax.baselines`)."""
+    n_est = 5 if scheme == "lqg" else 0
+    N = N_PLANT + n_est
+    ms, mu, ks, cs, kt = car.ms, car.mu, car.ks, car.cs, car.kt
+
+    F = jnp.zeros(N)
+    F_road = jnp.zeros(())
+    semi = jnp.zeros(2)
+    if scheme == "skyhook":
+        F = F.at[1].set(-params.c_sky).at[3].set(params.c_ground)
+    elif scheme == "skyhook_semi":
+        semi = jnp.stack([jnp.asarray(params.c_sky), jnp.asarray(params.c_ground)])
+    elif scheme == "lqr":
+        K = lqr_gain(nominal, params)
+        # x = [zs - zu, zs', zu - zr, zu']: u = -K x
+        F = F.at[:N_PLANT].set(-jnp.stack([K[0], K[1], K[2] - K[0], K[3]]))
+        F_road = K[2]
+    else:  # lqg: u = -K x_hat with x_hat = [zs, zs', zu, zu', zr]
+        K = lqr_gain(nominal, params.weights)
+        F = F.at[N_PLANT:].set(-jnp.stack([K[0], K[1], K[2] - K[0], K[3], -K[2]]))
+
+    A = jnp.zeros((N, N))
+    A = A.at[0, 1].set(1.0)
+    A = A.at[1, 0].set(-ks / ms).at[1, 2].set(ks / ms)
+    A = A.at[1, 1].set(-cs / ms).at[1, 3].set(cs / ms)
+    A = A.at[2, 3].set(1.0)
+    A = A.at[3, 0].set(ks / mu).at[3, 2].set(-(ks + kt) / mu)
+    A = A.at[3, 1].set(cs / mu).at[3, 3].set(-cs / mu)
+    A = A.at[1, :].add(F / ms)
+    A = A.at[3, :].add(-F / mu)
+    if scheme == "lqg":
+        # x_hat' = A_f x_hat + B_f u + L (C x - C_f x_hat), y = (zs, zu) of the plant.
+        A_f, B_f, C_f, _, _ = kalman_problem(nominal, params.noise)
+        L = kalman_gain(nominal, params.noise)
+        o = N_PLANT
+        A = A.at[o:, o:].add(A_f - L @ C_f)
+        A = A.at[o:, :].add(jnp.outer(B_f, F))
+        A = A.at[o:, 0].add(L[:, 0]).at[o:, 2].add(L[:, 1])
+    S = jnp.eye(n_est, N_PLANT)  # x_hat - [x; 0] is the estimation error
+
+    b_nl = jnp.zeros(N).at[1].set(-1.0 / ms).at[3].set(1.0 / mu)
+    b_road = jnp.zeros(N).at[1].set(F_road / ms).at[3].set((kt - F_road) / mu)
+    a_nom, b_nom = nominal.flat_coefficients()
+    c_y = jnp.zeros(N).at[0].set(nominal.ms).at[2].set(nominal.mu)
+    return ClosedLoop(
+        A=A,
+        b_nl=b_nl,
+        b_road=b_road,
+        F=F,
+        kns=jnp.asarray(car.kns),
+        cns=jnp.asarray(car.cns),
+        a_nom=a_nom,
+        b_nom=b_nom,
+        c_y=c_y,
+        S=S,
+        F_road=F_road,
+        semi=semi,
     )

@@ -174,17 +174,21 @@ class StepMatrix(NamedTuple):
     suspension deflection ``o[N]`` [m] and deflection rate ``o[N + 1]`` [m/s].
     """
 
-    G: jax.Array  # (N + 2, N + 8)
+    G: jax.Array  # (N + 2, N + 8), or (N + 4, N + 8) with the velocity rows
     g_new: jax.Array  # (N,): weight of the newest nonlinearity value (s = 1)
 
 
-def step_matrix(w: EtdWeights, d: jax.Array) -> StepMatrix:
+def step_matrix(w: EtdWeights, d: jax.Array, velocities: bool = False) -> StepMatrix:
     """Fold the weights of :class:`EtdWeights` into one :class:`StepMatrix`.
 
-    ``d`` is the balancing (X = d * Xb for the plant states 0..3).
+    ``d`` is the balancing (X = d * Xb for the plant states 0..3). With
+    ``velocities`` two more predictor rows follow, zs' and zu' [m/s] (for a
+    nonlinearity that depends on them, the semi-active skyhook).
     """
     N = w.E.shape[0]
     top = jnp.concatenate([w.E, w.W_road, jnp.zeros((N, 1)), w.W_corr[:, :3]], axis=1)
     pred = jnp.concatenate([w.E, w.W_road, w.W_pred], axis=1)
     rows = jnp.zeros((2, N)).at[0, 0].set(d[0]).at[0, 2].set(-d[2]).at[1, 1].set(d[1]).at[1, 3].set(-d[3])
+    if velocities:
+        rows = jnp.concatenate([rows, jnp.zeros((2, N)).at[0, 1].set(d[1]).at[1, 3].set(d[3])])
     return StepMatrix(G=jnp.concatenate([top, rows @ pred], axis=0), g_new=w.W_corr[:, 3])

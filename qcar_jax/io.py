@@ -85,7 +85,7 @@ def _jsonable(x: Any) -> Any:
 def save_trajectory(traj: Any, directory: Path, name: str) -> None:
     """``name.npz`` (every field) and ``name.csv`` (the scalar signals plus flat / flat_hat)."""
     directory = Path(directory)
-    arrays = {k: np.asarray(v) for k, v in vars(traj).items()}
+    arrays = {k: np.asarray(v) for k, v in vars(traj).items() if v is not None}  # x_hat: "lqg" only
     np.savez(directory / f"{name}.npz", **arrays)
     cols = list(TRAJECTORY_COLUMNS)
     data = [arrays[c] for c in cols]

@@ -32,7 +32,7 @@ _DIST_NAME = {"model": "perturbation xi(t)", "lumped": "lumped perturbation eps(
 
 def _np(tr: Any) -> SimpleNamespace:
     """A trajectory's fields as NumPy arrays."""
-    return SimpleNamespace(**{k: np.asarray(v) for k, v in vars(tr).items()})
+    return SimpleNamespace(**{k: (None if v is None else np.asarray(v)) for k, v in vars(tr).items()})
 
 
 def _save(fig: Any, path: Path) -> None:

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from ._x64 import require_x64
+from .baselines import BASELINES, check_baseline
 from .closed_loop import N_PLANT, ClosedLoop, check_scheme, closed_loop
 from .gains import n_disturbance_states
 from .integrators import ROAD_NODES, balance, etd_weights, step_matrix
@@ -41,6 +42,13 @@ class Trajectory:
 
     After a failure (``ok`` False from some sample on) the state is frozen at
     the last good sample: values stay finite, use ``ok`` to mask them.
+
+    Baselines (:mod:`qcar_jax.baselines`) have no disturbance observer:
+    ``disturbance_hat`` and ``flat_hat`` are zeros for them, while
+    ``disturbance`` and ``flat`` are the plant's true xi and y..y''' (y =
+    ms_nom zs + mu_nom zu), as for the passive car. ``u`` is the whole
+    actuator force, the semi-active clipped force included. Only "lqg" fills
+    ``x_hat``.
     """
 
     t: jax.Array  # time [s]
@@ -59,6 +67,8 @@ class Trajectory:
     flat_hat: jax.Array  # (n, 4): the observer's eta1..eta4
     ok: jax.Array  # bool: True while every state is finite and inside BOUNDS
     save_dt: float = dataclasses.field(metadata=dict(static=True))  # spacing of t [s] (static)
+    # (n, 5): the "lqg" Kalman filter's estimate of [zs, zs', zu, zu', zr]; None for every other scheme
+    x_hat: jax.Array | None = None
 
     @property
     def stable(self) -> jax.Array:
@@ -97,11 +107,17 @@ def simulate(
 
     Args:
       car: the plant.
-      poles: controller and observer poles.
+      poles: controller and observer poles (:class:`~qcar_jax.Poles`) for the
+        chapter's schemes; for a baseline scheme its parameters instead:
+        :class:`~qcar_jax.baselines.Skyhook` ("skyhook", "skyhook_semi"),
+        :class:`~qcar_jax.baselines.LQRWeights` ("lqr"),
+        :class:`~qcar_jax.baselines.LQG` ("lqg").
       road: any road of :mod:`qcar_jax.roads` (``evaluate``, ``duration``).
       scheme: ``"model"`` (controller (7), observer (14)), ``"lumped"``
-        (controller (20), observer (23)) or ``"passive"`` (u = 0; the
-        model-based observer still runs, open loop, for its estimates).
+        (controller (20), observer (23)), ``"passive"`` (u = 0; the
+        model-based observer still runs, open loop, for its estimates), or a
+        baseline: ``"skyhook"``, ``"skyhook_semi"``, ``"lqr"``, ``"lqg"``
+        (see :mod:`qcar_jax.baselines`).
       T: horizon [s], a whole multiple of ``save_dt``.
       nominal: the car the controller and observer assume (default ``car``),
         including the ms and mu that form y = ms zs + mu zu.
@@ -118,11 +134,10 @@ def simulate(
     n_disturbance_states(m)
     if not isinstance(car, QuarterCar):
         raise ValueError(f"car must be a qcar_jax.QuarterCar, got {type(car).__name__}")
-    if not isinstance(poles, Poles):
-        raise ValueError(f"poles must be a qcar_jax.Poles, got {type(poles).__name__}")
     nominal = car if nominal is None else nominal
     if not isinstance(nominal, QuarterCar):
         raise ValueError(f"nominal must be a qcar_jax.QuarterCar, got {type(nominal).__name__}")
+    check_params(scheme, poles, nominal)
     if not hasattr(road, "evaluate"):
         raise ValueError(f"road must be a qcar_jax.roads road, got {type(road).__name__}")
     n_save, n_sub, h = _steps(T, save_dt, dt)
@@ -130,6 +145,22 @@ def simulate(
     if duration < T * (1 - 1e-12):
         raise ValueError(f"road: defined up to t = {duration:g} s, shorter than the horizon T = {T:g} s")
     return _simulate(car, nominal, poles, road, scheme=scheme, n_save=n_save, n_sub=n_sub, h=h, m=m)
+
+
+def check_params(scheme: str, poles: Any, nominal: QuarterCar) -> None:
+    """``ValueError`` unless ``poles`` is what ``scheme`` takes (and, for LQR / LQG, solvable)."""
+    if scheme in BASELINES:
+        if isinstance(poles, Poles):
+            raise ValueError(
+                f"scheme = {scheme!r}; allowed: one of model, lumped, passive with qcar_jax.Poles "
+                f"(the baseline {scheme!r} takes its own parameters, see qcar_jax.baselines.PARAMS)"
+            )
+        check_baseline(scheme, poles, nominal)
+    elif not isinstance(poles, Poles):
+        raise ValueError(
+            f"poles must be a qcar_jax.Poles for scheme {scheme!r}, got {type(poles).__name__} "
+            f"(baseline schemes: {', '.join(BASELINES)})"
+        )
 
 
 @partial(jax.jit, static_argnames=("scheme", "n_save", "n_sub", "h", "m"))
@@ -147,19 +178,27 @@ def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m) -> Traj
     n_steps = n_save * n_sub
     zr_nodes = on_grid(road, h, n_steps, ROAD_NODES)[0].reshape(n_save, n_sub, len(ROAD_NODES))
 
-    sm = step_matrix(w, d)
+    semi = scheme == "skyhook_semi"
+    sm = step_matrix(w, d, velocities=semi)
 
-    def nl(dd, dv):
+    def nl(dd, dv, *vel):
         # Clipped far outside BOUNDS so a diverging rollout cannot overflow (and
         # poison gradients) before it is frozen.
         dd = jnp.clip(dd, -10.0, 10.0)
         dv = jnp.clip(dv, -1e3, 1e3)
-        return cl.kns * dd**3 + cl.cns * dv * jnp.abs(dv)
+        spring = cl.kns * dd**3 + cl.cns * dv * jnp.abs(dv)
+        if not semi:
+            return spring
+        # The clipped skyhook force is a force u between the masses: along -b_nl.
+        vs, vu = jnp.clip(vel[0], -1e3, 1e3), jnp.clip(vel[1], -1e3, 1e3)
+        return spring - semi_active_force(cl.semi, vs, vu)
+
+    n_pred = 4 if semi else 2  # predictor rows: d, d' (and zs', zu')
 
     def step(carry, zr4):
         Xb, hist, ok = carry
         o = sm.G @ jnp.concatenate([Xb, zr4, hist])
-        Xc = o[:N] + sm.g_new * nl(o[N], o[N + 1])
+        Xc = o[:N] + sm.g_new * nl(*(o[N + k] for k in range(n_pred)))
         zs, zs_d, zu, zu_d = d[0] * Xc[0], d[1] * Xc[1], d[2] * Xc[2], d[3] * Xc[3]
         good = (
             ok
@@ -169,7 +208,7 @@ def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m) -> Traj
             & (jnp.abs(zs) <= BOUNDS["body displacement |zs| [m]"])
             & (jnp.maximum(jnp.abs(zs_d), jnp.abs(zu_d)) <= BOUNDS["velocities |zs'|, |zu'| [m/s]"])
         )
-        new_hist = jnp.concatenate([hist[1:], nl(zs - zu, zs_d - zu_d)[None]])
+        new_hist = jnp.concatenate([hist[1:], nl(zs - zu, zs_d - zu_d, zs_d, zu_d)[None]])
         return (jnp.where(good, Xc, Xb), jnp.where(good, new_hist, hist), good), None
 
     # Outputs are formed inside the scan, one sample at a time: JAX's scan DCE
@@ -200,6 +239,7 @@ def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m) -> Traj
     outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
     t = jnp.arange(n_save + 1) * (n_sub * h)
     plant, est, truth = outs["plant"], outs["estimates"], outs["truth"]
+    extra = {"x_hat": outs["x_hat"]} if "x_hat" in outs else {}
     return Trajectory(
         t=t,
         **{name: plant[:, k] for k, name in enumerate(_PLANT_SIGNALS)},
@@ -209,7 +249,19 @@ def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m) -> Traj
         flat_hat=est[:, :4],
         ok=outs["ok"],
         save_dt=n_sub * h,
+        **extra,
     )
+
+
+def semi_active_force(c: jax.Array, vs: jax.Array, vu: jax.Array) -> jax.Array:
+    """The clipped skyhook force [N]: u_d = -c_sky zs' + c_ground zu' where a damper can give
+    it (u_d (zs' - zu') < 0: the force opposes the suspension's motion), else exactly 0.
+
+    ``c`` = [c_sky, c_ground] [N s/m]; ``vs``, ``vu`` = zs', zu' [m/s]. With
+    c_ground = 0 the force is -c_sky zs' where zs' (zs' - zu') > 0, else 0.
+    """
+    ud = -c[0] * vs + c[1] * vu
+    return jnp.where(ud * (vs - vu) < 0, ud, 0.0)
 
 
 def _chunk_size(n: int) -> int:
@@ -276,7 +328,12 @@ def _output_fn(cl: ClosedLoop, scheme: str, TiD: jax.Array):
     h_zrdd = jnp.concatenate([jnp.zeros(4), br[vel]])
     G_acc = jnp.concatenate([A1[vel], (cl.F @ TiD)[None]])  # zs'', zu'' (linear part), u
     o = N_PLANT
-    G_obs = TiD[o : o + 5, :]  # eta1..eta4, xi1
+    baseline = scheme in BASELINES
+    semi = scheme == "skyhook_semi"
+    if not baseline:
+        G_obs = TiD[o : o + 5, :]  # eta1..eta4, xi1
+    elif scheme == "lqg":
+        G_est = TiD[o : o + 5, :]  # the Kalman filter's [zs, zs', zu, zu', zr]
     ms_n, mu_n = cl.c_y[0], cl.c_y[2]
     dd = jnp.diagonal(TiD)[:N_PLANT]
 
@@ -286,15 +343,28 @@ def _output_fn(cl: ClosedLoop, scheme: str, TiD: jax.Array):
         d0, v0 = zs - zu, zs_d - zu_d
         nl0 = cl.kns * d0**3 + cl.cns * v0 * jnp.abs(v0)
         au = G_acc @ Xb
-        acc = au[:2] + bn[vel] * nl0 + br[vel] * zr
         u = au[2]
-        z = G_obs @ Xb
+        if baseline:
+            u = u + cl.F_road * zr
+        if semi:
+            # The clipped force is part of the nonlinearity along b_nl (and of u); the
+            # derivatives below hold between switches (-c_sky zs'' + c_ground zu'', ...).
+            u_semi = semi_active_force(cl.semi, zs_d, zu_d)
+            on = (u_semi != 0).astype(u_semi.dtype)
+            nl0 = nl0 - u_semi
+            u = u + u_semi
+        acc = au[:2] + bn[vel] * nl0 + br[vel] * zr
+        z = jnp.zeros(5) if baseline else G_obs @ Xb
         # y''' and y'''' (flat, disturbance)
         d1, v1 = zs_d - zu_d, acc[0] - acc[1]
         nl1 = 3 * cl.kns * d0**2 * d1 + 2 * cl.cns * jnp.abs(v0) * v1
+        if semi:
+            nl1 = nl1 - on * (-cl.semi[0] * acc[0] + cl.semi[1] * acc[1])
         part = H @ Xb + h_nl0 * nl0 + h_zr * zr + h_nl1 * nl1 + h_zrd * zr_d
         d2, v2 = part[0] - part[2], part[1] - part[3]
         nl2 = 6 * cl.kns * d0 * d1**2 + 3 * cl.kns * d0**2 * d2 + 2 * cl.cns * (jnp.sign(v0) * v1**2 + jnp.abs(v0) * v2)
+        if semi:
+            nl2 = nl2 - on * (-cl.semi[0] * part[1] + cl.semi[1] * part[3])
         X23 = part + h_nl2 * nl2 + h_zrdd * zr_dd
         y = jnp.stack(
             [
@@ -306,15 +376,19 @@ def _output_fn(cl: ClosedLoop, scheme: str, TiD: jax.Array):
         )
         y4 = ms_n * X23[4] + mu_n * X23[5]
         # The observer's own input: "passive" feeds it u = 0 (which F already is).
+        # Baselines: the chapter's xi of the plant, as for "passive".
         if scheme == "lumped":
             disturbance = y4 - cl.b_nom * u
         else:
             disturbance = y4 + cl.a_nom @ y - cl.b_nom * u
         # Three packed groups (one store each per step); DCE keeps only the groups used.
-        return dict(
+        out = dict(
             plant=jnp.stack([zs, zs_d, zu, zu_d, zr, zr_d, u, acc[0], acc[1]]),
             estimates=z,
             truth=jnp.concatenate([y, disturbance[None]]),
         )
+        if scheme == "lqg":
+            out["x_hat"] = G_est @ Xb
+        return out
 
     return outputs
