@@ -53,6 +53,7 @@ intensities only set the gain).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -105,6 +106,10 @@ class Skyhook:
         check_range("Skyhook.c_sky", self.c_sky, low=0.0, low_inclusive=True, unit="N s/m")
         check_range("Skyhook.c_ground", self.c_ground, low=0.0, low_inclusive=True, unit="N s/m")
 
+    def replace(self, **changes: Any) -> Skyhook:
+        """A copy with some fields changed (validated like the constructor)."""
+        return dataclasses.replace(self, **changes)
+
 
 @pytree_dataclass
 class LQRWeights:
@@ -131,6 +136,10 @@ class LQRWeights:
                 )
             if vals[0] == 0 and vals[1] == 0 and vals[2] == 0:
                 raise ValueError("LQRWeights: q_acc = q_tyre = q_travel = 0; at least one state weight must be > 0")
+
+    def replace(self, **changes: Any) -> LQRWeights:
+        """A copy with some fields changed (validated like the constructor)."""
+        return dataclasses.replace(self, **changes)
 
     @classmethod
     def default(cls) -> LQRWeights:
@@ -181,6 +190,10 @@ class KalmanNoise:
         v = float(position_rms) ** 2 * float(sample_dt)
         return cls(w_road=w, v_zs=v, v_zu=v, w_force=w_force)
 
+    def replace(self, **changes: Any) -> KalmanNoise:
+        """A copy with some fields changed (validated like the constructor)."""
+        return dataclasses.replace(self, **changes)
+
 
 @pytree_dataclass
 class LQG:
@@ -194,6 +207,10 @@ class LQG:
             raise ValueError(f"LQG.weights must be a qcar_jax.LQRWeights, got {type(self.weights).__name__}")
         if not isinstance(self.noise, KalmanNoise):
             raise ValueError(f"LQG.noise must be a qcar_jax.KalmanNoise, got {type(self.noise).__name__}")
+
+    def replace(self, **changes: Any) -> LQG:
+        """A copy with some fields changed (validated like the constructor)."""
+        return dataclasses.replace(self, **changes)
 
 
 # What each baseline scheme takes in the ``poles`` slot.
@@ -259,6 +276,7 @@ def lqr_problem(nominal: QuarterCar, weights: LQRWeights) -> tuple[jax.Array, ..
     return A, B, Q, R, N
 
 
+@jax.jit
 def lqr_gain(nominal: QuarterCar, weights: LQRWeights) -> jax.Array:
     """LQR gain K (4,) [N/m, N s/m, N/m, N s/m]: u = -K @ [zs - zu, zs', zu - zr, zu']."""
     A, B, Q, R, N = lqr_problem(nominal, weights)
@@ -299,6 +317,7 @@ def kalman_problem(nominal: QuarterCar, noise: KalmanNoise) -> tuple[jax.Array, 
     return A, B, jnp.asarray(_C_MEAS), W, V
 
 
+@jax.jit
 def kalman_gain(nominal: QuarterCar, noise: KalmanNoise) -> jax.Array:
     """Steady-state Kalman gain L (5, 2): x_hat' = A x_hat + B u + L (y - C x_hat)."""
     A, _, C, W, V = kalman_problem(nominal, noise)

@@ -3,6 +3,11 @@
 These are the building blocks of tuning and sweeps: the passive car's costs
 of a batch (the normaliser), and the objective of given poles on it, one
 ``jax.vmap`` over the scenarios around the jitted rollout.
+
+``poles`` may be any scheme's parameters: :class:`~qcar_jax.Poles` for the
+chapter's schemes, a baseline's pytree (:mod:`qcar_jax.baselines`) for the
+others, so ``jax.grad`` of the objective with respect to c_sky or the LQR
+weights works the same way.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from .model import Poles, QuarterCar
 from .objective import Objective, scenario_objective
 from .roads import SampledRoad
 from .scenarios import Batch
-from .simulate import _simulate
+from .simulate import _simulate, check_params
 from .stability import closed_loop_abscissa
 
 __all__ = ["passive_costs", "batch_objective", "batch_rollouts"]
@@ -68,7 +73,11 @@ def batch_objective(
     objective: Objective,
     m: int = 4,
 ) -> dict:
-    """Per-scenario objective of ``poles`` (``total``, ``costs``, ``ratios``, ``penalties``, ``alpha``)."""
+    """Per-scenario objective of ``poles`` (``total``, ``costs``, ``ratios``, ``penalties``, ``alpha``).
+
+    ``poles``: the scheme's parameters (a baseline's pytree for a baseline scheme).
+    """
+    check_params(scheme, poles, nominal)
     return _objective(
         poles, nominal, batch.cars, batch.zr, passive, scheme=scheme, objective=objective, dt=batch.dt, m=m
     )
@@ -81,4 +90,5 @@ def _rollouts(poles, nominal, cars, zr, *, scheme, dt, m):
 
 def batch_rollouts(poles: Poles, batch: Batch, nominal: QuarterCar, *, scheme: str, m: int = 4):
     """Full trajectories of every scenario (a batched :class:`~qcar_jax.Trajectory`)."""
+    check_params(scheme, poles, nominal)
     return _rollouts(poles, nominal, batch.cars, batch.zr, scheme=scheme, dt=batch.dt, m=m)

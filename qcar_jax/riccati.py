@@ -38,6 +38,7 @@ SIGN_ITERATIONS = 40  # Newton steps of the sign function (quadratic: ~10 suffic
 KLEINMAN_STEPS = 3  # polishing Newton steps on the Riccati equation itself
 
 
+@jax.jit
 def lyapunov(A: jax.Array, M: jax.Array) -> jax.Array:
     """X with A'X + X A + M = 0 (A: (n, n) with no eigenvalue pair summing to zero)."""
     n = A.shape[0]
@@ -137,6 +138,11 @@ def _care_jvp(primals, tangents):
     return X, lyapunov(Ac, 0.5 * (M + M.T))
 
 
+@jax.jit
+def _care_jit(A, B, Q, R, N):
+    return _care(A, B, 0.5 * (Q + Q.T), 0.5 * (R + R.T), N)
+
+
 def care(A, B, Q, R, N=None) -> jax.Array:
     """Stabilising solution X (n, n) of A'X + XA - (XB + N) R^-1 (B'X + N') + Q = 0.
 
@@ -149,9 +155,7 @@ def care(A, B, Q, R, N=None) -> jax.Array:
     """
     A, B, Q, R = (jnp.asarray(x, dtype=jnp.float64) for x in (A, B, Q, R))
     N = jnp.zeros(B.shape, dtype=A.dtype) if N is None else jnp.asarray(N, dtype=jnp.float64)
-    Q = 0.5 * (Q + Q.T)
-    R = 0.5 * (R + R.T)
-    return _care(A, B, Q, R, N)
+    return _care_jit(A, B, Q, R, N)
 
 
 def kalman_care(A, C, W, V) -> jax.Array:

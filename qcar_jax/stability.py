@@ -14,6 +14,16 @@ simple. At a repeated eigenvalue (the chapter's design places fourfold
 roots) the abscissa is not differentiable; the derivative returned there is
 that of one branch and is replaced by 0 if not finite, so a penalty that is
 inactive there (the usual case) contributes exactly nothing.
+
+Baselines (:mod:`qcar_jax.baselines`): the same functions take their
+parameter pytree in place of the poles. Skyhook, LQR and LQG are linear
+laws, linearised exactly (LQG's loop includes the Kalman filter). The
+semi-active skyhook's clipped force is not differentiable at rest (it
+switches where zs' (zs' - zu') changes sign) and is left out of the
+linearisation: its abscissa is the passive car's. The clipped force only
+ever dissipates energy (u (zs' - zu') <= 0), so it cannot destabilise a
+passive car that is stable; the stability penalty of a tuning objective is
+then constant in c_sky.
 """
 
 from __future__ import annotations
