@@ -143,8 +143,8 @@ class LQRWeights:
 
     @classmethod
     def default(cls) -> LQRWeights:
-        """A comfort-oriented set used in the README's table."""
-        return cls(q_acc=1.0, q_tyre=1.0, q_travel=0.1, r_force=1e-3)
+        """A comfort-leaning set (the README table: about -17 % RMS zs'', +5 % RMS tyre load on ISO C at 20 m/s)."""
+        return cls(q_acc=1.0, q_tyre=0.3, q_travel=0.3, r_force=0.01)
 
 
 @pytree_dataclass

@@ -9,7 +9,12 @@ A configuration (see ``configs/paper.toml``) has the tables
 - ``[road]``: ``kind`` = "paper" | "sine" | "bump" | "iso8608" | "samples"
   and that kind's parameters;
 - ``[simulation]``: ``schemes`` (list), ``T``, and optionally ``save_dt``,
-  ``dt``, ``m``.
+  ``dt``, ``m``;
+- the parameters of any baseline scheme listed (:mod:`qcar_jax.baselines`):
+  ``[skyhook]`` (``c_sky``, optional ``c_ground``) for "skyhook" and
+  "skyhook_semi", ``[lqr]`` (``q_acc``, ``q_tyre``, ``q_travel``,
+  ``r_force``) for "lqr" and "lqg", ``[kalman]`` (``w_road``, ``v_zs``,
+  ``v_zu``, optional ``w_force``) for "lqg".
 
 Unknown, misspelt or missing keys raise ``ValueError`` naming the key.
 """
@@ -25,6 +30,7 @@ import jax
 import numpy as np
 
 from . import roads as roads_mod
+from .baselines import BASELINES, LQG, KalmanNoise, LQRWeights, Skyhook
 from .closed_loop import check_scheme
 from .model import Poles, QuarterCar
 
@@ -42,7 +48,14 @@ _ROAD_KEYS = {
 _SIM_REQUIRED = {"schemes", "T"}
 _SIM_OPTIONAL = {"save_dt", "dt", "m"}
 _TOP = {"car", "poles", "road", "simulation"}
-_TOP_OPTIONAL = {"nominal", "meta"}
+_TOP_OPTIONAL = {"nominal", "meta", "skyhook", "lqr", "kalman"}
+# baseline parameter tables: (required keys, optional keys, class)
+_BASELINE_TABLES = {
+    "skyhook": ({"c_sky"}, {"c_ground"}, Skyhook),
+    "lqr": ({"q_acc", "q_tyre", "q_travel", "r_force"}, set(), LQRWeights),
+    "kalman": ({"w_road", "v_zs", "v_zu"}, {"w_force"}, KalmanNoise),
+}
+_SCHEME_TABLES = {"skyhook": ("skyhook",), "skyhook_semi": ("skyhook",), "lqr": ("lqr",), "lqg": ("lqr", "kalman")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,9 +73,14 @@ class RunConfig:
     m: int
     raw: dict[str, Any]  # the parsed TOML, for provenance
     base_dir: Path  # where relative paths (road files) are resolved
+    baselines: dict[str, Any] = dataclasses.field(default_factory=dict)  # scheme -> its parameters
 
     def road(self) -> Any:
         return build_road(self.road_spec, self.T, self.base_dir)
+
+    def params(self, scheme: str) -> Any:
+        """What ``scheme`` takes in simulate's ``poles`` slot: the poles, or a baseline's parameters."""
+        return self.baselines[scheme] if scheme in BASELINES else self.poles
 
 
 def _check_keys(table: dict[str, Any], where: str, required: set[str], optional: set[str]) -> None:
@@ -127,6 +145,7 @@ def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
             check_scheme(s)
         except ValueError as e:
             raise ValueError(f"simulation.schemes: {e}") from None
+    baselines = _parse_baselines(data, schemes, nominal)
     T = _number(sim, "T", "simulation")
     if T <= 0:
         raise ValueError(f"simulation.T = {T:g}: allowed range is (0, inf) s")
@@ -147,11 +166,35 @@ def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
         m=m,
         raw=data,
         base_dir=Path(base_dir),
+        baselines=baselines,
     )
     road = cfg.road()  # validates the road parameters
     if road.duration < T:
         raise ValueError(f"road: defined up to t = {road.duration:g} s, shorter than simulation.T = {T:g} s")
     return cfg
+
+
+def _parse_baselines(data: dict[str, Any], schemes: list[str], nominal: QuarterCar) -> dict[str, Any]:
+    """The parameters of every baseline scheme listed, from its tables (validated, solvability included)."""
+    from .simulate import check_params
+
+    tables = {}
+    for name, (required, optional, cls) in _BASELINE_TABLES.items():
+        if name in data:
+            t = data[name]
+            _check_keys(t, name, required, optional)
+            tables[name] = cls(**{k: _number(t, k, name) for k in t})
+    out = {}
+    for s in schemes:
+        if s not in BASELINES:
+            continue
+        for name in _SCHEME_TABLES[s]:
+            if name not in tables:
+                keys = ", ".join(sorted(_BASELINE_TABLES[name][0]))
+                raise ValueError(f"simulation.schemes: {s!r} needs a [{name}] table ({keys})")
+        out[s] = LQG(tables["lqr"], tables["kalman"]) if s == "lqg" else tables[_SCHEME_TABLES[s][0]]
+        check_params(s, out[s], nominal)
+    return out
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

@@ -12,12 +12,18 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .baselines import BASELINES  # noqa: E402
+
 __all__ = ["scheme_figures", "summary_rows", "summary_markdown", "SIGNALS"]
 
 SCHEME_LABEL = {
     "model": "controller (7) + observer (14)",
     "lumped": "controller (20) + observer (23)",
     "passive": "passive",
+    "skyhook": "skyhook (ideal)",
+    "skyhook_semi": "semi-active skyhook (clipped)",
+    "lqr": "full-state LQR",
+    "lqg": "LQG (Kalman filter from zs, zu)",
 }
 # (key, label, unit, function of a trajectory)
 SIGNALS = (
@@ -42,7 +48,11 @@ def _save(fig: Any, path: Path) -> None:
 
 
 def scheme_figures(active: Any, passive: Any | None, scheme: str, out: Path, first_fig: int) -> list[Path]:
-    """The seven figures of one scheme (chapter: Figs. 3-9 or 10-16); returns their paths."""
+    """The seven figures of one scheme (chapter: Figs. 3-9 or 10-16); returns their paths.
+
+    Baselines have no disturbance observer: their figures skip the estimated
+    perturbation and flat output (five figures).
+    """
     a = _np(active)
     p = _np(passive) if passive is not None else None
     out = Path(out)
@@ -61,6 +71,9 @@ def scheme_figures(active: Any, passive: Any | None, scheme: str, out: Path, fir
         _save(fig, path)
         paths.append(path)
         n += 1
+
+    if scheme in BASELINES:  # no disturbance estimate to plot
+        return paths + _force_figure(a, label, out, scheme, n)
 
     fig, ax = plt.subplots(figsize=(8, 3.6))
     ax.plot(a.t, a.disturbance, color="0.3", lw=2.0, label="actual")
@@ -89,14 +102,17 @@ def scheme_figures(active: Any, passive: Any | None, scheme: str, out: Path, fir
     paths.append(path)
     n += 1
 
+    return paths + _force_figure(a, label, out, scheme, n)
+
+
+def _force_figure(a: Any, label: str, out: Path, scheme: str, n: int) -> list[Path]:
     fig, ax = plt.subplots(figsize=(8, 3.6))
     ax.plot(a.t, a.u, color="C2", lw=1.2)
     ax.set(xlabel="t [s]", ylabel="u [N]", title=f"Fig. {n}: control force, {label}")
     ax.grid(alpha=0.3)
     path = out / f"fig{n:02d}_{scheme}_force.png"
     _save(fig, path)
-    paths.append(path)
-    return paths
+    return [path]
 
 
 def summary_rows(results: dict[str, Any], t_start: float = 0.0) -> list[dict[str, Any]]:

@@ -38,7 +38,7 @@ def run_config(cfg: RunConfig, out: str | Path, *, log: Any = print) -> dict[str
         t0 = time.perf_counter()
         tr = simulate(
             cfg.car,
-            cfg.poles,
+            cfg.params(scheme),
             road,
             scheme=scheme,
             T=cfg.T,
@@ -67,6 +67,7 @@ def run_config(cfg: RunConfig, out: str | Path, *, log: Any = print) -> dict[str
             n = first.get(scheme, extra)
             scheme_figures(results[scheme], results["passive"], scheme, tmp, n)
         order = [s for s in ("passive", "model", "lumped") if s in results]
+        order += [s for s in results if s not in order]  # baselines, in the config's order
         rows = summary_rows({s: results[s] for s in order}, t_start=STARTUP)
         write_text(tmp / "summary.md", f"Peak and RMS after t = {STARTUP} s\n\n" + summary_markdown(rows, order))
         with open(tmp / "summary.csv", "w", newline="") as f:

@@ -452,3 +452,37 @@ def test_skyhook_and_parameter_types():
         q.simulate(CAR, q.Poles.paper(), road, scheme="lqg", T=1.0)
     with pytest.raises(ValueError, match=r"poles must be a qcar_jax\.Poles for scheme 'model', got LQRWeights"):
         q.simulate(CAR, W_SETS[0], road, scheme="model", T=1.0)
+
+
+# ---------------------------------------------------------------------------
+# Configuration files (qcar-jax simulate): the baseline tables
+
+
+def test_config_baseline_tables():
+    from pathlib import Path
+
+    from qcar_jax.config import PAPER_CONFIG, load_config, parse_config
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "baselines.toml")
+    assert cfg.params("lqg").noise.w_road == pytest.approx(float(q.KalmanNoise.iso8608("C", 20.0).w_road), rel=1e-4)
+    assert isinstance(cfg.params("skyhook_semi"), q.Skyhook) and isinstance(cfg.params("model"), q.Poles)
+
+    def parse(schemes=("lqr",), **tables):
+        data = {**PAPER_CONFIG, **tables}
+        data["simulation"] = {**PAPER_CONFIG["simulation"], "schemes": list(schemes)}
+        return parse_config(data)
+
+    lqr = {"q_acc": 1.0, "q_tyre": 0.3, "q_travel": 0.3, "r_force": 0.01}
+    with pytest.raises(ValueError, match=r"'lqr' needs a \[lqr\] table \(q_acc, q_travel, q_tyre, r_force\)"):
+        parse()
+    with pytest.raises(ValueError, match=r"'lqg' needs a \[kalman\] table"):
+        parse(lqr=lqr, schemes=["lqg"])
+    with pytest.raises(ValueError, match=r"lqr\.q_tyr: unknown key"):
+        parse(lqr={**lqr, "q_tyr": 1.0})
+    with pytest.raises(ValueError, match=r"LQRWeights\.r_force = -1 .*allowed range"):
+        parse(lqr={**lqr, "r_force": -1.0})
+    with pytest.raises(ValueError, match=r"make LQRWeights\.q_tyre or LQRWeights\.q_travel > 0"):
+        parse(lqr={"q_acc": 1.0, "q_tyre": 0.0, "q_travel": 0.0, "r_force": 0.0})
+    with pytest.raises(ValueError, match=r"skyhook\.c_sky: missing key"):
+        parse(skyhook={"c_ground": 100.0}, schemes=["skyhook"])
+    assert float(parse(lqr=lqr).params("lqr").q_tyre) == 0.3
