@@ -314,6 +314,9 @@ def test_lqg_linear_loop_matches_lsim():
     assert _close(tr.u, y[:, 2], 1e-7)
     assert _close(tr.x_hat, y[:, 3:], 1e-7)
     assert np.all(np.asarray(tr.flat_hat) == 0)
+    # the linearised loop, Kalman filter included (separation: the LQR's and the filter's poles)
+    alpha = jax.jit(lambda p: q.stability.closed_loop_abscissa(LIN, LIN, p, "lqg"))(p)
+    assert float(alpha) == pytest.approx(np.max(np.linalg.eigvals(Acl).real), rel=1e-9)
 
 
 def test_lqg_estimate_converges_to_the_true_state():
