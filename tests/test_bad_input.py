@@ -67,7 +67,12 @@ def test_simulate_arguments(kwargs, match):
 
 
 def test_unknown_scheme():
-    with pytest.raises(ValueError, match=r"scheme = 'skyhook'; allowed: one of model, lumped, passive"):
+    with pytest.raises(ValueError, match=r"scheme = 'sky_hook'; allowed: one of model, lumped, passive, skyhook"):
+        q.simulate(CAR, POLES, ROAD, scheme="sky_hook", T=1.0)
+
+
+def test_poles_given_to_a_baseline_scheme():
+    with pytest.raises(ValueError, match=r"scheme = 'skyhook'.*takes its own parameters"):
         q.simulate(CAR, POLES, ROAD, scheme="skyhook", T=1.0)
 
 
