@@ -92,6 +92,7 @@ def simulate(
     save_dt: float = 1e-3,
     dt: float | None = None,
     m: int = 4,
+    digital: Any = None,
 ) -> Trajectory:
     """Roll out the closed loop from rest.
 
@@ -109,6 +110,12 @@ def simulate(
       dt: integration step [s], dividing ``save_dt`` (default ``save_dt``).
       m: design polynomial (s + po)(s^2 + 2 zo wo s + wo^2)^m; m = 4 gives the
         chapter's 9-state observer (Taylor degree 2 m - 4).
+      digital: ``None`` (the continuous controller) or a
+        :class:`~qcar_jax.digital.Digital`: the observer and control law run at
+        sample period ``digital.Ts`` (which must divide ``save_dt``), with its
+        sensors and actuator; ``dt`` is then the plant's substep (dividing Ts;
+        default: Ts split into steps of at most 1 ms). Signals at a saved time
+        are right limits (after that sample's command), ``u`` the force applied.
 
     Returns:
       :class:`Trajectory` on t = 0, save_dt, ..., T.
@@ -125,10 +132,26 @@ def simulate(
         raise ValueError(f"nominal must be a qcar_jax.QuarterCar, got {type(nominal).__name__}")
     if not hasattr(road, "evaluate"):
         raise ValueError(f"road must be a qcar_jax.roads road, got {type(road).__name__}")
-    n_save, n_sub, h = _steps(T, save_dt, dt)
+    if digital is None:
+        n_save, n_sub, h = _steps(T, save_dt, dt)
+    else:
+        from .digital import Digital, grid
+
+        if not isinstance(digital, Digital):
+            raise ValueError(f"digital must be a qcar_jax.digital.Digital or None, got {type(digital).__name__}")
+        if isinstance(digital.Ts, jax.core.Tracer):
+            raise ValueError("Digital.Ts: must be concrete in simulate (it sets the sample grid)")
+        n_save, _, _ = _steps(T, save_dt, None)
+        n_save, k, n_sub, h = grid(T, save_dt, float(digital.Ts), dt)
     duration = getattr(road, "duration", math.inf)
     if duration < T * (1 - 1e-12):
         raise ValueError(f"road: defined up to t = {duration:g} s, shorter than the horizon T = {T:g} s")
+    if digital is not None:
+        from .digital import simulate_digital
+
+        return simulate_digital(
+            car, nominal, poles, road, digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m
+        )
     return _simulate(car, nominal, poles, road, scheme=scheme, n_save=n_save, n_sub=n_sub, h=h, m=m)
 
 
