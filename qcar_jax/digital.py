@@ -62,6 +62,8 @@ __all__ = [
     "observer_matrices",
     "discrete_observer",
     "simulate_digital",
+    "simulate_samples",
+    "Samples",
     "sampled_loop_delta",
     "sampled_spectral_radius",
     "sampled_abscissa",
@@ -120,8 +122,14 @@ class Digital:
         if a is not None and a.ndim == 0 and a == np.inf:
             object.__setattr__(self, "actuator_hz", None)
         key = self.key
+        noise_raw = {name: _concrete(getattr(self, name)) for name in ("noise_rms_zs", "noise_rms_zu")}
+        Ts = self.Ts
         as_leaves(self)
         object.__setattr__(self, "key", key)
+        if isinstance(Ts, (int, float, np.number)) and not isinstance(Ts, bool):
+            # kept a Python float: simulate needs it concrete (it sets the grid), also
+            # when the Digital is built inside traced code
+            object.__setattr__(self, "Ts", float(Ts))
         check_range("Digital.Ts", self.Ts, low=0.0, unit="s")
         check_range("Digital.noise_rms_zs", self.noise_rms_zs, low=0.0, low_inclusive=True, unit="m")
         check_range("Digital.noise_rms_zu", self.noise_rms_zu, low=0.0, low_inclusive=True, unit="m")
@@ -134,10 +142,10 @@ class Digital:
         check_range("Digital.bias_zs", self.bias_zs, unit="m")
         check_range("Digital.bias_zu", self.bias_zu, unit="m")
         if self.key is None:
-            for name in ("noise_rms_zs", "noise_rms_zu"):
-                v = getattr(self, name)
-                c = _concrete(v)
+            # (a traced noise level needs a key too: it may be positive)
+            for name, c in noise_raw.items():
                 if c is None or np.any(c > 0):
+                    v = "traced" if c is None else f"{float(np.max(c)):g} m"
                     raise ValueError(
                         f"Digital.key: measurement noise (Digital.{name} = {v}) needs a seed: "
                         "pass key=jax.random.PRNGKey(seed)"
@@ -324,8 +332,43 @@ def simulate_digital(car, nominal, poles, road, digital: Digital, *, scheme, n_s
     )
 
 
-@partial(jax.jit, static_argnames=("scheme", "n_save", "k", "n_sub", "h", "m"))
-def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, n_sub, h, m):
+class Samples(NamedTuple):
+    """What the controller saw and did at every sample t_k = k Ts, k = 0..T/Ts (shape (n,))."""
+
+    t: jax.Array  # sample times [s]
+    zs_meas: jax.Array  # measured zs (bias, noise, quantisation) [m]
+    zu_meas: jax.Array  # measured zu [m]
+    y: jax.Array  # measured flat output ms_nom zs_meas + mu_nom zu_meas [kg m]
+    command: jax.Array  # u computed at t_k, before saturation [N]
+    applied: jax.Array  # command held from t_k on (saturated; with delay the one computed at t_{k-1}) [N]
+
+
+def simulate_samples(
+    car: QuarterCar,
+    poles: Poles,
+    road: Any,
+    digital: Digital,
+    *,
+    scheme: str,
+    T: float,
+    nominal: QuarterCar | None = None,
+    save_dt: float = 1e-3,
+    dt: float | None = None,
+    m: int = 4,
+) -> tuple[Any, Samples]:
+    """``simulate(..., digital=digital)`` and the controller's per-sample signals (:class:`Samples`)."""
+    from .simulate import _check_inputs
+
+    if digital is None:
+        raise ValueError("digital: simulate_samples needs a Digital")
+    nominal, (n_save, k, n_sub, h) = _check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital)
+    return _simulate_digital(
+        car, nominal, poles, road, digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m, diagnostics=True
+    )
+
+
+@partial(jax.jit, static_argnames=("scheme", "n_save", "k", "n_sub", "h", "m", "diagnostics"))
+def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, n_sub, h, m, diagnostics=False):
     from .simulate import BOUNDS, Trajectory, _checkpointed_scan
 
     Ts = n_sub * h
@@ -374,17 +417,18 @@ def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, 
         raw = jnp.stack([x[0], x[2]]) + bias + nz
         qs = jnp.where(q > 0, q, 1.0)
         meas = jnp.where(q > 0, qs * jnp.round(raw / qs), raw)
-        return c_y @ meas
+        return c_y @ meas, meas
 
     def sample(carry, nz):
         """The controller cycle at a sample instant: measure, command, observer update."""
         Pb, hist, wb, c_prev, ok = carry
         P = dp * Pb
-        y = measure(P, nz)
+        y, meas = measure(P, nz)
         if digital.delay:
             c = c_prev
             z_hat = dob.C @ wb + dob.Du * c + dob.Dy * y
-            c_next = jnp.clip(dob.F @ z_hat, -umax, umax)
+            u = dob.F @ z_hat
+            c_next = jnp.clip(u, -umax, umax)
         else:
             u = loop_gain * (dob.F @ (dob.C @ wb + dob.Dy * y))
             c = jnp.clip(u, -umax, umax)
@@ -397,7 +441,8 @@ def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, 
         good = ok & jnp.isfinite(jnp.sum(wb_new)) & jnp.isfinite(c)
         new = (P_new / dp, hist, wb_new, c_next, good)
         carry = jax.tree.map(lambda a, b: jnp.where(good, a, b), new, carry)
-        return carry, z_hat
+        diag = jnp.stack([meas[0], meas[1], y, u, c]) if diagnostics else None
+        return carry, (z_hat, diag)
 
     def substep(carry, zr4):
         Pb, hist, wb, c_prev, ok = carry
@@ -432,20 +477,25 @@ def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, 
     def save_step(carry, xs):
         zr_k, nz_k, zr3 = xs
         if k == 1:
-            carry, z_hat = period(carry, (zr_k[0], nz_k[0]))
+            carry, (z_hat, diag) = period(carry, (zr_k[0], nz_k[0]))
+            diag = None if diag is None else diag[None]
         else:
-            carry, z_hats = jax.lax.scan(period, carry, (zr_k, nz_k))
+            carry, (z_hats, diag) = jax.lax.scan(period, carry, (zr_k, nz_k))
             z_hat = z_hats[-1]
-        return carry, outputs(carry, z_hat, zr3)
+        out = outputs(carry, z_hat, zr3)
+        if diagnostics:
+            out["samples"] = diag
+        return carry, out
 
     carry0 = (jnp.zeros(Np), jnp.zeros(len(ROAD_NODES)), jnp.zeros(n), jnp.array(0.0), jnp.array(True))
-    carry0, z_hat0 = sample(carry0, noise0)
+    carry0, (z_hat0, diag0) = sample(carry0, noise0)
     first = outputs(carry0, z_hat0, zr_save[0])
     outs = _checkpointed_scan(save_step, carry0, (zr_nodes, noise_rest, zr_save[1:]), n_save)
+    samples = outs.pop("samples", None)
     outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
     plant, est, truth = outs["plant"], outs["estimates"], outs["truth"]
     names = ("zs", "zs_dot", "zu", "zu_dot", "zr", "zr_dot", "u", "zs_ddot", "zu_ddot")
-    return Trajectory(
+    traj = Trajectory(
         t=jnp.arange(n_save + 1) * (k * Ts),
         **{name: plant[:, i] for i, name in enumerate(names)},
         disturbance=truth[:, 4],
@@ -455,6 +505,10 @@ def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, 
         ok=outs["ok"],
         save_dt=k * Ts,
     )
+    if not diagnostics:
+        return traj
+    sm_all = jnp.concatenate([diag0[None], samples.reshape(n_samples, 5)])
+    return traj, Samples(jnp.arange(n_samples + 1) * Ts, *(sm_all[:, i] for i in range(5)))
 
 
 def _digital_outputs(car, nominal, scheme, A, bn, br, dp, a_nom, b_nom):
@@ -593,15 +647,16 @@ def _log_radius_jvp(primals, tangents):
     v = V[:, k]
     u = jnp.linalg.solve(V.T, jax.nn.one_hot(k, D.shape[0], dtype=V.dtype))
     G = jnp.outer(u, v) / (u @ v)  # d mu = sum G * dD (complex)
-    G = jnp.where(jnp.all(jnp.isfinite(G)), G, 0.0)
     m_k = mu[k]
     lam = 1.0 + Ts * m_k
     # d log|lam| = Re(conj(lam) d lam) / |lam|^2, d lam = Ts d mu + mu d Ts.
+    # Coefficients from primals only (the tangent map stays linear and transposable).
     c = jnp.conj(lam) / jnp.maximum(jnp.abs(lam) ** 2, 1e-300)
-    dmu = jnp.sum(G * dD)
-    t = jnp.real(c * (Ts * dmu + m_k * dTs))
-    t = jnp.where(jnp.isfinite(t), t, 0.0)
-    return vals[k], t
+    g_D = jnp.real(c * Ts * G)
+    g_T = jnp.real(c * m_k)
+    ok = jnp.all(jnp.isfinite(g_D)) & jnp.isfinite(g_T)
+    g_D, g_T = jnp.where(ok, g_D, 0.0), jnp.where(ok, g_T, 0.0)
+    return vals[k], jnp.sum(g_D * dD) + g_T * dTs
 
 
 def sampled_abscissa(
@@ -721,16 +776,18 @@ def lowest_stable_rate(
     *,
     rate_range: tuple[float, float] = (10.0, 1e9),
     n: int = 241,
-    refine: int = 40,
+    refine: int = 4,
+    rtol: float = 1e-6,
     m: int = 4,
 ) -> float:
     """The lowest sample rate [Hz] from which the linearised sampled loop stays stable up to ``rate_range[1]``.
 
     Scans ``n`` rates log-spaced over ``rate_range``, takes the highest rate
     at which :func:`sampled_abscissa` is >= 0 (nan if the top rate is
-    unstable; ``rate_range[0]`` if every rate is stable), and bisects (in log
-    rate, ``refine`` halvings) between it and the next grid rate. Settings
-    other than Ts (method, delay, actuator) come from ``digital``.
+    unstable; ``rate_range[0]`` if every rate is stable), and rescans (up to
+    ``refine`` times, until the bracket is within ``rtol``) between it and the
+    next grid rate; returns the stable end of the bracket. Settings other than
+    Ts (method, delay, actuator) come from ``digital``.
     """
     lo, hi = rate_range
     check_range("rate_range[0]", lo, low=0.0, unit="Hz")
@@ -742,13 +799,13 @@ def lowest_stable_rate(
         return math.nan
     if stable.all():
         return float(lo)
-    i = int(np.nonzero(~stable)[0][-1])
-    a, b = math.log(rates[i]), math.log(rates[i + 1])  # a unstable, b stable
     for _ in range(refine):
-        mid = 0.5 * (a + b)
-        s = stable_rates(car, nominal, poles, scheme, digital, [math.exp(mid)], m)[0]
-        if np.isfinite(s) and s < 0:
-            b = mid
-        else:
-            a = mid
-    return float(math.exp(b))
+        i = int(np.nonzero(~stable)[0][-1])
+        if rates[i + 1] / rates[i] - 1 < rtol:
+            break
+        # a finer grid of the same size (no recompilation) between the last unstable rate and the next
+        rates = np.geomspace(rates[i], rates[i + 1], n)
+        sig = stable_rates(car, nominal, poles, scheme, digital, rates, m)
+        stable = np.isfinite(sig) & (sig < 0)
+        stable[0] = False
+    return float(rates[i + 1])

@@ -120,6 +120,24 @@ def simulate(
     Returns:
       :class:`Trajectory` on t = 0, save_dt, ..., T.
     """
+    nominal, steps = _check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital)
+    if digital is not None:
+        from .digital import simulate_digital
+
+        n_save, k, n_sub, h = steps
+        return simulate_digital(
+            car, nominal, poles, road, digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m
+        )
+    n_save, n_sub, h = steps
+    return _simulate(car, nominal, poles, road, scheme=scheme, n_save=n_save, n_sub=n_sub, h=h, m=m)
+
+
+def _check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital):
+    """Eager validation of :func:`simulate`'s arguments: ``(nominal, grid)``.
+
+    ``grid`` is ``(n_save, n_sub, h)``, or with ``digital`` ``(n_save, samples
+    per save, substeps per sample, substep)``.
+    """
     require_x64()
     check_scheme(scheme)
     n_disturbance_states(m)
@@ -133,7 +151,7 @@ def simulate(
     if not hasattr(road, "evaluate"):
         raise ValueError(f"road must be a qcar_jax.roads road, got {type(road).__name__}")
     if digital is None:
-        n_save, n_sub, h = _steps(T, save_dt, dt)
+        steps = _steps(T, save_dt, dt)
     else:
         from .digital import Digital, grid
 
@@ -141,18 +159,12 @@ def simulate(
             raise ValueError(f"digital must be a qcar_jax.digital.Digital or None, got {type(digital).__name__}")
         if isinstance(digital.Ts, jax.core.Tracer):
             raise ValueError("Digital.Ts: must be concrete in simulate (it sets the sample grid)")
-        n_save, _, _ = _steps(T, save_dt, None)
-        n_save, k, n_sub, h = grid(T, save_dt, float(digital.Ts), dt)
+        _steps(T, save_dt, None)
+        steps = grid(T, save_dt, float(digital.Ts), dt)
     duration = getattr(road, "duration", math.inf)
     if duration < T * (1 - 1e-12):
         raise ValueError(f"road: defined up to t = {duration:g} s, shorter than the horizon T = {T:g} s")
-    if digital is not None:
-        from .digital import simulate_digital
-
-        return simulate_digital(
-            car, nominal, poles, road, digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m
-        )
-    return _simulate(car, nominal, poles, road, scheme=scheme, n_save=n_save, n_sub=n_sub, h=h, m=m)
+    return nominal, steps
 
 
 @partial(jax.jit, static_argnames=("scheme", "n_save", "n_sub", "h", "m"))
