@@ -718,6 +718,14 @@ def _abscissa_over_rates(car, nominal, poles, Ts, act, *, scheme, method, delay,
     return jax.vmap(one)(Ts)
 
 
+def replace_unchecked(digital: Digital, **changes: Any) -> Digital:
+    """A copy with some fields changed, without validation (inside traced code)."""
+    obj = object.__new__(Digital)
+    for f in dataclasses.fields(Digital):
+        object.__setattr__(obj, f.name, changes.get(f.name, getattr(digital, f.name)))
+    return obj
+
+
 def _unchecked_digital(Ts, method, delay, actuator_hz) -> Digital:
     """A Digital built inside traced code (skips the eager validation)."""
     obj = object.__new__(Digital)

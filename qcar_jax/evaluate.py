@@ -8,6 +8,7 @@ of a batch (the normaliser), and the objective of given poles on it, one
 from __future__ import annotations
 
 from functools import partial
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -27,8 +28,26 @@ def _road(zr: jax.Array, dt: float) -> SampledRoad:
     return SampledRoad(t=jnp.arange(zr.shape[-1]) * dt, zr=zr, spacing=dt, start=0.0)
 
 
-def _rollout(car, nominal, poles, zr, *, scheme, dt, m):
-    return _simulate(car, nominal, poles, _road(zr, dt), scheme=scheme, n_save=zr.shape[-1] - 1, n_sub=1, h=dt, m=m)
+def _rollout(car, nominal, poles, zr, *, scheme, dt, m, digital=None, index=None):
+    if digital is None:
+        return _simulate(car, nominal, poles, _road(zr, dt), scheme=scheme, n_save=zr.shape[-1] - 1, n_sub=1, h=dt, m=m)
+    from .digital import _simulate_digital, grid, replace_unchecked
+
+    n_save, k, n_sub, h = grid((zr.shape[-1] - 1) * dt, dt, float(digital.Ts), None)
+    if digital.key is not None and index is not None:  # each scenario its own noise
+        digital = replace_unchecked(digital, key=jax.random.fold_in(digital.key, index))
+    return _simulate_digital(
+        car, nominal, poles, _road(zr, dt), digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m
+    )
+
+
+def _abscissa(car, nominal, poles, scheme, m, digital):
+    """The linearised loop's decay rate: continuous spectral abscissa, or log(rho) / Ts of the sampled loop."""
+    if digital is None:
+        return closed_loop_abscissa(car, nominal, poles, scheme, m)
+    from .digital import sampled_abscissa
+
+    return sampled_abscissa(car, nominal, poles, scheme, digital, m)
 
 
 @partial(jax.jit, static_argnames=("dt", "t_start", "m"))
@@ -46,16 +65,21 @@ def passive_costs(batch: Batch, nominal: QuarterCar, t_start: float = 0.0, m: in
     return _passive(batch.cars, nominal, batch.zr, dt=batch.dt, t_start=float(t_start), m=m)
 
 
-@partial(jax.jit, static_argnames=("scheme", "objective", "dt", "m"))
-def _objective(poles, nominal, cars, zr, passive, *, scheme, objective, dt, m):
-    def one(car, z, pas):
-        tr = _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m)
-        alpha = closed_loop_abscissa(car, nominal, poles, scheme, m)
+@partial(jax.jit, static_argnames=("scheme", "objective", "dt", "m", "Ts"))
+def _objective(poles, nominal, cars, zr, passive, digital, *, scheme, objective, dt, m, Ts):
+    from .digital import replace_unchecked
+
+    if digital is not None:
+        digital = replace_unchecked(digital, Ts=Ts)  # the grid needs it concrete
+
+    def one(car, z, pas, i):
+        tr = _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m, digital=digital, index=i)
+        alpha = _abscissa(car, nominal, poles, scheme, m, digital)
         out = scenario_objective(tr, car, pas, alpha, objective)
         out["alpha"] = alpha
         return out
 
-    return jax.vmap(one)(cars, zr, passive)
+    return jax.vmap(one)(cars, zr, passive, jnp.arange(zr.shape[0]))
 
 
 def batch_objective(
@@ -67,18 +91,55 @@ def batch_objective(
     scheme: str,
     objective: Objective,
     m: int = 4,
+    digital: Any = None,
 ) -> dict:
-    """Per-scenario objective of ``poles`` (``total``, ``costs``, ``ratios``, ``penalties``, ``alpha``)."""
+    """Per-scenario objective of ``poles`` (``total``, ``costs``, ``ratios``, ``penalties``, ``alpha``).
+
+    With ``digital`` (a :class:`~qcar_jax.digital.Digital` whose Ts divides the
+    batch's grid) the rollouts are the sampled-data loop's and ``alpha`` is its
+    log(spectral radius) / Ts; scenario i draws its noise from fold_in(key, i).
+    """
+    Ts = _static_Ts(digital)
     return _objective(
-        poles, nominal, batch.cars, batch.zr, passive, scheme=scheme, objective=objective, dt=batch.dt, m=m
+        poles,
+        nominal,
+        batch.cars,
+        batch.zr,
+        passive,
+        digital,
+        scheme=scheme,
+        objective=objective,
+        dt=batch.dt,
+        m=m,
+        Ts=Ts,
     )
 
 
-@partial(jax.jit, static_argnames=("scheme", "dt", "m"))
-def _rollouts(poles, nominal, cars, zr, *, scheme, dt, m):
-    return jax.vmap(lambda car, z: _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m))(cars, zr)
+def _static_Ts(digital: Any) -> float | None:
+    if digital is None:
+        return None
+    from .digital import Digital
+
+    if not isinstance(digital, Digital):
+        raise ValueError(f"digital must be a qcar_jax.digital.Digital or None, got {type(digital).__name__}")
+    return float(digital.Ts)
 
 
-def batch_rollouts(poles: Poles, batch: Batch, nominal: QuarterCar, *, scheme: str, m: int = 4):
+@partial(jax.jit, static_argnames=("scheme", "dt", "m", "Ts"))
+def _rollouts(poles, nominal, cars, zr, digital, *, scheme, dt, m, Ts):
+    from .digital import replace_unchecked
+
+    if digital is not None:
+        digital = replace_unchecked(digital, Ts=Ts)
+
+    def one(car, z, i):
+        return _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m, digital=digital, index=i)
+
+    return jax.vmap(one)(cars, zr, jnp.arange(zr.shape[0]))
+
+
+def batch_rollouts(poles: Poles, batch: Batch, nominal: QuarterCar, *, scheme: str, m: int = 4, digital: Any = None):
     """Full trajectories of every scenario (a batched :class:`~qcar_jax.Trajectory`)."""
-    return _rollouts(poles, nominal, batch.cars, batch.zr, scheme=scheme, dt=batch.dt, m=m)
+    return _rollouts(
+        poles, nominal, batch.cars, batch.zr, digital, scheme=scheme, dt=batch.dt, m=m, Ts=_static_Ts(digital)
+    )

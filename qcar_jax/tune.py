@@ -145,6 +145,7 @@ class TuneConfig:
     validation_size: int
     validation_seed: int
     raw: dict[str, Any]
+    digital: Any = None  # a qcar_jax.digital.Digital: tune the sampled-data loop (the [digital] table)
 
     def replace(self, **changes: Any) -> TuneConfig:
         return dataclasses.replace(self, **changes)
@@ -163,7 +164,7 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         data,
         "config",
         {"car", "poles", "tuning", "objective", "scenarios"},
-        {"nominal", "meta", "optimizer", "validation"},
+        {"nominal", "meta", "optimizer", "validation", "digital"},
     )
     car, nominal = parse_cars(data)
     poles = parse_poles(data["poles"])
@@ -293,7 +294,60 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         validation_size=v_size,
         validation_seed=v_seed,
         raw=data,
+        digital=parse_digital(data["digital"], dt) if "digital" in data else None,
     )
+
+
+_DIGITAL_KEYS = {
+    "rate_hz",
+    "Ts",
+    "method",
+    "delay",
+    "noise_rms_zs",
+    "noise_rms_zu",
+    "quant_step",
+    "umax",
+    "actuator_hz",
+    "bias_zs",
+    "bias_zu",
+    "seed",
+}
+
+
+def parse_digital(t: dict[str, Any], dt: float, where: str = "digital") -> Any:
+    """A :class:`~qcar_jax.digital.Digital` from a ``[digital]`` table (``rate_hz`` or ``Ts``; the
+    sample period must divide the tuning grid ``dt``; ``seed`` is required with noise)."""
+    from .digital import Digital
+
+    _check_keys(t, where, set(), _DIGITAL_KEYS)
+    if ("rate_hz" in t) == ("Ts" in t):
+        raise ValueError(f"{where}.rate_hz: give exactly one of rate_hz [Hz] or Ts [s]")
+    kw: dict[str, Any] = {}
+    for k in _DIGITAL_KEYS - {"rate_hz", "Ts", "method", "delay", "seed"}:
+        if k in t:
+            kw[k] = _number(t, k, where)
+    if "method" in t:
+        kw["method"] = t["method"]
+    if "delay" in t:
+        if not isinstance(t["delay"], bool):
+            raise ValueError(f"{where}.delay = {t['delay']!r}: allowed true or false")
+        kw["delay"] = t["delay"]
+    if "seed" in t:
+        kw["key"] = jax.random.PRNGKey(_int(t, "seed", where, 0))
+    try:
+        if "rate_hz" in t:
+            rate = _number(t, "rate_hz", where)
+            if rate <= 0:
+                raise ValueError(f"{where}.rate_hz = {rate:g}: allowed range is (0, inf) Hz")
+            dig = Digital(Ts=1.0 / rate, **kw)
+        else:
+            dig = Digital(Ts=_number(t, "Ts", where), **kw)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
+    k = round(dt / dig.Ts)
+    if k < 1 or abs(k * dig.Ts - dt) > 1e-9 * dt:
+        raise ValueError(f"{where}: Digital.Ts = {dig.Ts:g} s must divide tuning.dt = {dt:g} s")
+    return dig
 
 
 def _spec_table(t: dict[str, Any]) -> dict[str, Any]:
@@ -374,7 +428,8 @@ def resolved_config(cfg: TuneConfig) -> dict[str, Any]:
         if isinstance(x, (tuple, list)):
             return [conv(v) for v in x]
         if hasattr(x, "shape"):
-            return float(np.asarray(x))
+            a = np.asarray(x)
+            return a.tolist() if a.ndim else float(a)  # (a PRNG key is an array)
         return x
 
     d = conv(cfg)
@@ -412,7 +467,7 @@ class Tuner:
         self.params = Params.from_config(cfg)
         self.opt = cfg.optimizer.build(cfg.steps)
         self.mask = jnp.asarray(self.params.mask())
-        kw = dict(scheme=cfg.scheme, objective=cfg.objective, m=cfg.m)
+        kw = dict(scheme=cfg.scheme, objective=cfg.objective, m=cfg.m, digital=cfg.digital)
 
         # Only arrays cross the jit boundary (a Batch's labels are static and
         # differ from batch to batch: passing it would recompile every step).

@@ -30,7 +30,14 @@ def _save(fig, path: Path) -> None:
 def validation_table(cfg, poles: Poles, val_batch, val_passive) -> dict[str, Any]:
     """Means over the validation set of every cost, ratio and penalty; stability figures."""
     out = batch_objective(
-        poles, val_batch, cfg.nominal, val_passive, scheme=cfg.scheme, objective=cfg.objective, m=cfg.m
+        poles,
+        val_batch,
+        cfg.nominal,
+        val_passive,
+        scheme=cfg.scheme,
+        objective=cfg.objective,
+        m=cfg.m,
+        digital=cfg.digital,
     )
     stable = np.asarray(out["costs"]["stable"]) > 0.5
     row: dict[str, Any] = {"objective": float(np.mean(out["total"]))}
@@ -48,7 +55,13 @@ def validation_table(cfg, poles: Poles, val_batch, val_passive) -> dict[str, Any
     row["force_limit_exceeded"] = int(np.sum(np.asarray(out["costs"]["peak_force"]) > lim.force_limit))
     row["rattle_exceeded"] = int(np.sum(np.asarray(out["costs"]["peak_travel"]) > lim.rattle_space))
     lo, hi = stable_mass_range(cfg.nominal, cfg.nominal, poles, cfg.scheme, cfg.m)
-    row["stable_ms_low"], row["stable_ms_high"] = lo, hi
+    row["stable_ms_low"], row["stable_ms_high"] = lo, hi  # continuous loop
+    if cfg.digital is not None:
+        from .digital import sampled_abscissa
+
+        row["sampled_abscissa"] = float(
+            sampled_abscissa(cfg.nominal, cfg.nominal, poles, cfg.scheme, cfg.digital, cfg.m)
+        )
     row["_per_scenario"] = out
     return row
 
@@ -105,8 +118,8 @@ def write_report(cfg, tuner, out: Path, history, initial: Poles, best: Poles, va
 
     # Time responses on validation roads
     show = _pick_examples(val_batch)
-    tr_i = batch_rollouts(initial, val_batch, cfg.nominal, scheme=cfg.scheme, m=cfg.m)
-    tr_b = batch_rollouts(best, val_batch, cfg.nominal, scheme=cfg.scheme, m=cfg.m)
+    tr_i = batch_rollouts(initial, val_batch, cfg.nominal, scheme=cfg.scheme, m=cfg.m, digital=cfg.digital)
+    tr_b = batch_rollouts(best, val_batch, cfg.nominal, scheme=cfg.scheme, m=cfg.m, digital=cfg.digital)
     tr_p = batch_rollouts(initial, val_batch, cfg.nominal, scheme="passive", m=cfg.m)
     fig, axs = plt.subplots(len(show), 2, figsize=(11, 2.6 * len(show)), squeeze=False)
     t = np.asarray(tr_b.t[0])
