@@ -378,3 +378,30 @@ def test_rollout_gradient_matches_finite_differences():
         g = float(grad(40.0, umax))
         fd = (float(f(40.0 + e, umax)) - float(f(40.0 - e, umax))) / (2 * e)
         assert abs(g - fd) <= tol * abs(fd), (umax, g, fd)
+
+
+def test_tuning_config_digital_table():
+    """The [digital] table of a tuning config: parsed into a Digital; errors name the key."""
+    from qcar_jax.config import read_toml
+    from qcar_jax.tune import parse_tune_config
+
+    data = read_toml(Path(__file__).parents[1] / "configs" / "digital_1ms.toml")
+    cfg = parse_tune_config(data)
+    d = cfg.digital
+    assert (d.Ts, d.method, d.delay, float(d.umax), float(d.actuator_hz)) == (1e-3, "zoh", False, 3000.0, 20.0)
+    assert d.key is not None and float(d.noise_rms_zs) == 1e-4
+    bad = [
+        ({"rate_hz": 1000.0, "Ts": 1e-3}, "digital.rate_hz: give exactly one"),
+        ({"rate_hz": 0.0}, r"digital.rate_hz = 0"),
+        ({"Ts": 3e-4}, r"digital: Digital.Ts = 0.0003 s must divide tuning.dt"),
+        ({"Ts": -1e-3}, r"digital: Digital.Ts"),
+        ({"Ts": 1e-3, "seed": None, "noise_rms_zs": 1e-4}, r"Digital.key"),
+        ({"Ts": 1e-3, "delay": 1}, r"digital.delay"),
+        ({"Ts": 1e-3, "actuator_hz": 0.0}, r"Digital.actuator_hz"),
+        ({"Ts": 1e-3, "sample_rate": 3.0}, r"digital.sample_rate: unknown key"),
+    ]
+    for change, msg in bad:
+        t = {k: v for k, v in data["digital"].items() if k not in ("Ts", "seed")} | {"seed": 7} | change
+        t = {k: v for k, v in t.items() if v is not None}
+        with pytest.raises(ValueError, match=msg):
+            parse_tune_config({**data, "digital": t})
