@@ -15,7 +15,8 @@
 3. Objective vs sample rate for the paper and tuned poles.
 
 Writes ``<out>/summary.md`` / ``summary.json`` (with provenance) and
-``docs/figures/digital_*.png``. ``--reuse`` takes tuning runs already in ``<out>/tune_*``.
+``docs/figures/digital_*.png``. ``--reuse`` takes tuning runs already in ``<out>/tune_*`` and
+the rate study already in ``<out>/rates.json``.
 """
 
 from __future__ import annotations
@@ -319,15 +320,26 @@ def main() -> int:
     t0 = time.perf_counter()
 
     print("1. lowest stable rates", flush=True)
-    rates = part_rates(args.quick)
+    cache = out / "rates.json"
+    if args.reuse and cache.is_file():
+        rates = json.loads(cache.read_text())
+        print(f"  kept {cache}", flush=True)
+    else:
+        rates = part_rates(args.quick)
+        write_json(cache, rates)
     figure_stability(FIG / "digital_stability_vs_rate.png")
     print("2. tuning", flush=True)
     tuned = part_tuning(out, args.reuse, args.steps)
-    table = evaluate_designs(tuned)
+    cache = out / "designs.json"
+    if args.reuse and cache.is_file():
+        table = json.loads(cache.read_text())
+    else:
+        table = evaluate_designs(tuned)
+        write_json(cache, table)
     print("3. objective vs rate", flush=True)
-    ovr = objective_vs_rate(
-        tuned, [500.0, 1000.0, 2000.0, 4000.0] if args.quick else [250.0, 500.0, 1000.0, 2000.0, 4000.0, 8000.0]
-    )
+    # (sample periods must divide the scenarios' 1-ms grid)
+    rate_grid = [1000.0, 2000.0, 4000.0] if args.quick else [1000.0, 2000.0, 4000.0, 8000.0, 16000.0]
+    ovr = objective_vs_rate(tuned, rate_grid)
     figure_objective(FIG / "digital_objective_vs_rate.png", ovr)
     figure_responses(FIG / "digital_responses.png", tuned)
 

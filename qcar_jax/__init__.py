@@ -7,7 +7,7 @@ from ._x64 import enable_x64, require_x64
 
 enable_x64()
 
-from . import costs, gains, objective, roads, scenarios, stability  # noqa: E402
+from . import costs, digital, gains, objective, roads, scenarios, stability  # noqa: E402
 from .closed_loop import SCHEMES, closed_loop  # noqa: E402
 from .model import Poles, QuarterCar  # noqa: E402
 from .simulate import Trajectory, simulate  # noqa: E402
@@ -19,6 +19,7 @@ __all__ = [
     "Trajectory",
     "closed_loop",
     "costs",
+    "digital",
     "objective",
     "scenarios",
     "stability",
