@@ -7,7 +7,7 @@ from ._x64 import enable_x64, require_x64
 
 enable_x64()
 
-from . import baselines, costs, gains, objective, riccati, roads, scenarios, stability  # noqa: E402
+from . import baselines, costs, digital, gains, objective, riccati, roads, scenarios, stability  # noqa: E402
 from .baselines import LQG, KalmanNoise, LQRWeights, Skyhook  # noqa: E402
 from .closed_loop import SCHEMES, closed_loop  # noqa: E402
 from .model import Poles, QuarterCar  # noqa: E402
@@ -26,6 +26,7 @@ __all__ = [
     "Trajectory",
     "closed_loop",
     "costs",
+    "digital",
     "objective",
     "scenarios",
     "stability",

@@ -102,6 +102,7 @@ def simulate(
     save_dt: float = 1e-3,
     dt: float | None = None,
     m: int = 4,
+    digital: Any = None,
 ) -> Trajectory:
     """Roll out the closed loop from rest.
 
@@ -125,9 +126,33 @@ def simulate(
       dt: integration step [s], dividing ``save_dt`` (default ``save_dt``).
       m: design polynomial (s + po)(s^2 + 2 zo wo s + wo^2)^m; m = 4 gives the
         chapter's 9-state observer (Taylor degree 2 m - 4).
+      digital: ``None`` (the continuous controller) or a
+        :class:`~qcar_jax.digital.Digital`: the observer and control law run at
+        sample period ``digital.Ts`` (which must divide ``save_dt``), with its
+        sensors and actuator; ``dt`` is then the plant's substep (dividing Ts;
+        default: Ts split into steps of at most 1 ms). Signals at a saved time
+        are right limits (after that sample's command), ``u`` the force applied.
 
     Returns:
       :class:`Trajectory` on t = 0, save_dt, ..., T.
+    """
+    nominal, steps = _check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital)
+    if digital is not None:
+        from .digital import simulate_digital
+
+        n_save, k, n_sub, h = steps
+        return simulate_digital(
+            car, nominal, poles, road, digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m
+        )
+    n_save, n_sub, h = steps
+    return _simulate(car, nominal, poles, road, scheme=scheme, n_save=n_save, n_sub=n_sub, h=h, m=m)
+
+
+def _check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital):
+    """Eager validation of :func:`simulate`'s arguments: ``(nominal, grid)``.
+
+    ``grid`` is ``(n_save, n_sub, h)``, or with ``digital`` ``(n_save, samples
+    per save, substeps per sample, substep)``.
     """
     require_x64()
     check_scheme(scheme)
@@ -140,11 +165,23 @@ def simulate(
     check_params(scheme, poles, nominal)
     if not hasattr(road, "evaluate"):
         raise ValueError(f"road must be a qcar_jax.roads road, got {type(road).__name__}")
-    n_save, n_sub, h = _steps(T, save_dt, dt)
+    if digital is None:
+        steps = _steps(T, save_dt, dt)
+    else:
+        from .digital import Digital, grid
+
+        if not isinstance(digital, Digital):
+            raise ValueError(f"digital must be a qcar_jax.digital.Digital or None, got {type(digital).__name__}")
+        if scheme in BASELINES:
+            raise ValueError(f"digital: scheme = {scheme!r}; allowed with a digital controller: model, lumped, passive")
+        if isinstance(digital.Ts, jax.core.Tracer):
+            raise ValueError("Digital.Ts: must be concrete in simulate (it sets the sample grid)")
+        _steps(T, save_dt, None)
+        steps = grid(T, save_dt, float(digital.Ts), dt)
     duration = getattr(road, "duration", math.inf)
     if duration < T * (1 - 1e-12):
         raise ValueError(f"road: defined up to t = {duration:g} s, shorter than the horizon T = {T:g} s")
-    return _simulate(car, nominal, poles, road, scheme=scheme, n_save=n_save, n_sub=n_sub, h=h, m=m)
+    return nominal, steps
 
 
 def check_params(scheme: str, poles: Any, nominal: QuarterCar) -> None:
