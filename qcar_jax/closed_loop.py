@@ -84,6 +84,25 @@ class ClosedLoop:
         return Tm, Ti
 
 
+def true_observer_state(nominal: QuarterCar, scheme: str, m: int = 4) -> jax.Array:
+    """S (n_obs, 4): the linear part of the true observer state, z_true ~ S @ x_plant.
+
+    eta = (y, y', -kt zu, -kt zu') with the nominal model (road left out); xi has no
+    part linear in x, except the lumped term eps1 = -a . eta of the "lumped" scheme.
+    """
+    r = n_disturbance_states(m)
+    kt_n = nominal.kt
+    S_eta = jnp.zeros((4, N_PLANT))
+    S_eta = S_eta.at[0, 0].set(nominal.ms).at[0, 2].set(nominal.mu)
+    S_eta = S_eta.at[1, 1].set(nominal.ms).at[1, 3].set(nominal.mu)
+    S_eta = S_eta.at[2, 2].set(-kt_n).at[3, 3].set(-kt_n)
+    S_xi = jnp.zeros((r, N_PLANT))
+    if scheme == "lumped":
+        a_nom, _ = nominal.flat_coefficients()
+        S_xi = S_xi.at[0].set(-a_nom @ S_eta)
+    return jnp.concatenate([S_eta, S_xi])
+
+
 def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, m: int = 4) -> ClosedLoop:
     """Assemble the closed loop of ``scheme`` for plant ``car`` and model ``nominal``.
 
@@ -137,15 +156,7 @@ def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str,
     # True observer state, linear part (nominal model, road left out):
     # eta = (y, y', -kt zu, -kt zu'); xi has no part linear in x; the lumped
     # term eps1 = -a . eta has one.
-    kt_n = nominal.kt
-    S_eta = jnp.zeros((4, N_PLANT))
-    S_eta = S_eta.at[0, 0].set(nominal.ms).at[0, 2].set(nominal.mu)
-    S_eta = S_eta.at[1, 1].set(nominal.ms).at[1, 3].set(nominal.mu)
-    S_eta = S_eta.at[2, 2].set(-kt_n).at[3, 3].set(-kt_n)
-    S_xi = jnp.zeros((r, N_PLANT))
-    if scheme == "lumped":
-        S_xi = S_xi.at[0].set(-a_nom @ S_eta)
-    S = jnp.concatenate([S_eta, S_xi])
+    S = true_observer_state(nominal, scheme, m)
 
     b_nl = jnp.zeros(N).at[1].set(-1.0 / ms).at[3].set(1.0 / mu)
     b_road = jnp.zeros(N).at[3].set(kt / mu)

@@ -49,7 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .closed_loop import N_PLANT, check_scheme
+from .closed_loop import N_PLANT, check_scheme, true_observer_state
 from .gains import controller_alpha, design_coefficients, n_disturbance_states, observer_gains
 from .integrators import ROAD_NODES, balance, etd_weights, phi_weights, step_matrix
 from .model import Poles, QuarterCar, _concrete, as_leaves, check_range, pytree_dataclass
@@ -285,21 +285,6 @@ def _plant_matrices(car: QuarterCar, wa: Any) -> tuple[jax.Array, jax.Array, jax
     b_nl = jnp.zeros(_PLANT_DIGITAL).at[1].set(-1.0 / ms).at[3].set(1.0 / mu)
     b_road = jnp.zeros(_PLANT_DIGITAL).at[3].set(kt / mu)
     return A, b_nl, b_road
-
-
-def _true_observer_state(nominal: QuarterCar, scheme: str, m: int) -> jax.Array:
-    """S (n, 4): the linear part of the true observer state, z ~ S x (as in closed_loop)."""
-    r = n_disturbance_states(m)
-    kt_n = nominal.kt
-    S_eta = jnp.zeros((4, N_PLANT))
-    S_eta = S_eta.at[0, 0].set(nominal.ms).at[0, 2].set(nominal.mu)
-    S_eta = S_eta.at[1, 1].set(nominal.ms).at[1, 3].set(nominal.mu)
-    S_eta = S_eta.at[2, 2].set(-kt_n).at[3, 3].set(-kt_n)
-    S_xi = jnp.zeros((r, N_PLANT))
-    if scheme == "lumped":
-        a_nom, _ = nominal.flat_coefficients()
-        S_xi = S_xi.at[0].set(-a_nom @ S_eta)
-    return jnp.concatenate([S_eta, S_xi])
 
 
 # ---------------------------------------------------------------------------
@@ -613,7 +598,7 @@ def sampled_loop_delta(
         D = D.at[npl:, :npl].set(jnp.outer(dob.dBy, cy_x) + jnp.outer(dob.dBu, kx))
         D = D.at[npl:, npl:].set(dob.dAd + jnp.outer(dob.dBu, kw))
     # Error coordinates (w - S x, S the true observer state in balanced units), then balance.
-    S = _true_observer_state(nominal, scheme, m) / dob.d[:, None]
+    S = true_observer_state(nominal, scheme, m) / dob.d[:, None]
     T = jnp.eye(N).at[npl : npl + n, :N_PLANT].set(-S)
     Ti = jnp.eye(N).at[npl : npl + n, :N_PLANT].set(S)
     Dy = T @ D @ Ti
@@ -701,7 +686,7 @@ def continuous_abscissa(
     A = jnp.zeros((N, N))
     A = A.at[:5, :5].set(Ap).at[:5, 5:].set(jnp.outer(Bp, obs.F))
     A = A.at[5:, :5].set(jnp.outer(obs.K, cy_x)).at[5:, 5:].set(obs.Acl + jnp.outer(obs.bu, obs.F))
-    S = _true_observer_state(nominal, scheme, m)
+    S = true_observer_state(nominal, scheme, m)
     T = jnp.eye(N).at[5:, :N_PLANT].set(-S)
     Ti = jnp.eye(N).at[5:, :N_PLANT].set(S)
     Ay = T @ A @ Ti
