@@ -3,6 +3,7 @@
 import os
 
 import jax
+import pytest
 
 import qcar_jax  # noqa: F401  (turns on float64)
 
@@ -18,3 +19,10 @@ if _cache:
     jax.config.update("jax_compilation_cache_dir", _cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop the jit caches after each test module (compiled programs pile up otherwise)."""
+    yield
+    jax.clear_caches()
