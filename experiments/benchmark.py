@@ -21,9 +21,9 @@ REPO = Path(__file__).resolve().parents[1]
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_arguments(ap)
-    ap.set_defaults(full=True, out=str(REPO / "docs" / "benchmarks.md"))
+    ap.set_defaults(out=str(REPO / "docs" / "benchmarks.md"))
     args = ap.parse_args()
-    args.full = True
+    args.full = True  # this script is the full version; `qcar-jax bench` is the quick one
     try:
         return bench(args)
     except ValueError as e:

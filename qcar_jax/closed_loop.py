@@ -84,6 +84,26 @@ class ClosedLoop:
         return Tm, Ti
 
 
+def plant_block(car: QuarterCar, N: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(A, b_nl, b_road)`` of size N holding the plant's linear part (rows/columns 0..3).
+
+    x = [zs, zs', zu, zu']: x' = A x + b_nl nl + b_road zr; a controller force u between
+    the masses enters along -b_nl. The chapter's loop, the baselines' loops and the
+    digital loop's plant all start from this block.
+    """
+    ms, mu, ks, cs, kt = car.ms, car.mu, car.ks, car.cs, car.kt
+    A = jnp.zeros((N, N))
+    A = A.at[0, 1].set(1.0)
+    A = A.at[1, 0].set(-ks / ms).at[1, 2].set(ks / ms)
+    A = A.at[1, 1].set(-cs / ms).at[1, 3].set(cs / ms)
+    A = A.at[2, 3].set(1.0)
+    A = A.at[3, 0].set(ks / mu).at[3, 2].set(-(ks + kt) / mu)
+    A = A.at[3, 1].set(cs / mu).at[3, 3].set(-cs / mu)
+    b_nl = jnp.zeros(N).at[1].set(-1.0 / ms).at[3].set(1.0 / mu)
+    b_road = jnp.zeros(N).at[3].set(kt / mu)
+    return A, b_nl, b_road
+
+
 def true_observer_state(nominal: QuarterCar, scheme: str, m: int = 4) -> jax.Array:
     """S (n_obs, 4): the linear part of the true observer state, z_true ~ S @ x_plant.
 
@@ -115,7 +135,7 @@ def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str,
     r = n_disturbance_states(m)
     n_obs = 4 + r
     N = N_PLANT + n_obs
-    ms, mu, ks, cs, kt = car.ms, car.mu, car.ks, car.cs, car.kt
+    ms, mu = car.ms, car.mu
 
     a_nom, b_nom = nominal.flat_coefficients()
     alpha = controller_alpha(poles.wc, poles.zc)
@@ -131,14 +151,7 @@ def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str,
         F_obs = jnp.concatenate([eta_part, jnp.array([-1.0]), jnp.zeros(r - 1)]) / b_nom
     F = jnp.concatenate([jnp.zeros(N_PLANT), F_obs])
 
-    A = jnp.zeros((N, N))
-    # Plant, linear part.
-    A = A.at[0, 1].set(1.0)
-    A = A.at[1, 0].set(-ks / ms).at[1, 2].set(ks / ms)
-    A = A.at[1, 1].set(-cs / ms).at[1, 3].set(cs / ms)
-    A = A.at[2, 3].set(1.0)
-    A = A.at[3, 0].set(ks / mu).at[3, 2].set(-(ks + kt) / mu)
-    A = A.at[3, 1].set(cs / mu).at[3, 3].set(-cs / mu)
+    A, b_nl, b_road = plant_block(car, N)
     A = A.at[1, :].add(F / ms)
     A = A.at[3, :].add(-F / mu)
 
@@ -158,8 +171,6 @@ def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str,
     # term eps1 = -a . eta has one.
     S = true_observer_state(nominal, scheme, m)
 
-    b_nl = jnp.zeros(N).at[1].set(-1.0 / ms).at[3].set(1.0 / mu)
-    b_road = jnp.zeros(N).at[3].set(kt / mu)
     return ClosedLoop(
         A=A,
         b_nl=b_nl,
@@ -180,7 +191,7 @@ def _baseline_loop(car: QuarterCar, nominal: QuarterCar, params: Any, scheme: st
     """The loop of a baseline controller (see :mod:`qcar_jax.baselines`)."""
     n_est = 5 if scheme == "lqg" else 0
     N = N_PLANT + n_est
-    ms, mu, ks, cs, kt = car.ms, car.mu, car.ks, car.cs, car.kt
+    ms, mu, kt = car.ms, car.mu, car.kt
 
     F = jnp.zeros(N)
     F_road = jnp.zeros(())
@@ -198,13 +209,7 @@ def _baseline_loop(car: QuarterCar, nominal: QuarterCar, params: Any, scheme: st
         K = lqr_gain(nominal, params.weights)
         F = F.at[N_PLANT:].set(-jnp.stack([K[0], K[1], K[2] - K[0], K[3], -K[2]]))
 
-    A = jnp.zeros((N, N))
-    A = A.at[0, 1].set(1.0)
-    A = A.at[1, 0].set(-ks / ms).at[1, 2].set(ks / ms)
-    A = A.at[1, 1].set(-cs / ms).at[1, 3].set(cs / ms)
-    A = A.at[2, 3].set(1.0)
-    A = A.at[3, 0].set(ks / mu).at[3, 2].set(-(ks + kt) / mu)
-    A = A.at[3, 1].set(cs / mu).at[3, 3].set(-cs / mu)
+    A, b_nl, b_road = plant_block(car, N)
     A = A.at[1, :].add(F / ms)
     A = A.at[3, :].add(-F / mu)
     if scheme == "lqg":
@@ -217,8 +222,7 @@ def _baseline_loop(car: QuarterCar, nominal: QuarterCar, params: Any, scheme: st
         A = A.at[o:, 0].add(L[:, 0]).at[o:, 2].add(L[:, 1])
     S = jnp.eye(n_est, N_PLANT)  # x_hat - [x; 0] is the estimation error
 
-    b_nl = jnp.zeros(N).at[1].set(-1.0 / ms).at[3].set(1.0 / mu)
-    b_road = jnp.zeros(N).at[1].set(F_road / ms).at[3].set((kt - F_road) / mu)
+    b_road = jnp.zeros(N).at[1].set(F_road / ms).at[3].set((kt - F_road) / mu)  # u feeds zr forward
     a_nom, b_nom = nominal.flat_coefficients()
     c_y = jnp.zeros(N).at[0].set(nominal.ms).at[2].set(nominal.mu)
     return ClosedLoop(

@@ -49,7 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .closed_loop import N_PLANT, check_scheme, true_observer_state
+from .closed_loop import N_PLANT, check_scheme, plant_block, true_observer_state
 from .gains import controller_alpha, design_coefficients, n_disturbance_states, observer_gains
 from .integrators import ROAD_NODES, balance, etd_weights, phi_weights, step_matrix
 from .model import Poles, QuarterCar, _concrete, as_leaves, check_range, pytree_dataclass
@@ -274,16 +274,9 @@ def _plant_matrices(car: QuarterCar, wa: Any) -> tuple[jax.Array, jax.Array, jax
     f is the force applied, c the held command (c' = 0); f' = wa (c - f)
     (``wa`` = 0 without an actuator lag: the rollout then sets f = c at each sample).
     """
-    ms, mu, ks, cs, kt = car.ms, car.mu, car.ks, car.cs, car.kt
-    A = jnp.zeros((_PLANT_DIGITAL, _PLANT_DIGITAL))
-    A = A.at[0, 1].set(1.0).at[2, 3].set(1.0)
-    A = A.at[1, 0].set(-ks / ms).at[1, 2].set(ks / ms).at[1, 1].set(-cs / ms).at[1, 3].set(cs / ms)
-    A = A.at[1, 4].set(1.0 / ms)
-    A = A.at[3, 0].set(ks / mu).at[3, 2].set(-(ks + kt) / mu).at[3, 1].set(cs / mu).at[3, 3].set(-cs / mu)
-    A = A.at[3, 4].set(-1.0 / mu)
+    A, b_nl, b_road = plant_block(car, _PLANT_DIGITAL)
+    A = A.at[1, 4].set(1.0 / car.ms).at[3, 4].set(-1.0 / car.mu)  # the applied force f
     A = A.at[4, 4].set(-wa).at[4, 5].set(wa)
-    b_nl = jnp.zeros(_PLANT_DIGITAL).at[1].set(-1.0 / ms).at[3].set(1.0 / mu)
-    b_road = jnp.zeros(_PLANT_DIGITAL).at[3].set(kt / mu)
     return A, b_nl, b_road
 
 

@@ -514,6 +514,31 @@ class Tuner:
     def value(self, theta, batch, passive):
         return self._value(theta, batch.cars, batch.zr, passive)
 
+    def guarded_step(self, theta, opt_state, scale, loss, out, g, value):
+        """One optimiser step, tried before it is taken.
+
+        ``loss, out, g``: value, per-scenario output and gradient at ``theta`` on a batch;
+        ``value(trial) -> (loss, out)`` scores a trial point on the same batch. The step
+        (scaled by ``scale``) is rejected if the gradient or the trial is not finite or if
+        the trial makes more scenarios unstable; a rejection halves the scale, an accepted
+        step doubles it back towards 1. Returns ``(theta, opt_state, scale, reason,
+        grad_norm)``, ``reason`` "" for an accepted step, else "non-finite" / "unstable".
+        """
+        gnorm = float(jnp.linalg.norm(g * self.mask))
+        reason = ""
+        if not (np.isfinite(float(loss)) and np.isfinite(gnorm)):
+            reason = "non-finite"
+        else:
+            trial, new_state = self._update(theta, g, opt_state, scale)
+            t_loss, t_out = value(trial)
+            if not np.isfinite(float(t_loss)) or not np.all(np.isfinite(np.asarray(trial))):
+                reason = "non-finite"
+            elif _n_unstable(t_out) > _n_unstable(out):
+                reason = "unstable"
+        if reason:
+            return theta, opt_state, 0.5 * scale, reason, gnorm
+        return trial, new_state, min(1.0, 2 * scale), "", gnorm
+
 
 def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     """One file, written to a temporary name and renamed (atomic)."""
@@ -630,25 +655,12 @@ def run_tune(
         batch, passive = tuner.batch(step)
         loss, outb, g = tuner.value_and_grad(theta, batch, passive)
         row = {"step": step, **_summaries(outb), **poles_dict(tuner.params.poles(theta))}
-        gnorm = float(jnp.linalg.norm(g * tuner.mask))
-        row["grad_norm"] = gnorm
-        reason = ""
-        if not (np.isfinite(float(loss)) and np.isfinite(gnorm)):
-            reason = "non-finite"
-        else:
-            trial, new_state = tuner._update(theta, g, opt_state, st["step_scale"])
-            t_loss, t_out = tuner.value(trial, batch, passive)
-            if not np.isfinite(float(t_loss)) or not np.all(np.isfinite(np.asarray(trial))):
-                reason = "non-finite"
-            elif _n_unstable(t_out) > _n_unstable(outb):
-                reason = "unstable"
         row["step_scale"] = st["step_scale"]
+        theta, opt_state, st["step_scale"], reason, row["grad_norm"] = tuner.guarded_step(
+            theta, opt_state, st["step_scale"], loss, outb, g, lambda th, b=batch, p=passive: tuner.value(th, b, p)
+        )
         if reason:
             st["rejected"][reason] += 1
-            st["step_scale"] *= 0.5
-        else:
-            theta, opt_state = trial, new_state
-            st["step_scale"] = min(1.0, 2 * st["step_scale"])
         row["accepted"] = int(not reason)
         row["reason"] = reason
         step += 1

@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..io import write_json, write_text
-from ..tune import POLE_NAMES, Params, TuneConfig, Tuner, _n_unstable, load_tune_config
+from ..tune import POLE_NAMES, Params, TuneConfig, Tuner, load_tune_config
 
 __all__ = [
     "METHODS",
@@ -366,7 +366,7 @@ def _finite(v: float) -> float:
 
 
 def run_gradient(prob: Problem) -> dict[str, Any]:
-    """``run_tune``'s step on the fixed batch: optax update, trial evaluation, reject / halve.
+    """``run_tune``'s step (:meth:`~qcar_jax.tune.Tuner.guarded_step`) on the fixed batch.
 
     Each step is one value-and-gradient call and (unless the gradient is non-finite)
     one trial value call on the batch, both counted.
@@ -380,23 +380,11 @@ def run_gradient(prob: Problem) -> dict[str, Any]:
     rejected = {"non-finite": 0, "unstable": 0}
     for _ in range(steps):
         loss, out, g = rec.value_and_grad(theta)
-        gnorm = float(jnp.linalg.norm(g * tuner.mask))
-        reason = ""
-        if not (math.isfinite(loss) and math.isfinite(gnorm)):
-            reason = "non-finite"
-        else:
-            trial, new_state = tuner._update(theta, g, opt_state, scale)
-            t_loss, t_out = rec.value(np.asarray(trial))
-            if not math.isfinite(t_loss) or not np.all(np.isfinite(np.asarray(trial))):
-                reason = "non-finite"
-            elif _n_unstable(t_out) > _n_unstable(out):
-                reason = "unstable"
+        theta, opt_state, scale, reason, _ = tuner.guarded_step(
+            theta, opt_state, scale, loss, out, g, lambda th: rec.value(np.asarray(th))
+        )
         if reason:
             rejected[reason] += 1
-            scale *= 0.5
-        else:
-            theta, opt_state = trial, new_state
-            scale = min(1.0, 2 * scale)
     return rec.result(steps=steps, rejected=rejected)
 
 

@@ -663,16 +663,18 @@ def sweep_speed(quick: bool) -> list[dict]:
     """Monte Carlo sweeps (qcar_jax.sweep): ms ~ U(150, 400), own ISO C road at 20 m/s, 15 s,
     one design (moderate poles, model scheme; no passive run), every cost of each rollout.
     10 000 rollouts at chunk 512, then the chunk-size scaling on 2048."""
+    import dataclasses
     import shutil
     import tempfile
 
     import jax
 
+    from qcar_jax.model import QuarterCar
     from qcar_jax.sweep import parse_sweep_config, run_sweep
 
     wc, zc, wo, zo, po = SLOW
     base = {
-        "car": {"ms": 216.75, "mu": 28.85, "ks": 21700.0, "cs": 1200.0, "kt": 184000.0, "kns": 2170.0, "cns": 120.0},
+        "car": {k: float(v) for k, v in dataclasses.asdict(QuarterCar.paper()).items()},  # Table 1
         "sweep": {
             "kind": "montecarlo",
             "seed": 0,
