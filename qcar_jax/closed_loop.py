@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from .baselines import BASELINES, kalman_gain, kalman_problem, lqr_gain
+from .extended import Extended, extended_loop
 from .gains import controller_alpha, design_coefficients, n_disturbance_states, observer_gains
 from .model import Poles, QuarterCar
 
@@ -126,12 +127,15 @@ def true_observer_state(nominal: QuarterCar, scheme: str, m: int = 4) -> jax.Arr
 def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, m: int = 4) -> ClosedLoop:
     """Assemble the closed loop of ``scheme`` for plant ``car`` and model ``nominal``.
 
-    ``poles`` is a :class:`~qcar_jax.Poles` for the chapter's schemes and the
+    ``poles`` is a :class:`~qcar_jax.Poles` (or an
+    :class:`~qcar_jax.extended.Extended`) for the chapter's schemes and the
     baseline's parameters (:data:`qcar_jax.baselines.PARAMS`) otherwise.
     """
     check_scheme(scheme)
     if scheme in BASELINES:
         return _baseline_loop(car, nominal, poles, scheme)
+    if isinstance(poles, Extended):
+        return extended_loop(car, nominal, poles, scheme, m)
     r = n_disturbance_states(m)
     n_obs = 4 + r
     N = N_PLANT + n_obs

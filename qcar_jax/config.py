@@ -174,7 +174,9 @@ def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
     return cfg
 
 
-def _parse_baselines(data: dict[str, Any], schemes: list[str], nominal: QuarterCar) -> dict[str, Any]:
+def _parse_baselines(
+    data: dict[str, Any], schemes: list[str], nominal: QuarterCar, where: str = "simulation.schemes"
+) -> dict[str, Any]:
     """The parameters of every baseline scheme listed, from its tables (validated, solvability included)."""
     from .simulate import check_params
 
@@ -191,7 +193,7 @@ def _parse_baselines(data: dict[str, Any], schemes: list[str], nominal: QuarterC
         for name in _SCHEME_TABLES[s]:
             if name not in tables:
                 keys = ", ".join(sorted(_BASELINE_TABLES[name][0]))
-                raise ValueError(f"simulation.schemes: {s!r} needs a [{name}] table ({keys})")
+                raise ValueError(f"{where}: {s!r} needs a [{name}] table ({keys})")
         out[s] = LQG(tables["lqr"], tables["kalman"]) if s == "lqg" else tables[_SCHEME_TABLES[s][0]]
         check_params(s, out[s], nominal)
     return out

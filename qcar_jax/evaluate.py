@@ -29,20 +29,21 @@ from .stability import closed_loop_abscissa
 __all__ = ["passive_costs", "batch_objective", "batch_rollouts"]
 
 
-def _road(zr: jax.Array, dt: float) -> SampledRoad:
-    return SampledRoad(t=jnp.arange(zr.shape[-1]) * dt, zr=zr, spacing=dt, start=0.0)
+def _road(zr: jax.Array, dt: float, interp: str = "linear") -> SampledRoad:
+    return SampledRoad(t=jnp.arange(zr.shape[-1]) * dt, zr=zr, spacing=dt, start=0.0, interp=interp)
 
 
-def _rollout(car, nominal, poles, zr, *, scheme, dt, m, digital=None, index=None):
+def _rollout(car, nominal, poles, zr, *, scheme, dt, m, digital=None, index=None, interp="linear"):
+    road = _road(zr, dt, interp)
     if digital is None:
-        return _simulate(car, nominal, poles, _road(zr, dt), scheme=scheme, n_save=zr.shape[-1] - 1, n_sub=1, h=dt, m=m)
+        return _simulate(car, nominal, poles, road, scheme=scheme, n_save=zr.shape[-1] - 1, n_sub=1, h=dt, m=m)
     from .digital import _simulate_digital, grid, replace_unchecked
 
     n_save, k, n_sub, h = grid((zr.shape[-1] - 1) * dt, dt, float(digital.Ts), None)
     if digital.key is not None and index is not None:  # each scenario its own noise
         digital = replace_unchecked(digital, key=jax.random.fold_in(digital.key, index))
     return _simulate_digital(
-        car, nominal, poles, _road(zr, dt), digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m
+        car, nominal, poles, road, digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m
     )
 
 
@@ -55,30 +56,31 @@ def _abscissa(car, nominal, poles, scheme, m, digital):
     return sampled_abscissa(car, nominal, poles, scheme, digital, m)
 
 
-@partial(jax.jit, static_argnames=("dt", "t_start", "m"))
-def _passive(cars, nominal, zr, *, dt, t_start, m):
+@partial(jax.jit, static_argnames=("dt", "t_start", "m", "interp"))
+def _passive(cars, nominal, zr, *, dt, t_start, m, interp):
     poles = Poles.paper()  # the observer runs open loop; the plant outputs do not depend on it
 
     def one(car, z):
-        return all_costs(_rollout(car, nominal, poles, z, scheme="passive", dt=dt, m=m), car, t_start)
+        tr = _rollout(car, nominal, poles, z, scheme="passive", dt=dt, m=m, interp=interp)
+        return all_costs(tr, car, t_start)
 
     return jax.vmap(one)(cars, zr)
 
 
 def passive_costs(batch: Batch, nominal: QuarterCar, t_start: float = 0.0, m: int = 4) -> dict[str, jax.Array]:
     """:func:`~qcar_jax.costs.all_costs` of the passive car on every scenario (arrays (n,))."""
-    return _passive(batch.cars, nominal, batch.zr, dt=batch.dt, t_start=float(t_start), m=m)
+    return _passive(batch.cars, nominal, batch.zr, dt=batch.dt, t_start=float(t_start), m=m, interp=batch.road_interp)
 
 
-@partial(jax.jit, static_argnames=("scheme", "objective", "dt", "m", "Ts"))
-def _objective(poles, nominal, cars, zr, passive, digital, *, scheme, objective, dt, m, Ts):
+@partial(jax.jit, static_argnames=("scheme", "objective", "dt", "m", "Ts", "interp"))
+def _objective(poles, nominal, cars, zr, passive, digital, *, scheme, objective, dt, m, Ts, interp):
     from .digital import replace_unchecked
 
     if digital is not None:
         digital = replace_unchecked(digital, Ts=Ts)  # the grid needs it concrete
 
     def one(car, z, pas, i):
-        tr = _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m, digital=digital, index=i)
+        tr = _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m, digital=digital, index=i, interp=interp)
         alpha = _abscissa(car, nominal, poles, scheme, m, digital)
         out = scenario_objective(tr, car, pas, alpha, objective)
         out["alpha"] = alpha
@@ -105,7 +107,7 @@ def batch_objective(
     batch's grid) the rollouts are the sampled-data loop's and ``alpha`` is its
     log(spectral radius) / Ts; scenario i draws its noise from fold_in(key, i).
     """
-    check_params(scheme, poles, nominal)
+    check_params(scheme, poles, nominal, m)
     Ts = _static_Ts(digital)
     return _objective(
         poles,
@@ -119,6 +121,7 @@ def batch_objective(
         dt=batch.dt,
         m=m,
         Ts=Ts,
+        interp=batch.road_interp,
     )
 
 
@@ -132,22 +135,31 @@ def _static_Ts(digital: Any) -> float | None:
     return float(digital.Ts)
 
 
-@partial(jax.jit, static_argnames=("scheme", "dt", "m", "Ts"))
-def _rollouts(poles, nominal, cars, zr, digital, *, scheme, dt, m, Ts):
+@partial(jax.jit, static_argnames=("scheme", "dt", "m", "Ts", "interp"))
+def _rollouts(poles, nominal, cars, zr, digital, *, scheme, dt, m, Ts, interp):
     from .digital import replace_unchecked
 
     if digital is not None:
         digital = replace_unchecked(digital, Ts=Ts)
 
     def one(car, z, i):
-        return _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m, digital=digital, index=i)
+        return _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m, digital=digital, index=i, interp=interp)
 
     return jax.vmap(one)(cars, zr, jnp.arange(zr.shape[0]))
 
 
 def batch_rollouts(poles: Poles, batch: Batch, nominal: QuarterCar, *, scheme: str, m: int = 4, digital: Any = None):
     """Full trajectories of every scenario (a batched :class:`~qcar_jax.Trajectory`)."""
-    check_params(scheme, poles, nominal)
+    check_params(scheme, poles, nominal, m)
     return _rollouts(
-        poles, nominal, batch.cars, batch.zr, digital, scheme=scheme, dt=batch.dt, m=m, Ts=_static_Ts(digital)
+        poles,
+        nominal,
+        batch.cars,
+        batch.zr,
+        digital,
+        scheme=scheme,
+        dt=batch.dt,
+        m=m,
+        Ts=_static_Ts(digital),
+        interp=batch.road_interp,
     )

@@ -79,11 +79,25 @@ class PaperRoad:
 
 @pytree_dataclass
 class SampledRoad:
-    """Piecewise-linear road through samples ``(t[i], zr[i])`` (zr'' = 0 between them).
+    """A road through samples ``(t[i], zr[i])``: piecewise linear, or a cubic B-spline.
 
     For measured or generated profiles. ``t`` must be strictly increasing and
-    finite; ``duration`` is ``t[-1]``. The simulator is exact for such a road
-    when the samples fall on its step grid (as :func:`iso8608` arranges).
+    finite; ``duration`` is ``t[-1]``.
+
+    ``interp = "linear"`` (default): zr'' = 0 between samples and an impulse at
+    each; the simulator is exact for such a road when the samples fall on its
+    step grid (as :func:`iso8608` arranges). ``interp = "bspline"`` (uniform
+    samples only): the uniform cubic B-spline with the samples as control points,
+    C2 (zr'' continuous, piecewise linear), exact for the simulator's cubic road
+    polynomials when the samples fall on its grid. It smooths the samples
+    slightly (gain (sinc(f h))^4 / (1 - (2/3) sin^2(pi f h)): -0.2 % at 0.03 /
+    h) instead of interpolating them. Use it for band-limited roads such as ISO
+    8608 profiles: with linear interpolation the road's second derivative is a
+    train of impulses at the sample times, which a fast observer / controller
+    answers with spikes that costs sampled at those same times mis-measure
+    (RMS body acceleration of the chapter's design 5 % low on ISO C at 20 m/s,
+    of a fast extended design 35 % low; with "bspline" the 1-ms costs are within
+    0.3 % of a 0.1-ms resolution).
     """
 
     t: Any  # sample times [s], shape (N,), strictly increasing
@@ -92,9 +106,12 @@ class SampledRoad:
     # concrete t): evaluation is then an index computation, not a search.
     spacing: float | None = dataclasses.field(default=None, metadata=dict(static=True))
     start: float | None = dataclasses.field(default=None, metadata=dict(static=True))  # t[0] [s]
+    interp: str = dataclasses.field(default="linear", metadata=dict(static=True))  # "linear" | "bspline"
 
     def __post_init__(self) -> None:
         as_leaves(self)
+        if self.interp not in INTERPOLATIONS:
+            raise ValueError(f"road interp = {self.interp!r}; allowed: one of {', '.join(INTERPOLATIONS)}")
         t, z = _concrete(self.t), _concrete(self.zr)
         if t is not None:
             if t.ndim < 1 or t.shape[-1] < 2:
@@ -113,6 +130,8 @@ class SampledRoad:
                 raise ValueError("road zr: heights must be finite")
             if t is not None and z.shape != t.shape:
                 raise ValueError(f"road zr: shape {z.shape} must equal the shape of t {t.shape}")
+        if self.interp == "bspline" and t is not None and self.spacing is None:
+            raise ValueError('road interp = "bspline": needs uniformly spaced samples t')
 
     @property
     def duration(self) -> float:
@@ -127,6 +146,8 @@ class SampledRoad:
     def evaluate(self, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         t = jnp.asarray(t, dtype=jnp.float64)
         ts, zs = self.t, self.zr
+        if self.interp == "bspline":
+            return _bspline(zs, ts[0], self.spacing, t)
         if self.spacing is not None:
             i = jnp.floor((t - ts[0]) / self.spacing).astype(jnp.int32)
         else:
@@ -140,7 +161,7 @@ class SampledRoad:
     def grid(self, dt: float, n: int, offsets: tuple[float, ...] = (0.0,)):
         """:func:`on_grid` for this road: strided slices when the samples lie on the grid."""
         j = None if self.spacing is None else dt / self.spacing
-        if self.start != 0.0 or j is None or abs(j - round(j)) > 1e-9 or round(j) < 1:
+        if self.interp != "linear" or self.start != 0.0 or j is None or abs(j - round(j)) > 1e-9 or round(j) < 1:
             return _generic_grid(self, dt, n, offsets)
         j = round(j)
         # One extrapolated sample at the end: the last segment continues, as in evaluate.
@@ -157,6 +178,23 @@ class SampledRoad:
             slopes.append(slope)
         zr = jnp.stack(heights, axis=-1)
         return zr, jnp.stack(slopes, axis=-1), jnp.zeros_like(zr)
+
+
+INTERPOLATIONS = ("linear", "bspline")
+
+
+def _bspline(c: jax.Array, t0: jax.Array, h: float, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Uniform cubic B-spline with control points ``c`` at t0 + k h (ends clamped by repetition)."""
+    n = c.shape[-1]
+    cc = jnp.concatenate([c[:1], c, c[-1:], c[-1:]])  # sample k is cc[k + 1]
+    x = (t - t0) / h
+    i = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, n - 2)
+    u = x - i
+    p0, p1, p2, p3 = cc[i], cc[i + 1], cc[i + 2], cc[i + 3]
+    z = ((1 - u) ** 3 * p0 + (3 * u**3 - 6 * u**2 + 4) * p1 + (-3 * u**3 + 3 * u**2 + 3 * u + 1) * p2 + u**3 * p3) / 6
+    zd = (-3 * (1 - u) ** 2 * p0 + (9 * u**2 - 12 * u) * p1 + (-9 * u**2 + 6 * u + 3) * p2 + 3 * u**2 * p3) / (6 * h)
+    zdd = (6 * (1 - u) * p0 + (18 * u - 12) * p1 + (6 - 18 * u) * p2 + 6 * u * p3) / (6 * h**2)
+    return z, zd, zdd
 
 
 def _generic_grid(road: Any, dt: float, n: int, offsets: tuple[float, ...]):
@@ -268,6 +306,7 @@ def iso8608(
     n_max: float = 2.83,
     fade_in: float = 0.5,
     gd_n0: float | None = None,
+    interp: str = "linear",
 ) -> SampledRoad:
     """Random road of ISO 8608 class A-H, driven at ``speed`` [m/s] for ``duration`` [s].
 
@@ -278,7 +317,9 @@ def iso8608(
     ``key``) on the frequency grid of an FFT, then sampled every ``dt`` seconds
     (``speed * dt`` metres): a :class:`SampledRoad` whose samples fall on the
     simulator's default step grid. The first ``fade_in`` seconds are faded in
-    with a sin^2 ramp so the car starts at rest on a level road.
+    with a sin^2 ramp so the car starts at rest on a level road. ``interp``:
+    how the samples are joined (``"bspline"`` for a smooth road, see
+    :class:`SampledRoad`).
     """
     if not isinstance(road_class, str) or road_class.upper() not in ISO8608_CLASSES:
         raise ValueError(f"road_class = {road_class!r}; allowed: one of A, B, C, D, E, F, G, H")
@@ -308,4 +349,4 @@ def iso8608(
     if fade_in > 0:
         ramp = jnp.sin(0.5 * jnp.pi * jnp.clip(t / fade_in, 0.0, 1.0)) ** 2
         z = z * ramp
-    return SampledRoad(t=t, zr=z, spacing=float(dt), start=0.0)
+    return SampledRoad(t=t, zr=z, spacing=float(dt), start=0.0, interp=interp)

@@ -235,13 +235,17 @@ class Batch:
     road_id: jax.Array  # (n,) int: index of the road option drawn
     dt: float = dataclasses.field(metadata=dict(static=True))
     labels: tuple[str, ...] = dataclasses.field(metadata=dict(static=True))
+    # how the road samples are joined (qcar_jax.roads.SampledRoad.interp)
+    road_interp: str = dataclasses.field(default="linear", metadata=dict(static=True))
 
     def __len__(self) -> int:
         return int(self.zr.shape[0])
 
     def road(self, i: int) -> roads_mod.SampledRoad:
         n_t = self.zr.shape[-1]
-        return roads_mod.SampledRoad(t=np.arange(n_t) * self.dt, zr=self.zr[i], spacing=self.dt, start=0.0)
+        return roads_mod.SampledRoad(
+            t=np.arange(n_t) * self.dt, zr=self.zr[i], spacing=self.dt, start=0.0, interp=self.road_interp
+        )
 
     def car(self, i: int) -> QuarterCar:
         return QuarterCar(**{k: float(np.asarray(getattr(self.cars, k))[i]) for k in CAR_FIELDS})
@@ -263,10 +267,15 @@ def _road_samples(opt: RoadOption, key: jax.Array, T: float, dt: float, n_t: int
     return z, f"{'bump' if h > 0 else 'pothole'} {abs(h) * 100:g} cm / {L:g} s"
 
 
-def draw(spec: ScenarioSpec, car: QuarterCar, key: jax.Array, n: int, T: float, dt: float = 1e-3) -> Batch:
-    """``n`` scenarios of ``spec`` around the plant ``car``, horizon ``T``, road samples every ``dt``."""
+def draw(
+    spec: ScenarioSpec, car: QuarterCar, key: jax.Array, n: int, T: float, dt: float = 1e-3, road_interp: str = "linear"
+) -> Batch:
+    """``n`` scenarios of ``spec`` around the plant ``car``, horizon ``T``, road samples every ``dt``
+    (joined as ``road_interp``: "linear" or "bspline", see :class:`~qcar_jax.roads.SampledRoad`)."""
     if n < 1:
         raise ValueError(f"scenario count n = {n}: allowed: integer >= 1")
+    if road_interp not in roads_mod.INTERPOLATIONS:
+        raise ValueError(f"road_interp = {road_interp!r}; allowed: one of {', '.join(roads_mod.INTERPOLATIONS)}")
     n_t = int(round(T / dt)) + 1
     k_road, k_pick, k_pert = jax.random.split(key, 3)
     # Stratified: every road option appears n / len(roads) times (+-1), in random order.
@@ -282,7 +291,14 @@ def draw(spec: ScenarioSpec, car: QuarterCar, key: jax.Array, n: int, T: float, 
     for (name, dist), k in zip(spec.perturb, pkeys, strict=False):
         fields[name] = dist.sample(k, n)
     cars = jax.tree.unflatten(jax.tree.structure(car), [jnp.asarray(fields[k]) for k in CAR_FIELDS])
-    return Batch(cars=cars, zr=jnp.asarray(np.stack(zr)), road_id=jnp.asarray(pick), dt=dt, labels=tuple(labels))
+    return Batch(
+        cars=cars,
+        zr=jnp.asarray(np.stack(zr)),
+        road_id=jnp.asarray(pick),
+        dt=dt,
+        labels=tuple(labels),
+        road_interp=road_interp,
+    )
 
 
 def describe(spec: ScenarioSpec) -> list[str]:

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from ._x64 import require_x64
 from .baselines import BASELINES, check_baseline
 from .closed_loop import N_PLANT, ClosedLoop, check_scheme, closed_loop
+from .extended import Extended, check_extended
 from .gains import n_disturbance_states
 from .integrators import ROAD_NODES, balance, etd_weights, step_matrix
 from .model import Poles, QuarterCar, check_range
@@ -162,7 +163,7 @@ def _check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital)
     nominal = car if nominal is None else nominal
     if not isinstance(nominal, QuarterCar):
         raise ValueError(f"nominal must be a qcar_jax.QuarterCar, got {type(nominal).__name__}")
-    check_params(scheme, poles, nominal)
+    check_params(scheme, poles, nominal, m)
     if not hasattr(road, "evaluate"):
         raise ValueError(f"road must be a qcar_jax.roads road, got {type(road).__name__}")
     if digital is None:
@@ -172,6 +173,10 @@ def _check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital)
 
         if not isinstance(digital, Digital):
             raise ValueError(f"digital must be a qcar_jax.digital.Digital or None, got {type(digital).__name__}")
+        if isinstance(poles, Extended):
+            raise ValueError(
+                "digital: the extended structure (qcar_jax.extended.Extended) runs continuous only; use qcar_jax.Poles"
+            )
         if scheme in BASELINES:
             raise ValueError(f"digital: scheme = {scheme!r}; allowed with a digital controller: model, lumped, passive")
         if isinstance(digital.Ts, jax.core.Tracer):
@@ -184,7 +189,7 @@ def _check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital)
     return nominal, steps
 
 
-def check_params(scheme: str, poles: Any, nominal: QuarterCar) -> None:
+def check_params(scheme: str, poles: Any, nominal: QuarterCar, m: int = 4) -> None:
     """``ValueError`` unless ``poles`` is what ``scheme`` takes (and, for LQR / LQG, solvable)."""
     if scheme in BASELINES:
         if isinstance(poles, Poles):
@@ -193,10 +198,12 @@ def check_params(scheme: str, poles: Any, nominal: QuarterCar) -> None:
                 f"(the baseline {scheme!r} takes its own parameters, see qcar_jax.baselines.PARAMS)"
             )
         check_baseline(scheme, poles, nominal)
+    elif isinstance(poles, Extended):
+        check_extended(poles, scheme, m)
     elif not isinstance(poles, Poles):
         raise ValueError(
-            f"poles must be a qcar_jax.Poles for scheme {scheme!r}, got {type(poles).__name__} "
-            f"(baseline schemes: {', '.join(BASELINES)})"
+            f"poles must be a qcar_jax.Poles or qcar_jax.extended.Extended for scheme {scheme!r}, "
+            f"got {type(poles).__name__} (baseline schemes: {', '.join(BASELINES)})"
         )
 
 

@@ -1,4 +1,11 @@
-"""Gradient-based tuning of the five poles with optax, over batches of scenarios.
+"""Gradient-based tuning of a controller's parameters with optax, over batches of scenarios.
+
+The parameters are the chapter's five poles (``tuning.structure = "poles"``, the
+default), the extended structure's roots, disturbance gain / low-pass and flat-output
+reference (``structure = "extended"``, settings in an ``[extended]`` table, see
+:mod:`qcar_jax.extended`), or a baseline's (``scheme = "lqr"``, ``"lqg"``,
+``"skyhook"``, ``"skyhook_semi"``, from the ``[lqr]`` / ``[kalman]`` / ``[skyhook]``
+tables): every scalar named by :mod:`qcar_jax.params`.
 
 ``qcar-jax tune --config configs/tune.toml --out DIR [--resume]``.
 
@@ -16,8 +23,10 @@ accepted step, up to 1). A fixed validation set is evaluated every
 ``validate_every`` steps; the poles best on it are kept.
 
 Parameters are optimised in log space: ``p = exp(theta)``, or with bounds
-``[lo, hi]``, ``p = lo (hi / lo)^sigmoid(theta)``; frozen poles keep their
-initial values. The run directory holds the resolved config, ``history.csv``,
+``[lo, hi]``, ``p = lo (hi / lo)^sigmoid(theta)``; the linear ones (kappa,
+lam_s, lam_u) as ``p = lo + (hi - lo) sigmoid(theta)`` (bounds default to their
+allowed range); frozen parameters keep their initial values. The run
+directory holds the resolved config, ``history.csv``,
 ``best_poles.json``, ``checkpoint.npz`` (every ``checkpoint_every`` steps,
 written atomically), ``summary.md`` / ``summary.json`` and plots; ``--resume``
 continues from the checkpoint and ends exactly where an uninterrupted run
@@ -42,13 +51,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .baselines import BASELINES
 from .closed_loop import check_scheme
-from .config import _check_keys, _number, parse_cars, parse_poles, read_toml
+from .config import _BASELINE_TABLES, _check_keys, _number, _parse_baselines, parse_cars, parse_poles, read_toml
 from .costs import COST_NAMES, CostLimits
 from .evaluate import batch_objective, passive_costs
 from .io import open_run_dir, write_json, write_text
 from .model import Poles, QuarterCar
 from .objective import PENALTIES, WEIGHTABLE, Objective
+from .params import default_bounds, design_to_json, flat_names, flat_values, from_flat, linear_names
 from .scenarios import Batch, ScenarioSpec, draw
 
 __all__ = ["TuneConfig", "parse_tune_config", "load_tune_config", "run_tune", "Params", "POLE_NAMES"]
@@ -69,7 +80,30 @@ _TUNING_KEYS = {
     "validate_every",
     "checkpoint_every",
     "gradient",
+    "structure",
+    "road_interp",
 }
+_SCHEMES = ("model", "lumped") + BASELINES
+_EXTENDED_KEYS = {
+    "wc",
+    "zc",
+    "wo",
+    "zo",
+    "po",
+    "kappa",
+    "lowpass",
+    "w_xi",
+    "reference",
+    "lam_s",
+    "w_lo",
+    "lam_u",
+    "w_hi",
+    "spread",
+}
+# Repeated roots stay repeated under gradient descent (the gradient of a symmetric product is
+# symmetric), so the extended structure starts from the chapter's roots spread by this
+# relative amount unless its roots are given ([extended] spread = 0 keeps them repeated).
+SPREAD = 0.1
 _OPT_KEYS = {"name", "learning_rate", "schedule", "decay_rate", "warmup_steps", "clip_norm"}
 _OBJ_KEYS = {
     "weights",
@@ -125,7 +159,7 @@ class TuneConfig:
 
     car: QuarterCar
     nominal: QuarterCar
-    poles: Poles
+    poles: Any  # the initial parameters: Poles, Extended or a baseline's pytree
     scheme: str
     free: tuple[str, ...]
     bounds: tuple[tuple[str, float, float], ...]
@@ -146,6 +180,7 @@ class TuneConfig:
     validation_seed: int
     raw: dict[str, Any]
     digital: Any = None  # a qcar_jax.digital.Digital: tune the sampled-data loop (the [digital] table)
+    road_interp: str = "linear"  # how road samples are joined ("bspline": smooth, see qcar_jax.roads.SampledRoad)
 
     def replace(self, **changes: Any) -> TuneConfig:
         return dataclasses.replace(self, **changes)
@@ -163,12 +198,10 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
     _check_keys(
         data,
         "config",
-        {"car", "poles", "tuning", "objective", "scenarios"},
-        {"nominal", "meta", "optimizer", "validation", "digital"},
+        {"car", "tuning", "objective", "scenarios"},
+        {"nominal", "meta", "optimizer", "validation", "digital", "poles", "extended"} | set(_BASELINE_TABLES),
     )
     car, nominal = parse_cars(data)
-    poles = parse_poles(data["poles"])
-
     tun = data["tuning"]
     _check_keys(
         tun,
@@ -177,8 +210,8 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         _TUNING_KEYS - {"scheme", "steps", "batch_size", "seed"} | {"bounds"},
     )
     scheme = tun["scheme"]
-    if scheme not in ("model", "lumped"):
-        raise ValueError(f"tuning.scheme = {scheme!r}: allowed one of model, lumped")
+    if scheme not in _SCHEMES:
+        raise ValueError(f"tuning.scheme = {scheme!r}: allowed one of {', '.join(_SCHEMES)}")
     check_scheme(scheme)
     steps = _int(tun, "steps", "tuning", 0)
     batch_size = _int(tun, "batch_size", "tuning", 1)
@@ -190,19 +223,30 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
     if not 0 < dt <= T / 2 or abs(round(T / dt) * dt - T) > 1e-9 * T:
         raise ValueError(f"tuning.dt = {dt:g}: allowed: 0 < dt <= T / 2 with T a whole multiple of dt")
     m = _int(tun, "m", "tuning", 2) if "m" in tun else 4
-    free = tun.get("free", list(POLE_NAMES))
+    poles = _initial_params(data, scheme, m, nominal)
+    names = flat_names(poles)
+    free = tun.get("free", [n for n in names if not n.startswith("noise.")])
     if not isinstance(free, list) or not free:
-        raise ValueError("tuning.free: must be a non-empty list of pole names")
+        raise ValueError("tuning.free: must be a non-empty list of parameter names")
+    init = flat_values(poles)
     for f in free:
-        if f not in POLE_NAMES:
-            raise ValueError(f"tuning.free: unknown pole {f!r} (allowed: {', '.join(POLE_NAMES)})")
+        if f not in names:
+            raise ValueError(f"tuning.free: unknown parameter {f!r} (allowed: {', '.join(names)})")
+        if f not in linear_names() and not init[f] > 0:
+            raise ValueError(
+                f"tuning.free: {f} = {init[f]:g} is tuned in log space and must start > 0 "
+                "(give it a positive initial value or leave it out of tuning.free)"
+            )
     validate_every = _int(tun, "validate_every", "tuning", 1) if "validate_every" in tun else 10
     checkpoint_every = _int(tun, "checkpoint_every", "tuning", 1) if "checkpoint_every" in tun else 10
+    road_interp = tun.get("road_interp", "linear")
+    if road_interp not in ("linear", "bspline"):
+        raise ValueError(f"tuning.road_interp = {road_interp!r}: allowed one of linear, bspline")
     gradient = tun.get("gradient", "reverse")
     if gradient not in ("reverse", "forward"):
         raise ValueError(f"tuning.gradient = {gradient!r}: allowed one of reverse, forward")
     bnd_t = tun.get("bounds", {})
-    _check_keys(bnd_t, "tuning.bounds", set(), set(POLE_NAMES))
+    _check_keys(bnd_t, "tuning.bounds", set(), set(names))
     bounds = []
     for k, v in bnd_t.items():
         if not (
@@ -212,12 +256,24 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         ):
             raise ValueError(f"tuning.bounds.{k} = {v!r}: must be [low, high] numbers")
         lo, hi = float(v[0]), float(v[1])
-        if not 0 < lo < hi:
+        if k in linear_names():
+            if not lo < hi:
+                raise ValueError(f"tuning.bounds.{k} = {v!r}: need low < high")
+        elif not 0 < lo < hi:
             raise ValueError(f"tuning.bounds.{k} = {v!r}: need 0 < low < high")
-        p0 = float(getattr(poles, k))
+        p0 = init[k]
         if not lo < p0 < hi:
-            raise ValueError(f"tuning.bounds.{k} = [{lo:g}, {hi:g}]: excludes the initial value poles.{k} = {p0:g}")
+            raise ValueError(f"tuning.bounds.{k} = [{lo:g}, {hi:g}]: excludes the initial value {k} = {p0:g}")
         bounds.append((k, lo, hi))
+    for k in free:  # linear parameters: bounded by their allowed range unless given
+        if k in linear_names() and k not in bnd_t:
+            lo, hi = default_bounds(k)
+            if not lo < init[k] < hi:
+                raise ValueError(
+                    f"tuning.free: {k} = {init[k]:g} starts on the edge of its range [{lo:g}, {hi:g}]: "
+                    f"give tuning.bounds.{k} or start inside"
+                )
+            bounds.append((k, lo, hi))
 
     opt_t = data.get("optimizer", {})
     _check_keys(opt_t, "optimizer", set(), _OPT_KEYS)
@@ -294,8 +350,73 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         validation_size=v_size,
         validation_seed=v_seed,
         raw=data,
-        digital=parse_digital(data["digital"], dt) if "digital" in data else None,
+        digital=_parse_digital_for(data, dt, scheme, poles),
+        road_interp=road_interp,
     )
+
+
+def _parse_digital_for(data: dict[str, Any], dt: float, scheme: str, params: Any) -> Any:
+    if "digital" not in data:
+        return None
+    if not isinstance(params, Poles):
+        raise ValueError(
+            f"digital: the sampled-data loop is tuned for the chapter's poles only "
+            f"(tuning.scheme = {scheme!r}, structure {type(params).__name__}); remove [digital]"
+        )
+    return parse_digital(data["digital"], dt)
+
+
+def _initial_params(data: dict[str, Any], scheme: str, m: int, nominal: QuarterCar) -> Any:
+    """The initial parameters: [poles] (+ [extended]) for the chapter's schemes, a baseline's tables else."""
+    tun = data["tuning"]
+    structure = tun.get("structure", "baseline" if scheme in BASELINES else "poles")
+    if scheme in BASELINES:
+        if structure != "baseline":
+            raise ValueError(f"tuning.structure = {structure!r}: a baseline scheme ({scheme!r}) takes no structure")
+        if "extended" in data:
+            raise ValueError('extended: only for tuning.structure = "extended" with scheme model or lumped')
+        return _parse_baselines(data, [scheme], nominal, "tuning.scheme")[scheme]
+    if structure not in ("poles", "extended"):
+        raise ValueError(f"tuning.structure = {structure!r}: allowed one of poles, extended")
+    if "poles" not in data:
+        raise ValueError("poles: missing table (the initial poles of the chapter's design)")
+    poles = parse_poles(data["poles"])
+    if structure == "poles":
+        if "extended" in data:
+            raise ValueError('extended: given, but tuning.structure = "poles" (set structure = "extended")')
+        return poles
+    ext = dict(data.get("extended", {}))
+    _check_keys(ext, "extended", set(), _EXTENDED_KEYS)
+    spread = _number(ext, "spread", "extended") if "spread" in ext else SPREAD
+    if not 0 <= spread < 0.5:
+        raise ValueError(f"extended.spread = {spread:g}: allowed range is [0, 0.5)")
+    ext.pop("spread", None)
+    kw: dict[str, Any] = {}
+    for name, n, p0 in (("wc", 2, poles.wc), ("wo", m, poles.wo)):
+        f = np.linspace(1 - spread, 1 + spread, n) if n > 1 else np.ones(1)
+        kw[name] = [float(p0) * float(x) for x in f]
+    for k, v in ext.items():
+        if k in ("lowpass", "reference"):
+            if not isinstance(v, bool):
+                raise ValueError(f"extended.{k} = {v!r}: allowed true or false")
+            kw[k] = v
+        elif k in ("wc", "zc", "wo", "zo"):
+            n = 2 if k in ("wc", "zc") else m
+            if not (isinstance(v, list) and len(v) == n and all(_is_num(x) for x in v)):
+                raise ValueError(f"extended.{k} = {v!r}: must be a list of {n} numbers")
+            kw[k] = [float(x) for x in v]
+        else:
+            kw[k] = _number(ext, k, "extended")
+    from .extended import Extended
+
+    try:
+        return Extended.from_poles(poles, m, **kw)
+    except ValueError as e:
+        raise ValueError(f"extended: {e}") from None
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 _DIGITAL_KEYS = {
@@ -372,26 +493,37 @@ def load_tune_config(path: str | Path, overrides: dict[str, Any] | None = None) 
 
 @dataclasses.dataclass(frozen=True)
 class Params:
-    """Map between unconstrained ``theta`` (5,) and poles: log space, optional log-sigmoid bounds."""
+    """Map between unconstrained ``theta`` and the parameters (see the module docstring)."""
 
-    lo: tuple[float, ...]  # log lower bounds (-inf: unbounded)
+    names: tuple[str, ...]
+    lo: tuple[float, ...]  # lower bounds (log bounds for log-space names; -inf: unbounded)
     hi: tuple[float, ...]
     free: tuple[bool, ...]
-    init: tuple[float, ...]  # initial poles
+    init: tuple[float, ...]  # initial values
+    linear: tuple[bool, ...]  # tuned on a linear scale (else log)
+    template: Any = dataclasses.field(compare=False)  # the initial parameter pytree
 
     @classmethod
     def from_config(cls, cfg: TuneConfig) -> Params:
+        names = flat_names(cfg.poles)
+        init = flat_values(cfg.poles)
         b = {k: (lo, hi) for k, lo, hi in cfg.bounds}
-        lo = tuple(math.log(b[k][0]) if k in b else -math.inf for k in POLE_NAMES)
-        hi = tuple(math.log(b[k][1]) if k in b else math.inf for k in POLE_NAMES)
-        return cls(
-            lo, hi, tuple(k in cfg.free for k in POLE_NAMES), tuple(float(getattr(cfg.poles, k)) for k in POLE_NAMES)
-        )
+        linear = tuple(k in linear_names() for k in names)
+
+        def tr(k: str, x: float, lin: bool) -> float:
+            return x if lin else math.log(x)
+
+        lo = tuple(tr(k, b[k][0], lin) if k in b else -math.inf for k, lin in zip(names, linear, strict=True))
+        hi = tuple(tr(k, b[k][1], lin) if k in b else math.inf for k, lin in zip(names, linear, strict=True))
+        return cls(names, lo, hi, tuple(k in cfg.free for k in names), tuple(init[k] for k in names), linear, cfg.poles)
 
     def theta0(self) -> np.ndarray:
         th = []
-        for p, lo, hi in zip(self.init, self.lo, self.hi, strict=True):
-            lp = math.log(p)
+        for p, lo, hi, lin, free in zip(self.init, self.lo, self.hi, self.linear, self.free, strict=True):
+            if not free:
+                th.append(0.0)
+                continue
+            lp = p if lin else math.log(p)
             if math.isfinite(lo):
                 s = (lp - lo) / (hi - lo)
                 th.append(math.log(s / (1 - s)))
@@ -399,20 +531,27 @@ class Params:
                 th.append(lp)
         return np.array(th)
 
-    def poles(self, theta: jax.Array) -> Poles:
+    def values(self, theta: jax.Array) -> jax.Array:
+        """The parameter values (n,) of ``theta``."""
         lo, hi = jnp.asarray(self.lo), jnp.asarray(self.hi)
         bounded = jnp.isfinite(lo)
         lo_s, hi_s = jnp.where(bounded, lo, 0.0), jnp.where(bounded, hi, 1.0)
-        logp = jnp.where(bounded, lo_s + (hi_s - lo_s) * jax.nn.sigmoid(theta), theta)
-        p = jnp.where(jnp.asarray(self.free), jnp.exp(logp), jnp.asarray(self.init))
-        return jax.tree.unflatten(jax.tree.structure(Poles.paper()), list(p))
+        x = jnp.where(bounded, lo_s + (hi_s - lo_s) * jax.nn.sigmoid(theta), theta)
+        p = jnp.where(jnp.asarray(self.linear), x, jnp.exp(x))
+        return jnp.where(jnp.asarray(self.free), p, jnp.asarray(self.init))
+
+    def poles(self, theta: jax.Array) -> Any:
+        """The parameter pytree (Poles, Extended or a baseline's) of ``theta``."""
+        p = self.values(theta)
+        return from_flat(self.template, {k: p[i] for i, k in enumerate(self.names)})
 
     def mask(self) -> np.ndarray:
         return np.asarray(self.free, dtype=float)
 
 
-def poles_dict(p: Poles) -> dict[str, float]:
-    return {k: float(getattr(p, k)) for k in POLE_NAMES}
+def poles_dict(p: Any) -> dict[str, float]:
+    """``{name: value}`` of any controller's parameters (:func:`qcar_jax.params.flat_values`)."""
+    return flat_values(p)
 
 
 # ---------------------------------------------------------------------------
@@ -472,7 +611,14 @@ class Tuner:
         # Only arrays cross the jit boundary (a Batch's labels are static and
         # differ from batch to batch: passing it would recompile every step).
         def loss_fn(theta, cars, zr, passive):
-            batch = Batch(cars=cars, zr=zr, road_id=jnp.zeros(zr.shape[0], int), dt=cfg.dt, labels=())
+            batch = Batch(
+                cars=cars,
+                zr=zr,
+                road_id=jnp.zeros(zr.shape[0], int),
+                dt=cfg.dt,
+                labels=(),
+                road_interp=cfg.road_interp,
+            )
             out = batch_objective(self.params.poles(theta), batch, cfg.nominal, passive, **kw)
             return jnp.mean(out["total"]), out
 
@@ -499,12 +645,22 @@ class Tuner:
 
     def batch(self, step: int) -> tuple[Batch, dict]:
         key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), step)
-        b = draw(self.cfg.scenarios, self.cfg.car, key, self.cfg.batch_size, self.cfg.T, self.cfg.dt)
+        b = draw(
+            self.cfg.scenarios, self.cfg.car, key, self.cfg.batch_size, self.cfg.T, self.cfg.dt, self.cfg.road_interp
+        )
         return b, passive_costs(b, self.cfg.nominal, self.cfg.objective.limits.t_start, self.cfg.m)
 
     def validation_batch(self) -> tuple[Batch, dict]:
         key = jax.random.PRNGKey(self.cfg.validation_seed)
-        b = draw(self.cfg.validation, self.cfg.car, key, self.cfg.validation_size, self.cfg.T, self.cfg.dt)
+        b = draw(
+            self.cfg.validation,
+            self.cfg.car,
+            key,
+            self.cfg.validation_size,
+            self.cfg.T,
+            self.cfg.dt,
+            self.cfg.road_interp,
+        )
         return b, passive_costs(b, self.cfg.nominal, self.cfg.objective.limits.t_start, self.cfg.m)
 
     def value_and_grad(self, theta, batch, passive):
@@ -584,7 +740,7 @@ def _history_columns(cfg: TuneConfig) -> list[str]:
         "alpha_max",
     ]
     cols += [f"ratio_{k}" for k, _ in cfg.objective.weights] + [f"pen_{k}" for k in PENALTIES]
-    cols += [f"cost_{k}" for k in COST_NAMES] + list(POLE_NAMES)
+    cols += [f"cost_{k}" for k in COST_NAMES] + list(flat_names(cfg.poles))
     return cols
 
 
@@ -708,7 +864,13 @@ def run_tune(
     }
     write_json(
         out / "best_poles.json",
-        {"scheme": cfg.scheme, "poles": poles_dict(best), "val_loss": st["best_val"], "step": st["best_step"]},
+        {
+            "scheme": cfg.scheme,
+            "poles": poles_dict(best),
+            "design": design_to_json(cfg.scheme, best),
+            "val_loss": st["best_val"],
+            "step": st["best_step"],
+        },
     )
     _write_history(out / "history.csv", cfg, history)
     if report:

@@ -120,7 +120,7 @@ def write_report(cfg, tuner, out: Path, history, initial: Poles, best: Poles, va
     show = _pick_examples(val_batch)
     tr_i = batch_rollouts(initial, val_batch, cfg.nominal, scheme=cfg.scheme, m=cfg.m, digital=cfg.digital)
     tr_b = batch_rollouts(best, val_batch, cfg.nominal, scheme=cfg.scheme, m=cfg.m, digital=cfg.digital)
-    tr_p = batch_rollouts(initial, val_batch, cfg.nominal, scheme="passive", m=cfg.m)
+    tr_p = batch_rollouts(Poles.paper(), val_batch, cfg.nominal, scheme="passive", m=cfg.m)
     fig, axs = plt.subplots(len(show), 2, figsize=(11, 2.6 * len(show)), squeeze=False)
     t = np.asarray(tr_b.t[0])
     for row, i in zip(axs, show, strict=True):
@@ -176,8 +176,8 @@ def write_report(cfg, tuner, out: Path, history, initial: Poles, best: Poles, va
         "cost / passive cost) are means over the scenarios that did not diverge (`diverged` counts the others);",
         "penalties and the objective are means over all of them.",
         "",
-        f"Initial poles: {_poles_str(initial)}  ",
-        f"Tuned poles:   {_poles_str(best)}",
+        f"Initial parameters: {_poles_str(initial)}  ",
+        f"Tuned parameters:   {_poles_str(best)}",
         "",
         "| quantity | initial | tuned | passive |",
         "|---|---|---|---|",
@@ -195,8 +195,10 @@ def write_report(cfg, tuner, out: Path, history, initial: Poles, best: Poles, va
     return {"validation": {"initial": init_row, "tuned": best_row, "passive": passive_row}, "improvement": improvement}
 
 
-def _poles_str(p: Poles) -> str:
-    return ", ".join(f"{k} = {float(getattr(p, k)):.4g}" for k in ("wc", "zc", "wo", "zo", "po"))
+def _poles_str(p: Any) -> str:
+    from .params import flat_values
+
+    return ", ".join(f"{k} = {v:.4g}" for k, v in flat_values(p).items())
 
 
 def _pick_examples(batch) -> list[int]:

@@ -453,7 +453,10 @@ def test_skyhook_and_parameter_types():
         ValueError, match=r"scheme = 'lqg'; allowed: one of model, lumped, passive with qcar_jax\.Poles"
     ):
         q.simulate(CAR, q.Poles.paper(), road, scheme="lqg", T=1.0)
-    with pytest.raises(ValueError, match=r"poles must be a qcar_jax\.Poles for scheme 'model', got LQRWeights"):
+    with pytest.raises(
+        ValueError,
+        match=r"poles must be a qcar_jax\.Poles or qcar_jax\.extended\.Extended for scheme 'model', got LQRWeights",
+    ):
         q.simulate(CAR, W_SETS[0], road, scheme="model", T=1.0)
 
 

@@ -53,7 +53,7 @@ def tiny(**over) -> dict:
         (lambda d: d["scenarios"].update(roads=[]), r"scenarios\.roads: must be a non-empty list"),
         (lambda d: d["scenarios"]["roads"][1].update(classes=["Z"]), r"scenarios\.roads\[1\]\.classes\[0\]"),
         (lambda d: d["tuning"].update(bounds={"wc": [20.0, 40.0]}), r"tuning\.bounds\.wc.*excludes the initial"),
-        (lambda d: d["tuning"].update(free=["wq"]), r"tuning\.free: unknown pole"),
+        (lambda d: d["tuning"].update(free=["wq"]), r"tuning\.free: unknown parameter"),
         (lambda d: d["tuning"].update(scheme="passive"), r"tuning\.scheme"),
         (lambda d: d["optimizer"].update(name="newton"), r"optimizer\.name"),
         (lambda d: d["optimizer"].update(learning_rate=0.0), r"optimizer\.learning_rate"),

@@ -1,0 +1,302 @@
+"""Extensions of the chapter's controller beyond pole placement (each off by default).
+
+:class:`Extended` takes the place of :class:`~qcar_jax.Poles` for the chapter's
+schemes ("model", "lumped"; ``simulate(car, Extended(...), road, scheme="model", ...)``):
+
+* **distinct roots**: the controller polynomial is a product of two quadratic
+  factors (s^2 + 2 zc_i wc_i s + wc_i^2) and the observer's design polynomial
+  (s + po) prod_i (s^2 + 2 zo_i wo_i s + wo_i^2), i = 1..m: every root is a free
+  parameter (a factor with zeta >= 1 is a pair of real roots
+  w (-zeta +- sqrt(zeta^2 - 1)), one with zeta < 1 a complex pair);
+* **partial disturbance cancellation**: the control law subtracts
+  ``kappa * xi_used`` instead of the estimate xi1, with ``xi_used = xf`` the
+  output of a first-order low-pass xf' = w_xi (xi1 - xf) when ``lowpass``
+  (else xi1 itself);
+* **a reference for the flat output from the measured wheel position**: two
+  fourth-order state-variable filters (w / (s + w))^4 of the measured zu give
+  p_lo (w_lo) and p_hi (w_hi) with their derivatives up to the fourth, and
+  R = lam_s ms_nom p_lo + lam_u mu_nom p_hi is the reference of L: the control
+  law becomes (scheme "model")
+
+      u = (1/b) [ a . eta + R'''' - alpha . (eta - (R, R', R'', R''')) - kappa xi_used ]
+
+  ("lumped": without a . eta). With lam_s = lam_u = 1 the loop asks for
+  L - R = ms_nom (zs - p_lo) + mu_nom (zu - p_hi) = 0: the body follows the
+  low-passed wheel, instead of being driven against the wheel (L = 0 forces
+  zs'' = -(mu / ms) zu'').
+
+``Extended.from_poles(poles, m)`` is the chapter's design (repeated roots,
+kappa = 1, no filter, no reference); it reproduces the chapter's loop to
+rounding. Loop state: ``[plant (4), observer (2 m + 1), xf (lowpass),
+p_lo (4), p_hi (4) (reference)]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .model import Poles, QuarterCar, as_leaves, check_range, pytree_dataclass
+
+__all__ = ["Extended", "controller_alpha_factors", "design_coefficients_factors", "check_extended", "N_REF"]
+
+N_REF = 4  # order of each reference filter
+W_MAX = 1e5  # [rad/s] upper end of every frequency's allowed range
+LAM_MAX = 2.0  # allowed lam_s, lam_u in [-LAM_MAX, LAM_MAX]
+KAPPA_MAX = 2.0  # allowed kappa in [0, KAPPA_MAX]
+
+
+def _quad_product(w: jax.Array, z: jax.Array) -> jax.Array:
+    """Ascending coefficients (with the leading 1) of prod_i (s^2 + 2 z_i w_i s + w_i^2)."""
+    poly = jnp.ones(1)
+    for i in range(w.shape[0]):
+        poly = jnp.convolve(poly, jnp.stack([w[i] ** 2, 2 * z[i] * w[i], jnp.ones_like(w[i])]))
+    return poly
+
+
+def controller_alpha_factors(wc: jax.Array, zc: jax.Array) -> jax.Array:
+    """``[alpha0..alpha3]`` of (s^2 + 2 zc1 wc1 s + wc1^2)(s^2 + 2 zc2 wc2 s + wc2^2)."""
+    return _quad_product(jnp.asarray(wc), jnp.asarray(zc))[:-1]
+
+
+def design_coefficients_factors(wo: jax.Array, zo: jax.Array, po: jax.Array) -> jax.Array:
+    """Ascending c_0..c_{2m} (leading 1 omitted) of (s + po) prod_i (s^2 + 2 zo_i wo_i s + wo_i^2)."""
+    q = _quad_product(jnp.asarray(wo), jnp.asarray(zo))
+    po = jnp.asarray(po)
+    return jnp.convolve(q, jnp.stack([po, jnp.ones_like(po)]))[:-1]
+
+
+def _vector(name: str, v: Any, n: int | None) -> Any:
+    if isinstance(v, jax.core.Tracer):
+        return v
+    a = np.asarray(v, dtype=float) if not isinstance(v, jax.Array) else v
+    if a.ndim != 1 or (n is not None and a.shape[0] != n):
+        want = f"({n},)" if n is not None else "(m,)"
+        raise ValueError(f"Extended.{name}: shape {tuple(np.shape(a))}; allowed: a vector of shape {want}")
+    return jnp.asarray(a, dtype=jnp.float64)
+
+
+@pytree_dataclass
+class Extended:
+    """Parameters of the extended chapter controller (see the module docstring).
+
+    Attributes:
+      wc, zc: (2,) natural frequencies [rad/s] and damping ratios of the two controller factors.
+      wo, zo: (m,) the observer's quadratic factors; po: its real root [rad/s].
+      kappa: gain on the estimated disturbance, in [0, 2] (1: full cancellation, the chapter).
+      w_xi: cutoff of the disturbance low-pass [rad/s] (used only if ``lowpass``).
+      lam_s, w_lo, lam_u, w_hi: reference of the flat output (used only if ``reference``):
+        weights in [-2, 2] of ms_nom p_lo and mu_nom p_hi, and the filters' bandwidths [rad/s].
+      lowpass, reference: static switches (they change the loop's size).
+    """
+
+    wc: Any
+    zc: Any
+    wo: Any
+    zo: Any
+    po: Any
+    kappa: Any = 1.0
+    w_xi: Any = 100.0
+    lam_s: Any = 0.0
+    w_lo: Any = 6.0
+    lam_u: Any = 0.0
+    w_hi: Any = 300.0
+    lowpass: bool = dataclasses.field(default=False, metadata=dict(static=True))
+    reference: bool = dataclasses.field(default=False, metadata=dict(static=True))
+
+    def __post_init__(self) -> None:
+        for name in ("lowpass", "reference"):
+            v = getattr(self, name)
+            if not isinstance(v, (bool, np.bool_)):
+                raise ValueError(f"Extended.{name} = {v!r}: allowed true or false")
+            object.__setattr__(self, name, bool(v))
+        object.__setattr__(self, "wc", _vector("wc", self.wc, 2))
+        object.__setattr__(self, "zc", _vector("zc", self.zc, 2))
+        object.__setattr__(self, "wo", _vector("wo", self.wo, None))
+        object.__setattr__(self, "zo", _vector("zo", self.zo, None))
+        if np.shape(self.zo) != np.shape(self.wo):
+            raise ValueError(
+                f"Extended.zo: shape {np.shape(self.zo)} must match Extended.wo {np.shape(self.wo)} (one per factor)"
+            )
+        as_leaves(self)
+        check_range("Extended.wc", self.wc, low=0.0, high=W_MAX, unit="rad/s")
+        check_range("Extended.zc", self.zc, low=0.0, high=100.0)
+        check_range("Extended.wo", self.wo, low=0.0, high=W_MAX, unit="rad/s")
+        check_range("Extended.zo", self.zo, low=0.0, high=100.0)
+        check_range("Extended.po", self.po, low=0.0, high=W_MAX, unit="rad/s")
+        check_range("Extended.kappa", self.kappa, low=0.0, high=KAPPA_MAX, low_inclusive=True)
+        check_range("Extended.w_xi", self.w_xi, low=0.0, high=W_MAX, unit="rad/s")
+        check_range("Extended.lam_s", self.lam_s, low=-LAM_MAX, high=LAM_MAX, low_inclusive=True)
+        check_range("Extended.lam_u", self.lam_u, low=-LAM_MAX, high=LAM_MAX, low_inclusive=True)
+        check_range("Extended.w_lo", self.w_lo, low=0.0, high=W_MAX, unit="rad/s")
+        check_range("Extended.w_hi", self.w_hi, low=0.0, high=W_MAX, unit="rad/s")
+
+    @property
+    def m(self) -> int:
+        """Number of the observer's quadratic factors (the design polynomial's m)."""
+        return int(np.shape(self.wo)[0])
+
+    @property
+    def n_extra(self) -> int:
+        """Controller states beyond the observer's: xf (lowpass) and 2 x 4 filter states (reference)."""
+        return int(self.lowpass) + 2 * N_REF * int(self.reference)
+
+    @classmethod
+    def from_poles(cls, poles: Poles, m: int = 4, **changes: Any) -> Extended:
+        """The chapter's design ``poles`` (repeated roots) as an :class:`Extended`; ``changes`` set other fields."""
+        wc, zc = jnp.asarray(poles.wc), jnp.asarray(poles.zc)
+        wo, zo = jnp.asarray(poles.wo), jnp.asarray(poles.zo)
+        base = dict(
+            wc=jnp.stack([wc, wc]),
+            zc=jnp.stack([zc, zc]),
+            wo=jnp.stack([wo] * m),
+            zo=jnp.stack([zo] * m),
+            po=jnp.asarray(poles.po),
+        )
+        return cls(**{**base, **changes})
+
+    def replace(self, **changes: Any) -> Extended:
+        """A copy with some fields changed (validated like the constructor)."""
+        return dataclasses.replace(self, **changes)
+
+    # Flat parameter names, for tuning: wc1, wc2, zc1, zc2, wo1..wom, zo1..zom, po, kappa, ...
+    def flat_names(self) -> tuple[str, ...]:
+        names = ["wc1", "wc2", "zc1", "zc2"]
+        names += [f"wo{i + 1}" for i in range(self.m)] + [f"zo{i + 1}" for i in range(self.m)]
+        names += ["po", "kappa"]
+        if self.lowpass:
+            names.append("w_xi")
+        if self.reference:
+            names += ["lam_s", "w_lo", "lam_u", "w_hi"]
+        return tuple(names)
+
+    def flat_values(self) -> dict[str, float]:
+        v = {}
+        for k in self.flat_names():
+            v[k] = _get(self, k)
+        return {k: float(x) for k, x in v.items()}
+
+    def with_flat(self, values: dict[str, Any]) -> Extended:
+        """A copy with the named flat parameters replaced (traced values allowed; not validated)."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for vec in ("wc", "zc", "wo", "zo"):
+            n = np.shape(fields[vec])[0]
+            items = [values.get(f"{vec}{i + 1}") for i in range(n)]
+            if any(x is not None for x in items):
+                old = fields[vec]
+                fields[vec] = jnp.stack([old[i] if x is None else jnp.asarray(x) for i, x in enumerate(items)])
+        for k in ("po", "kappa", "w_xi", "lam_s", "w_lo", "lam_u", "w_hi"):
+            if k in values:
+                fields[k] = values[k]
+        return jax.tree.unflatten(jax.tree.structure(self), [fields[n] for n in _LEAVES])
+
+
+_LEAVES = ("wc", "zc", "wo", "zo", "po", "kappa", "w_xi", "lam_s", "w_lo", "lam_u", "w_hi")
+
+
+def _get(ex: Extended, k: str) -> Any:
+    for vec in ("wc", "zc", "wo", "zo"):
+        if k.startswith(vec) and k[len(vec) :].isdigit():
+            return getattr(ex, vec)[int(k[len(vec) :]) - 1]
+    return getattr(ex, k)
+
+
+def check_extended(params: Any, scheme: str, m: int) -> None:
+    """``ValueError`` unless ``params`` is an :class:`Extended` usable with ``scheme`` and ``m``."""
+    if scheme not in ("model", "lumped"):
+        raise ValueError(f"scheme = {scheme!r} with qcar_jax.extended.Extended; allowed: model, lumped")
+    if params.m != m:
+        raise ValueError(
+            f"Extended.wo: {params.m} observer factors, but m = {m} (pass m = len(wo) to simulate / the config)"
+        )
+
+
+def filter_block(w: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(A_f, b_f)`` of the state-variable filter (w / (s + w))^4: p' = A_f p + b_f zu, p = [p, p', p'', p''']."""
+    A = jnp.zeros((N_REF, N_REF))
+    A = A.at[jnp.arange(N_REF - 1), jnp.arange(1, N_REF)].set(1.0)
+    A = A.at[N_REF - 1].set(-jnp.stack([w**4, 4 * w**3, 6 * w**2, 4 * w]))
+    b = jnp.zeros(N_REF).at[N_REF - 1].set(w**4)
+    return A, b
+
+
+def extended_loop(car: QuarterCar, nominal: QuarterCar, ex: Extended, scheme: str, m: int):
+    """The :class:`~qcar_jax.closed_loop.ClosedLoop` of the extended controller."""
+    from .closed_loop import N_PLANT, ClosedLoop, plant_block, true_observer_state
+    from .gains import n_disturbance_states, observer_gains
+
+    r = n_disturbance_states(m)
+    n_obs = 4 + r
+    o = N_PLANT
+    i_xf = o + n_obs  # index of xf (if lowpass)
+    i_ref = i_xf + int(ex.lowpass)  # first reference filter state (if reference)
+    N = i_ref + 2 * N_REF * int(ex.reference)
+    ms, mu = car.ms, car.mu
+
+    a_nom, b_nom = nominal.flat_coefficients()
+    alpha = controller_alpha_factors(ex.wc, ex.zc)
+    c = design_coefficients_factors(ex.wo, ex.zo, ex.po)
+    model_based = scheme == "model"
+    K = observer_gains(c, a_nom if model_based else None)
+
+    # Control law u = F @ X.
+    eta_part = (a_nom - alpha) if model_based else -alpha
+    F = jnp.zeros(N).at[o : o + 4].set(eta_part)
+    if ex.lowpass:
+        F = F.at[i_xf].set(-ex.kappa)
+    else:
+        F = F.at[o + 4].set(-ex.kappa)
+    if ex.reference:
+        # R_k = lam_s ms_nom p_lo_k + lam_u mu_nom p_hi_k, k = 0..4 (R_4 from the filter equation)
+        for j, (lam, mass, w) in enumerate(((ex.lam_s, nominal.ms, ex.w_lo), (ex.lam_u, nominal.mu, ex.w_hi))):
+            s = i_ref + j * N_REF
+            A_f, b_f = filter_block(w)
+            g = lam * mass
+            # + alpha . R_{0..3} + R_4, with R_4 = A_f[3] @ p + b_f[3] zu
+            F = F.at[s : s + N_REF].add(g * (alpha + A_f[N_REF - 1]))
+            F = F.at[2].add(g * b_f[N_REF - 1])
+    F = F / b_nom
+
+    A, b_nl, b_road = plant_block(car, N)
+    A = A.at[1, :].add(F / ms)
+    A = A.at[3, :].add(-F / mu)
+
+    # Observer: z' = A_o z + b_nom u e_eta4 + K (y - eta1) (as the chapter's).
+    idx = jnp.arange(n_obs - 1)
+    A = A.at[o + idx, o + idx + 1].add(1.0)
+    if model_based:
+        A = A.at[o + 3, o : o + 4].add(-a_nom)
+    A = A.at[o + 3, :].add(b_nom * F)
+    c_y = jnp.zeros(N).at[0].set(nominal.ms).at[2].set(nominal.mu)
+    A = A + jnp.outer(jnp.zeros(N).at[o : o + n_obs].set(K), c_y)
+    A = A.at[o : o + n_obs, o].add(-K)
+
+    if ex.lowpass:
+        A = A.at[i_xf, o + 4].add(ex.w_xi).at[i_xf, i_xf].add(-ex.w_xi)
+    if ex.reference:
+        for j, w in enumerate((ex.w_lo, ex.w_hi)):
+            s = i_ref + j * N_REF
+            A_f, b_f = filter_block(w)
+            A = A.at[s : s + N_REF, s : s + N_REF].add(A_f)
+            A = A.at[s : s + N_REF, 2].add(b_f)  # driven by the measured zu
+
+    S_obs = true_observer_state(nominal, scheme, m)
+    S = jnp.concatenate([S_obs, jnp.zeros((N - N_PLANT - n_obs, N_PLANT))])
+    return ClosedLoop(
+        A=A,
+        b_nl=b_nl,
+        b_road=b_road,
+        F=F,
+        kns=jnp.asarray(car.kns),
+        cns=jnp.asarray(car.cns),
+        a_nom=a_nom,
+        b_nom=b_nom,
+        c_y=c_y,
+        S=S,
+        F_road=jnp.zeros(()),
+        semi=jnp.zeros(2),
+    )

@@ -1,0 +1,133 @@
+"""Every controller's parameters as named scalars: for tuning, sweeps, files.
+
+A *design* is a scheme plus its parameter pytree: :class:`~qcar_jax.Poles` or
+:class:`~qcar_jax.extended.Extended` for the chapter's schemes, a baseline's
+pytree (:mod:`qcar_jax.baselines`) otherwise. This module names its scalars
+(``wc``; ``wc1``, ``wo3``, ``kappa``; ``q_tyre``; ``weights.q_acc`` for LQG),
+rebuilds the pytree from (possibly traced) values, says which scalars are
+tuned in log space (positive rates, damping ratios, weights) and which
+linearly (kappa, lam_s, lam_u: zero and negative values are meaningful), and
+writes / reads a design as JSON.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from .baselines import BASELINES, LQG, KalmanNoise, LQRWeights, Skyhook
+from .extended import KAPPA_MAX, LAM_MAX, Extended
+from .model import Poles
+
+__all__ = [
+    "STRUCTURES",
+    "structure_of",
+    "flat_names",
+    "flat_values",
+    "from_flat",
+    "linear_names",
+    "default_bounds",
+    "design_to_json",
+    "design_from_json",
+]
+
+STRUCTURES = ("poles", "extended", "baseline")
+_LINEAR = {"kappa": (0.0, KAPPA_MAX), "lam_s": (-LAM_MAX, LAM_MAX), "lam_u": (-LAM_MAX, LAM_MAX)}
+
+
+def structure_of(params: Any) -> str:
+    """``"poles"``, ``"extended"`` or ``"baseline"``."""
+    if isinstance(params, Poles):
+        return "poles"
+    if isinstance(params, Extended):
+        return "extended"
+    if isinstance(params, (Skyhook, LQRWeights, LQG)):
+        return "baseline"
+    raise ValueError(f"controller parameters: unknown type {type(params).__name__}")
+
+
+def _leaf_names(params: Any) -> list[str]:
+    paths = jax.tree_util.tree_flatten_with_path(params)[0]
+    return [".".join(str(getattr(k, "name", k)) for k in path) for path, _ in paths]
+
+
+def flat_names(params: Any) -> tuple[str, ...]:
+    """The scalars' names, in a fixed order."""
+    if isinstance(params, Extended):
+        return params.flat_names()
+    return tuple(_leaf_names(params))
+
+
+def flat_values(params: Any) -> dict[str, float]:
+    """``{name: value}`` (concrete parameters)."""
+    if isinstance(params, Extended):
+        return params.flat_values()
+    return {n: float(v) for n, v in zip(_leaf_names(params), jax.tree.leaves(params), strict=True)}
+
+
+def from_flat(template: Any, values: dict[str, Any]) -> Any:
+    """``template`` with the named scalars replaced (values may be traced; not validated)."""
+    if isinstance(template, Extended):
+        return template.with_flat(values)
+    names = _leaf_names(template)
+    unknown = set(values) - set(names)
+    if unknown:
+        raise ValueError(f"parameter {sorted(unknown)[0]!r}: unknown (allowed: {', '.join(names)})")
+    leaves = [values.get(n, v) for n, v in zip(names, jax.tree.leaves(template), strict=True)]
+    return jax.tree.unflatten(jax.tree.structure(template), [jnp.asarray(x) for x in leaves])
+
+
+def linear_names() -> tuple[str, ...]:
+    """Scalars tuned on a linear scale (the rest are positive and tuned in log space)."""
+    return tuple(_LINEAR)
+
+
+def default_bounds(name: str) -> tuple[float, float] | None:
+    """Bounds applied when a linear scalar is tuned without explicit ones (its allowed range)."""
+    return _LINEAR.get(name)
+
+
+def design_to_json(scheme: str, params: Any) -> dict[str, Any]:
+    """A JSON-able description: scheme, structure, switches, values."""
+    d: dict[str, Any] = {"scheme": scheme, "structure": structure_of(params), "values": flat_values(params)}
+    if isinstance(params, Extended):
+        d.update(m=params.m, lowpass=params.lowpass, reference=params.reference)
+    return d
+
+
+def design_from_json(d: dict[str, Any], where: str = "design") -> tuple[str, Any]:
+    """``(scheme, params)`` from :func:`design_to_json`'s output (validated)."""
+    from .closed_loop import check_scheme
+
+    if not isinstance(d, dict) or "scheme" not in d or "values" not in d:
+        raise ValueError(f"{where}: must be a table with scheme, structure and values")
+    scheme = d["scheme"]
+    try:
+        check_scheme(scheme)
+    except ValueError as e:
+        raise ValueError(f"{where}.{e}") from None
+    v = {k: float(x) for k, x in d["values"].items()}
+    structure = d.get("structure", "baseline" if scheme in BASELINES else "poles")
+    try:
+        if structure == "poles":
+            return scheme, Poles(**v)
+        if structure == "extended":
+            m = int(d.get("m", 4))
+            vec = {
+                name: [v.pop(f"{name}{i + 1}") for i in range(2 if name in ("wc", "zc") else m)]
+                for name in ("wc", "zc", "wo", "zo")
+            }
+            return scheme, Extended(**vec, **v, lowpass=bool(d.get("lowpass")), reference=bool(d.get("reference")))
+        if structure == "baseline":
+            if scheme == "lqg":
+                w = {k.split(".", 1)[1]: x for k, x in v.items() if k.startswith("weights.")}
+                n = {k.split(".", 1)[1]: x for k, x in v.items() if k.startswith("noise.")}
+                return scheme, LQG(LQRWeights(**w), KalmanNoise(**n))
+            if scheme == "lqr":
+                return scheme, LQRWeights(**v)
+            return scheme, Skyhook(**v)
+    except (TypeError, KeyError) as e:
+        raise ValueError(f"{where}.values: {e} (structure {structure!r}, scheme {scheme!r})") from None
+    raise ValueError(f"{where}.structure = {structure!r}: allowed one of {', '.join(STRUCTURES)}")
