@@ -14,7 +14,12 @@ A configuration (see ``configs/paper.toml``) has the tables
   ``[skyhook]`` (``c_sky``, optional ``c_ground``) for "skyhook" and
   "skyhook_semi", ``[lqr]`` (``q_acc``, ``q_tyre``, ``q_travel``,
   ``r_force``) for "lqr" and "lqg", ``[kalman]`` (``w_road``, ``v_zs``,
-  ``v_zu``, optional ``w_force``) for "lqg".
+  ``v_zu``, optional ``w_force``) for "lqg";
+- ``[extended]`` (optional): the extended structure (:mod:`qcar_jax.extended`)
+  started from ``[poles]``: ``kappa``, ``lowpass``, ``w_xi``, ``reference``,
+  ``lam_s``, ``w_lo``, ``lam_u``, ``w_hi``, root lists ``wc``, ``zc`` (2 each),
+  ``wo``, ``zo`` (m each) and ``spread`` (relative spread of roots not given,
+  default 0.1); with it, "model" and "lumped" run the extended controller.
 
 Unknown, misspelt or missing keys raise ``ValueError`` naming the key.
 """
@@ -48,7 +53,7 @@ _ROAD_KEYS = {
 _SIM_REQUIRED = {"schemes", "T"}
 _SIM_OPTIONAL = {"save_dt", "dt", "m"}
 _TOP = {"car", "poles", "road", "simulation"}
-_TOP_OPTIONAL = {"nominal", "meta", "skyhook", "lqr", "kalman"}
+_TOP_OPTIONAL = {"nominal", "meta", "skyhook", "lqr", "kalman", "extended"}
 # baseline parameter tables: (required keys, optional keys, class)
 _BASELINE_TABLES = {
     "skyhook": ({"c_sky"}, {"c_ground"}, Skyhook),
@@ -74,13 +79,18 @@ class RunConfig:
     raw: dict[str, Any]  # the parsed TOML, for provenance
     base_dir: Path  # where relative paths (road files) are resolved
     baselines: dict[str, Any] = dataclasses.field(default_factory=dict)  # scheme -> its parameters
+    extended: Any = None  # an Extended from an [extended] table: used by "model" / "lumped" instead of the poles
 
     def road(self) -> Any:
         return build_road(self.road_spec, self.T, self.base_dir)
 
     def params(self, scheme: str) -> Any:
         """What ``scheme`` takes in simulate's ``poles`` slot: the poles, or a baseline's parameters."""
-        return self.baselines[scheme] if scheme in BASELINES else self.poles
+        if scheme in BASELINES:
+            return self.baselines[scheme]
+        if self.extended is not None and scheme in ("model", "lumped"):
+            return self.extended
+        return self.poles
 
 
 def _check_keys(table: dict[str, Any], where: str, required: set[str], optional: set[str]) -> None:
@@ -117,6 +127,69 @@ def parse_poles(pol_t: dict[str, Any], where: str = "poles") -> Poles:
     """A table of the five poles, every one required."""
     _check_keys(pol_t, where, set(_POLE_FIELDS), set())
     return Poles(**{k: _number(pol_t, k, where) for k in _POLE_FIELDS})
+
+
+_EXTENDED_KEYS = {
+    "wc",
+    "zc",
+    "wo",
+    "zo",
+    "po",
+    "kappa",
+    "lowpass",
+    "w_xi",
+    "reference",
+    "lam_s",
+    "w_lo",
+    "lam_u",
+    "w_hi",
+    "spread",
+}
+# Repeated roots stay repeated under gradient descent (the gradient of a symmetric product is
+# symmetric), so the extended structure starts from the chapter's roots spread by this
+# relative amount unless its roots are given ([extended] spread = 0 keeps them repeated).
+SPREAD = 0.1
+
+
+def parse_extended(table: dict[str, Any], poles: Poles, m: int) -> Any:
+    """The ``[extended]`` table: an :class:`~qcar_jax.extended.Extended` started from ``poles``.
+
+    Roots not given are the chapter's, spread by ``spread`` (default 10 %) so
+    that gradient descent can separate them; switches ``lowpass`` /
+    ``reference`` and every other field of :class:`~qcar_jax.extended.Extended`.
+    """
+    ext = dict(table)
+    _check_keys(ext, "extended", set(), _EXTENDED_KEYS)
+    spread = _number(ext, "spread", "extended") if "spread" in ext else SPREAD
+    if not 0 <= spread < 0.5:
+        raise ValueError(f"extended.spread = {spread:g}: allowed range is [0, 0.5)")
+    ext.pop("spread", None)
+    kw: dict[str, Any] = {}
+    for name, n, p0 in (("wc", 2, poles.wc), ("wo", m, poles.wo)):
+        f = np.linspace(1 - spread, 1 + spread, n) if n > 1 else np.ones(1)
+        kw[name] = [float(p0) * float(x) for x in f]
+    for k, v in ext.items():
+        if k in ("lowpass", "reference"):
+            if not isinstance(v, bool):
+                raise ValueError(f"extended.{k} = {v!r}: allowed true or false")
+            kw[k] = v
+        elif k in ("wc", "zc", "wo", "zo"):
+            n = 2 if k in ("wc", "zc") else m
+            if not (isinstance(v, list) and len(v) == n and all(_is_num(x) for x in v)):
+                raise ValueError(f"extended.{k} = {v!r}: must be a list of {n} numbers")
+            kw[k] = [float(x) for x in v]
+        else:
+            kw[k] = _number(ext, k, "extended")
+    from .extended import Extended
+
+    try:
+        return Extended.from_poles(poles, m, **kw)
+    except ValueError as e:
+        raise ValueError(f"extended: {e}") from None
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
@@ -167,6 +240,7 @@ def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
         raw=data,
         base_dir=Path(base_dir),
         baselines=baselines,
+        extended=parse_extended(data["extended"], poles, m) if "extended" in data else None,
     )
     road = cfg.road()  # validates the road parameters
     if road.duration < T:

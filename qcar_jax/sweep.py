@@ -1,8 +1,10 @@
 """Robustness sweeps and Monte Carlo studies: ``qcar-jax sweep --config FILE --out DIR [--resume]``.
 
 A sweep runs every *design* (the passive car, the paper's poles, tuned poles
-from ``configs/tuned_poles.json``, any poles given) under each scheme on
-every *scenario*: a plant (fields perturbed on a grid or drawn at random;
+from ``configs/tuned_poles.json``, any poles given, under each scheme; and
+any design file written by ``qcar-jax tune`` - ``best_poles.json`` of the
+extended structure or of a baseline, with its own scheme - in
+``designs.files``) on every *scenario*: a plant (fields perturbed on a grid or drawn at random;
 the controller and observer keep the nominal values) on each configured
 road. For each rollout it records every cost of :mod:`qcar_jax.costs`,
 whether it stayed bounded, whether each limit was exceeded, and the
@@ -58,8 +60,11 @@ RECORDED = tuple(COST_NAMES) + ("stable", "alpha", "over_force", "over_rattle", 
 @dataclasses.dataclass(frozen=True)
 class Design:
     name: str
-    scheme: str  # "passive", "model" or "lumped"
+    scheme: str  # "passive", "model", "lumped", or a design file's scheme
     poles: tuple[tuple[str, float], ...]
+    # A design file's parameters (Extended or a baseline's pytree); None: the poles above.
+    # "poles.*" perturbations apply to Poles designs only.
+    params: Any = dataclasses.field(default=None, compare=False, hash=False)
 
     @property
     def key(self) -> str:
@@ -201,7 +206,7 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         raise ValueError("roads: names must be unique")
 
     des_t = data["designs"]
-    _check_keys(des_t, "designs", {"schemes", "poles"}, {"tuned_file", "passive"})
+    _check_keys(des_t, "designs", {"schemes", "poles"}, {"tuned_file", "passive", "files"})
     schemes = des_t["schemes"]
     if not isinstance(schemes, list) or not schemes or any(s not in ("model", "lumped") for s in schemes):
         raise ValueError(f"designs.schemes = {schemes!r}: a non-empty list of model, lumped")
@@ -215,6 +220,11 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
     for name, spec in poles_t.items():
         for s in schemes:
             designs.append(Design(name, s, tuple(_design_poles(f"designs.poles.{name}", spec, s, tuned).items())))
+    files_t = des_t.get("files", {})
+    if not isinstance(files_t, dict):
+        raise ValueError('designs.files: a table of name = "path/to/best_poles.json" (written by qcar-jax tune)')
+    for name, path in files_t.items():
+        designs.append(_file_design(f"designs.files.{name}", name, path, base_dir, m))
     return SweepConfig(
         car=car,
         nominal=nominal,
@@ -259,6 +269,30 @@ def _design_poles(where: str, spec: Any, scheme: str, tuned: dict) -> dict[str, 
         p = parse_poles(spec, where)
         return {k: float(getattr(p, k)) for k in POLE_NAMES}
     raise ValueError(f'{where} = {spec!r}: allowed "paper", "tuned", "tuned:robust" or a table of the five poles')
+
+
+def _file_design(where: str, name: str, path: Any, base_dir: Path, m: int) -> Design:
+    """A design from a tuning run's ``best_poles.json`` (its ``design`` entry) or a bare design table."""
+    from .params import design_from_json
+    from .simulate import check_params
+
+    if not isinstance(path, str):
+        raise ValueError(f"{where} = {path!r}: must be a path (string) to a best_poles.json")
+    p = base_dir / path
+    if not p.is_file():
+        raise ValueError(f"{where} = {path!r}: no such file (relative to the config's folder)")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{where}: {path!r} is not JSON ({e})") from None
+    scheme, params = design_from_json(data.get("design", data), where)
+    try:
+        check_params(scheme, params, QuarterCar.paper(), m)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
+    if isinstance(params, Poles):
+        return Design(name, scheme, tuple((k, float(getattr(params, k))) for k in POLE_NAMES))
+    return Design(name, scheme, tuple(_paper_poles().items()), params)
 
 
 def _grid_values(axis: str, spec: Any) -> tuple[float, ...]:
@@ -372,6 +406,11 @@ def _as_car(d: dict[str, jax.Array]) -> QuarterCar:
 def _as_poles(base: dict[str, float], over: dict[str, jax.Array], n: int) -> Poles:
     leaves = [over[k] if k in over else jnp.full(n, base[k]) for k in POLE_NAMES]
     return jax.tree.unflatten(jax.tree.structure(Poles.paper()), leaves)
+
+
+def _broadcast(params: Any, n: int) -> Any:
+    """Every leaf of ``params`` repeated along a new leading batch axis of size ``n``."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), params)
 
 
 @partial(jax.jit, static_argnames=("road", "T", "dt"))
@@ -494,10 +533,14 @@ def run_sweep(
         for road in cfg.roads:
             zr = put(_road_chunk(jnp.asarray(idx_c), road=road, T=cfg.T, dt=cfg.dt))
             for des in cfg.designs:
-                poles = _as_poles(dict(des.poles), {k: put(jnp.asarray(v)) for k, v in pol_d.items()}, chunk)
+                if des.params is None:
+                    poles = _as_poles(dict(des.poles), {k: put(jnp.asarray(v)) for k, v in pol_d.items()}, chunk)
+                    host_poles = _as_poles(dict(des.poles), {k: jnp.asarray(v) for k, v in pol_d.items()}, chunk)
+                else:
+                    host_poles = _broadcast(des.params, chunk)
+                    poles = jax.tree.map(put, host_poles)
                 f = _sharded_evaluate(mesh, des.scheme, cfg.dt, cfg.m, cfg.t_start, cfg.rattle_space, cfg.force_limit)
                 res = _gather(f(cars, noms, poles, zr))
-                host_poles = _as_poles(dict(des.poles), {k: jnp.asarray(v) for k, v in pol_d.items()}, chunk)
                 res["alpha"] = np.asarray(
                     _alpha(_as_car(car_d), _as_car(nom_d), host_poles, scheme=des.scheme, m=cfg.m)
                 )

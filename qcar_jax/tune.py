@@ -53,7 +53,16 @@ import optax
 
 from .baselines import BASELINES
 from .closed_loop import check_scheme
-from .config import _BASELINE_TABLES, _check_keys, _number, _parse_baselines, parse_cars, parse_poles, read_toml
+from .config import (
+    _BASELINE_TABLES,
+    _check_keys,
+    _number,
+    _parse_baselines,
+    parse_cars,
+    parse_extended,
+    parse_poles,
+    read_toml,
+)
 from .costs import COST_NAMES, CostLimits
 from .evaluate import batch_objective, passive_costs
 from .io import open_run_dir, write_json, write_text
@@ -84,26 +93,7 @@ _TUNING_KEYS = {
     "road_interp",
 }
 _SCHEMES = ("model", "lumped") + BASELINES
-_EXTENDED_KEYS = {
-    "wc",
-    "zc",
-    "wo",
-    "zo",
-    "po",
-    "kappa",
-    "lowpass",
-    "w_xi",
-    "reference",
-    "lam_s",
-    "w_lo",
-    "lam_u",
-    "w_hi",
-    "spread",
-}
-# Repeated roots stay repeated under gradient descent (the gradient of a symmetric product is
-# symmetric), so the extended structure starts from the chapter's roots spread by this
-# relative amount unless its roots are given ([extended] spread = 0 keeps them repeated).
-SPREAD = 0.1
+
 _OPT_KEYS = {"name", "learning_rate", "schedule", "decay_rate", "warmup_steps", "clip_norm"}
 _OBJ_KEYS = {
     "weights",
@@ -385,38 +375,7 @@ def _initial_params(data: dict[str, Any], scheme: str, m: int, nominal: QuarterC
         if "extended" in data:
             raise ValueError('extended: given, but tuning.structure = "poles" (set structure = "extended")')
         return poles
-    ext = dict(data.get("extended", {}))
-    _check_keys(ext, "extended", set(), _EXTENDED_KEYS)
-    spread = _number(ext, "spread", "extended") if "spread" in ext else SPREAD
-    if not 0 <= spread < 0.5:
-        raise ValueError(f"extended.spread = {spread:g}: allowed range is [0, 0.5)")
-    ext.pop("spread", None)
-    kw: dict[str, Any] = {}
-    for name, n, p0 in (("wc", 2, poles.wc), ("wo", m, poles.wo)):
-        f = np.linspace(1 - spread, 1 + spread, n) if n > 1 else np.ones(1)
-        kw[name] = [float(p0) * float(x) for x in f]
-    for k, v in ext.items():
-        if k in ("lowpass", "reference"):
-            if not isinstance(v, bool):
-                raise ValueError(f"extended.{k} = {v!r}: allowed true or false")
-            kw[k] = v
-        elif k in ("wc", "zc", "wo", "zo"):
-            n = 2 if k in ("wc", "zc") else m
-            if not (isinstance(v, list) and len(v) == n and all(_is_num(x) for x in v)):
-                raise ValueError(f"extended.{k} = {v!r}: must be a list of {n} numbers")
-            kw[k] = [float(x) for x in v]
-        else:
-            kw[k] = _number(ext, k, "extended")
-    from .extended import Extended
-
-    try:
-        return Extended.from_poles(poles, m, **kw)
-    except ValueError as e:
-        raise ValueError(f"extended: {e}") from None
-
-
-def _is_num(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
+    return parse_extended(data.get("extended", {}), poles, m)
 
 
 _DIGITAL_KEYS = {

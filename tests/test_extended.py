@@ -177,3 +177,24 @@ def test_m3_extended_runs_and_is_stable():
     tr = q.simulate(CAR, ex, q.roads.paper(), scheme="lumped", T=12.0, m=3)
     assert bool(tr.stable)
     assert float(stability.closed_loop_abscissa(CAR, CAR, ex, "lumped", 3)) < 0
+
+
+def test_simulate_config_with_an_extended_table():
+    import tomllib
+    from pathlib import Path
+
+    from qcar_jax.config import parse_config
+
+    data = tomllib.loads((Path(__file__).resolve().parents[1] / "configs" / "paper.toml").read_text())
+    data["simulation"]["schemes"] = ["model", "passive"]
+    data["extended"] = {"spread": 0.0, "lowpass": True, "w_xi": 5000.0}
+    cfg = parse_config(data)
+    ex = cfg.params("model")
+    assert isinstance(ex, Extended) and ex.lowpass and float(ex.wc[0]) == float(ex.wc[1]) == 10.0
+    assert isinstance(cfg.params("passive"), q.Poles)
+    data["extended"] = {"kappa": -1.0}
+    with pytest.raises(ValueError, match=r"extended: Extended\.kappa = -1 is out of range"):
+        parse_config(data)
+    data["extended"] = {"w_low": 1.0}
+    with pytest.raises(ValueError, match=r"extended\.w_low: unknown key"):
+        parse_config(data)

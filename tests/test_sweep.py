@@ -196,3 +196,52 @@ def test_four_host_devices_give_identical_results(tmp_path):
     assert outs[1].keys() == outs[4].keys()
     for k in outs[1]:
         np.testing.assert_allclose(outs[1][k], outs[4][k], rtol=1e-12, atol=0, err_msg=k)
+
+
+def test_design_files_of_any_structure_run_and_match_direct_simulation(tmp_path):
+    """designs.files: a tuning run's best_poles.json (here written by hand) of an LQR and of an
+    extended design: the sweep's costs equal single rollouts of the same plants and roads."""
+    import jax.numpy as jnp
+
+    from qcar_jax.costs import all_costs
+    from qcar_jax.extended import Extended
+    from qcar_jax.params import design_to_json
+
+    ex = Extended.from_poles(q.Poles(wc=4.0, zc=0.7, wo=300.0, zo=3.0, po=200.0), 4, kappa=0.9, lowpass=True)
+    w = q.LQRWeights.default()
+    (tmp_path / "lqr.json").write_text(json.dumps({"design": design_to_json("lqr", w)}))
+    (tmp_path / "ext.json").write_text(json.dumps(design_to_json("model", ex)))
+    d = copy.deepcopy(BASE)
+    d["roads"] = [{"kind": "iso8608", "road_class": "C", "speed": 20.0, "seed": 2}]
+    d["designs"]["files"] = {"lqr": "lqr.json", "ext": "ext.json"}
+    cfg = S.parse_sweep_config(d, base_dir=tmp_path)
+    assert [x.key for x in cfg.designs][-2:] == ["lqr/lqr", "ext/model"]
+    S.run_sweep(cfg, tmp_path / "out", progress=False, report=False)
+    res = S.load_results(tmp_path / "out")
+    table = S.scenario_table(cfg)
+    road_name = cfg.roads[0].name
+    for i in (0, 4):
+        car = q.QuarterCar.paper().replace(ms=float(table["car.ms"][i]))
+        zr = S._road_chunk(jnp.asarray([i]), road=cfg.roads[0], T=cfg.T, dt=cfg.dt)[0]
+        road = q.roads.SampledRoad(t=np.arange(zr.shape[0]) * cfg.dt, zr=zr)
+        for key, scheme, params in (("lqr/lqr", "lqr", w), ("ext/model", "model", ex)):
+            tr = q.simulate(car, params, road, scheme=scheme, T=cfg.T, nominal=q.QuarterCar.paper())
+            c = all_costs(tr, car, cfg.t_start)
+            got = res[f"{road_name}|{key}|wk_rms_acc"][i]
+            if bool(tr.stable):
+                assert got == pytest.approx(float(c["wk_rms_acc"]), rel=1e-9), key
+            assert res[f"{road_name}|{key}|stable"][i] == float(tr.stable)
+
+
+@pytest.mark.parametrize(
+    "files, match",
+    [
+        ({"x": 3}, r"designs\.files\.x = 3: must be a path"),
+        ({"x": "missing.json"}, r"designs\.files\.x = 'missing\.json': no such file"),
+    ],
+)
+def test_bad_design_files(files, match):
+    d = copy.deepcopy(BASE)
+    d["designs"]["files"] = files
+    with pytest.raises(ValueError, match=match):
+        S.parse_sweep_config(d, base_dir=ROOT / "configs")
