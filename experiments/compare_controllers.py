@@ -47,7 +47,7 @@ import numpy as np  # noqa: E402
 import qcar_jax as q  # noqa: E402
 from qcar_jax import compare as cmp  # noqa: E402
 from qcar_jax import h2bound  # noqa: E402
-from qcar_jax.io import provenance, write_json, write_text  # noqa: E402
+from qcar_jax.io import config_hash, provenance, write_json, write_text  # noqa: E402
 from qcar_jax.params import design_from_json, design_to_json, flat_values  # noqa: E402
 from qcar_jax.scenarios import draw  # noqa: E402
 from qcar_jax.tune import parse_tune_config, run_tune  # noqa: E402
@@ -57,8 +57,9 @@ FAMILY_STYLE = {"chapter": ("C3", "s"), "extended": ("C0", "o"), "lqr": ("C2", "
 C_SKY = 3000.0  # [N s/m] of the fixed skyhook designs
 
 
-def family_config(cfg: dict, family: str, w_tyre: float, quick: bool) -> dict:
-    """The tuning config of one family at one tyre weight."""
+def family_config(cfg: dict, family: str, w_tyre: float, quick: bool, start: object = None) -> dict:
+    """The tuning config of one family at one tyre weight, started from ``start`` (a design's
+    parameters: the previous weight's result) or from the family's tables."""
     d = copy.deepcopy(cfg["tune"])
     for k, v in cfg["families"][family].items():
         if k == "tuning":
@@ -66,16 +67,36 @@ def family_config(cfg: dict, family: str, w_tyre: float, quick: bool) -> dict:
         else:
             d[k] = copy.deepcopy(v)
     d["objective"]["weights"] = {"wk_rms_acc": 1.0, "rms_tyre": float(w_tyre)}
+    if start is not None:
+        v = flat_values(start)
+        if isinstance(start, q.Poles):
+            d["poles"] = v
+        elif isinstance(start, q.LQRWeights):
+            d["lqr"] = v
+        else:  # Extended: every root and setting explicit
+            ext = {k: d["extended"][k] for k in ("lowpass", "reference") if k in d["extended"]}
+            for name, n in (("wc", 2), ("zc", 2), ("wo", start.m), ("zo", start.m)):
+                ext[name] = [v[f"{name}{i + 1}"] for i in range(n)]
+            ext.update({k: x for k, x in v.items() if not k[-1].isdigit()})
+            d["extended"] = ext
     if quick:
         d["tuning"].update(steps=2, batch_size=2, validate_every=1, checkpoint_every=1, T=3.0)
         d["validation"]["size"] = 2
     return d
 
 
-def tune_family(cfg: dict, family: str, w: float, out: Path, quick: bool, log) -> tuple[str, object, dict]:
+def tune_family(
+    cfg: dict, family: str, w: float, out: Path, quick: bool, log, start: object = None
+) -> tuple[str, object, dict]:
     """Tune (or reuse / resume) one run; returns (scheme, best params, run summary)."""
     run = out / "runs" / f"{family}_w{w:g}"
-    tc = parse_tune_config(family_config(cfg, family, w, quick))
+    tc = parse_tune_config(family_config(cfg, family, w, quick, start))
+    if (run / "config.json").is_file():
+        prev = json.loads((run / "config.json").read_text()).get("config_hash")
+        if prev != config_hash(tc.raw):
+            raise ValueError(
+                f"{run}: made by a different config (hash {prev} != {config_hash(tc.raw)}); use a new --out"
+            )
     if (run / "summary.json").is_file() and (run / "best_poles.json").is_file():
         log(f"  {run.name}: finished earlier, reused")
         summary = json.loads((run / "summary.json").read_text())
@@ -101,10 +122,10 @@ def fixed_designs() -> list[tuple[str, str, str, object]]:
     ]
 
 
-def bound_curves(car: q.QuarterCar, quick: bool) -> dict[str, list[dict]]:
-    """H2 fronts at r_force 1e-3 (force nearly free) and 0.03 (RMS force ~0.9 kN at tyre ratio 1)."""
-    qt = np.geomspace(2.0, 200.0, 6 if quick else 30)
-    return {f"r={r:g}": h2bound.front(car, q_tyre=qt, r_force=(r,)) for r in (1e-3, 0.03)}
+def bound_curves(car: q.QuarterCar, quick: bool, band: tuple[float, float]) -> dict[str, list[dict]]:
+    """H2 fronts (band-limited road) at r_force 1e-3 (force nearly free) and 0.03 (RMS force ~0.7 kN)."""
+    qt = np.geomspace(1.0, 100.0, 6 if quick else 24)
+    return {f"r={r:g}": h2bound.front(car, q_tyre=qt, r_force=(r,), band=band) for r in (1e-3, 0.03)}
 
 
 def select(rows: list[dict], where: str, target: dict) -> dict | None:
@@ -279,9 +300,12 @@ def main(argv: list[str] | None = None) -> int:
     designs: list[dict] = []
     t0 = time.perf_counter()
     log("Tuning the families")
+    warm = bool(cc.get("warm_start", True))
     for fam in cfg["families"]:
-        for w in weights:
-            scheme, params, summary = tune_family(cfg, fam, w, out, args.quick, log)
+        start = None
+        for w in sorted(weights, reverse=True):  # continuation: each weight starts from the last result
+            scheme, params, summary = tune_family(cfg, fam, w, out, args.quick, log, start if warm else None)
+            start = params
             designs.append(
                 dict(
                     label=f"{fam} w={w:g}",
@@ -344,16 +368,24 @@ def main(argv: list[str] | None = None) -> int:
         "tyre": float(cc["target_tyre"]),
         "force": float(cc["target_force"]),
     }
-    bound = bound_curves(nominal, args.quick)
-    b_force = h2bound.at_tyre_ratio(nominal, 0.03, target["tyre"], iters=30)
-    b_free = h2bound.at_tyre_ratio(nominal, 1e-4, target["tyre"], iters=30)
+    speed = float(tr.split("@")[1])
+    band = (0.011 * speed, 2.83 * speed)  # [Hz]: the ISO generator's spatial band at the target speed
+    bound = bound_curves(nominal, args.quick, band)
+    b_force = h2bound.at_tyre_ratio(nominal, 0.03, target["tyre"], iters=30, band=band)
+    b_free = h2bound.at_tyre_ratio(nominal, 1e-4, target["tyre"], iters=30, band=band)
+    b_white = h2bound.at_tyre_ratio(nominal, 0.03, target["tyre"], iters=30)
     bound_lines = [
-        f"At tyre-load ratio {target['tyre']:g}: Wk ratio >= {b_free['aw_ratio']:.3f} with unlimited force "
-        f"(RMS u {b_free['u']:.0f} N, RMS zs'' {b_free['acc_ratio']:.2f}x passive), >= {b_force['aw_ratio']:.3f} "
-        f"with RMS u {b_force['u']:.0f} N (r_force 0.03; a 3 kN peak is ~3.3 RMS). The bound is the full-state "
-        "H2-optimal controller on the linearised car with the Wk filter as states, driven by white road velocity "
-        "(ISO 8608 waviness 2, no band limits); no controller with less information (the chapter's two "
-        "position sensors) can do better in that model.",
+        f"Road velocity band-limited like the generator ({band[0]:.2f}-{band[1]:.1f} Hz at {speed:g} m/s). At "
+        f"tyre-load ratio {target['tyre']:g}: Wk ratio >= {b_free['aw_ratio']:.3f} with unlimited force (RMS u "
+        f"{b_free['u']:.0f} N, RMS zs'' {b_free['acc_ratio']:.2f}x passive), >= {b_force['aw_ratio']:.3f} with RMS "
+        f"u {b_force['u']:.0f} N (r_force 0.03; a 3 kN peak is ~3.3 RMS). With a white road velocity (no band "
+        f"limits) the same bound is {b_white['aw_ratio']:.3f}: above the wheel hop the tyre follows the road "
+        "whatever the force, so road content above the band carries tyre load no controller removes.",
+        "",
+        "The bound is the full-information H2-optimal controller of the linearised car, with the Wk filter and the "
+        "road-shaping filter as states: for that Gaussian road model no causal controller, whatever its "
+        "measurements, does better. It is not a design: it knows the road filter's states and its force "
+        "content is unconstrained in frequency.",
     ]
 
     for fam in FAMILY_STYLE:
@@ -394,10 +426,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"(comfort {_pct(1 - e['ratio_wk_rms_acc'])} than passive)."
             )
     if ext_best is None or ext_best["eval"][tr]["ratio_wk_rms_acc"] > target["comfort"]:
+        got = "no design" if ext_best is None else f"Wk ratio {ext_best['eval'][tr]['ratio_wk_rms_acc']:.3f}"
         verdict.append(
-            f"- The 20 % target is bounded by physics: even the H2-optimal full-state controller reaches "
-            f"only Wk ratio {b_force['aw_ratio']:.3f} at tyre ratio {target['tyre']:g} and "
-            f"{b_force['u']:.0f} N RMS force ({b_free['aw_ratio']:.3f} with unlimited force)."
+            f"- Not a physical limit: the H2 bound (full information) reaches Wk ratio {b_force['aw_ratio']:.3f} "
+            f"at tyre ratio {target['tyre']:g} with {b_force['u']:.0f} N RMS force; the extended structure "
+            f"(two position sensors, the chapter's observer) reaches {got} within the limits."
         )
 
     res = dict(

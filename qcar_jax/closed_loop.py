@@ -159,7 +159,19 @@ def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str,
     A = A.at[1, :].add(F / ms)
     A = A.at[3, :].add(-F / mu)
 
-    # Observer: z' = A_o z + b_nom u e_eta4 + K (y - eta1).
+    A, c_y = add_observer(A, F, K, a_nom, b_nom, nominal, n_obs, model_based)
+
+    # True observer state, linear part (nominal model, road left out):
+    # eta = (y, y', -kt zu, -kt zu'); xi has no part linear in x; the lumped
+    # term eps1 = -a . eta has one.
+    S = true_observer_state(nominal, scheme, m)
+    return observer_loop(car, A, b_nl, b_road, F, a_nom, b_nom, c_y, S)
+
+
+def add_observer(A, F, K, a_nom, b_nom, nominal: QuarterCar, n_obs: int, model_based: bool):
+    """Add the GPI observer z' = A_o z + b_nom u e_eta4 + K (y - eta1) (rows N_PLANT..N_PLANT + n_obs)
+    to the loop matrix ``A`` under the control law u = F @ X; returns ``(A, c_y)``, y = c_y @ X."""
+    N = A.shape[0]
     o = N_PLANT
     idx = jnp.arange(n_obs - 1)
     A = A.at[o + idx, o + idx + 1].add(1.0)  # chain eta1 -> ... -> eta4 -> xi1 -> ... -> xi_r
@@ -167,14 +179,13 @@ def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str,
         A = A.at[o + 3, o : o + 4].add(-a_nom)
     A = A.at[o + 3, :].add(b_nom * F)
     c_y = jnp.zeros(N).at[0].set(nominal.ms).at[2].set(nominal.mu)
-    A = A + jnp.outer(jnp.concatenate([jnp.zeros(N_PLANT), K]), c_y)
-    A = A.at[o:, o].add(-K)
+    A = A + jnp.outer(jnp.zeros(N).at[o : o + n_obs].set(K), c_y)
+    A = A.at[o : o + n_obs, o].add(-K)
+    return A, c_y
 
-    # True observer state, linear part (nominal model, road left out):
-    # eta = (y, y', -kt zu, -kt zu'); xi has no part linear in x; the lumped
-    # term eps1 = -a . eta has one.
-    S = true_observer_state(nominal, scheme, m)
 
+def observer_loop(car: QuarterCar, A, b_nl, b_road, F, a_nom, b_nom, c_y, S) -> ClosedLoop:
+    """The :class:`ClosedLoop` of an observer-based controller (no road feedback, no clipped force)."""
     return ClosedLoop(
         A=A,
         b_nl=b_nl,

@@ -147,30 +147,35 @@ def wk_response(f: np.ndarray) -> np.ndarray:
     return h
 
 
-def _wk_state_space() -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Series connection of the sections (controllable form each): A (8x8), B, C, D."""
+def cascade_sections(sections) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """State space (A, B, C, D) of second-order sections ``(num, den)`` (descending powers, monic
+    den) in series, each in controllable form: x' = [[0,1],[-a0,-a1]] x + [0,1] v,
+    y = (b0 - b2 a0, b1 - b2 a1) x + b2 v."""
     A = np.zeros((0, 0))
     B = np.zeros((0, 1))
     C = np.zeros((1, 0))
     D = 1.0
-    for num, den in _wk_sections():
+    for num, den in sections:
         b2, b1, b0 = num
         _, a1, a0 = den
-        # section: x' = [[0,1],[-a0,-a1]] x + [0,1] v ; y = (b0 - b2 a0, b1 - b2 a1) x + b2 v
         As = np.array([[0.0, 1.0], [-a0, -a1]])
         Bs = np.array([[0.0], [1.0]])
         Cs = np.array([[b0 - b2 * a0, b1 - b2 * a1]])
-        Ds = b2
         n = A.shape[0]
         A_new = np.zeros((n + 2, n + 2))
         A_new[:n, :n] = A
         A_new[n:, :n] = Bs @ C
         A_new[n:, n:] = As
         B = np.vstack([B, Bs * D])
-        C = np.hstack([Ds * C, Cs])
-        D = Ds * D
+        C = np.hstack([b2 * C, Cs])
+        D = b2 * D
         A = A_new
     return A, B[:, 0], C[0], float(D)
+
+
+def _wk_state_space() -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Series connection of the Wk sections (controllable form each): A (8x8), B, C, D."""
+    return cascade_sections(_wk_sections())
 
 
 def _expm(M: np.ndarray) -> np.ndarray:

@@ -226,7 +226,7 @@ def filter_block(w: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def extended_loop(car: QuarterCar, nominal: QuarterCar, ex: Extended, scheme: str, m: int):
     """The :class:`~qcar_jax.closed_loop.ClosedLoop` of the extended controller."""
-    from .closed_loop import N_PLANT, ClosedLoop, plant_block, true_observer_state
+    from .closed_loop import N_PLANT, add_observer, observer_loop, plant_block, true_observer_state
     from .gains import n_disturbance_states, observer_gains
 
     r = n_disturbance_states(m)
@@ -266,14 +266,7 @@ def extended_loop(car: QuarterCar, nominal: QuarterCar, ex: Extended, scheme: st
     A = A.at[3, :].add(-F / mu)
 
     # Observer: z' = A_o z + b_nom u e_eta4 + K (y - eta1) (as the chapter's).
-    idx = jnp.arange(n_obs - 1)
-    A = A.at[o + idx, o + idx + 1].add(1.0)
-    if model_based:
-        A = A.at[o + 3, o : o + 4].add(-a_nom)
-    A = A.at[o + 3, :].add(b_nom * F)
-    c_y = jnp.zeros(N).at[0].set(nominal.ms).at[2].set(nominal.mu)
-    A = A + jnp.outer(jnp.zeros(N).at[o : o + n_obs].set(K), c_y)
-    A = A.at[o : o + n_obs, o].add(-K)
+    A, c_y = add_observer(A, F, K, a_nom, b_nom, nominal, n_obs, model_based)
 
     if ex.lowpass:
         A = A.at[i_xf, o + 4].add(ex.w_xi).at[i_xf, i_xf].add(-ex.w_xi)
@@ -286,17 +279,4 @@ def extended_loop(car: QuarterCar, nominal: QuarterCar, ex: Extended, scheme: st
 
     S_obs = true_observer_state(nominal, scheme, m)
     S = jnp.concatenate([S_obs, jnp.zeros((N - N_PLANT - n_obs, N_PLANT))])
-    return ClosedLoop(
-        A=A,
-        b_nl=b_nl,
-        b_road=b_road,
-        F=F,
-        kns=jnp.asarray(car.kns),
-        cns=jnp.asarray(car.cns),
-        a_nom=a_nom,
-        b_nom=b_nom,
-        c_y=c_y,
-        S=S,
-        F_road=jnp.zeros(()),
-        semi=jnp.zeros(2),
-    )
+    return observer_loop(car, A, b_nl, b_road, F, a_nom, b_nom, c_y, S)

@@ -19,6 +19,16 @@ the chapter's, its extensions and the baselines.
 Ratios to the passive car do not depend on the road's intensity; RMS values
 do (``w_road``, two-sided, default ISO 8608 class C at 20 m/s:
 2 pi^2 Gd(n0) n0^2 v, as :meth:`qcar_jax.KalmanNoise.iso8608`).
+
+``band = (f_lo, f_hi)`` [Hz] band-limits the road velocity like the ISO
+generator of :func:`qcar_jax.roads.iso8608` (spatial band n_min..n_max times
+the speed; 0.22-56.6 Hz at 20 m/s): white noise through a 2nd-order
+Butterworth high-pass at f_lo and an 8th-order Butterworth low-pass at f_hi,
+whose states join the augmented plant (the bound's controller knows them: full
+information). This matters: above the wheel-hop frequency the tyre deflection
+follows the road whatever the force, so a white road velocity carries tyre
+load that no controller removes, and a design tuned on band-limited roads can
+sit below the white-road bound.
 """
 
 from __future__ import annotations
@@ -30,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .baselines import FORCE_REF, GRAVITY, TRAVEL_REF
-from .costs import _wk_state_space
+from .costs import _wk_state_space, cascade_sections
 from .model import QuarterCar, check_range
 from .riccati import care, lyapunov
 
@@ -44,10 +54,26 @@ def iso_road_intensity(road_class: str = "C", speed: float = 20.0) -> float:
     return 2 * math.pi**2 * ISO8608_CLASSES[road_class.upper()] * 0.1**2 * float(speed)
 
 
-def augmented_plant(car: QuarterCar) -> dict[str, np.ndarray]:
-    """The linear car in x = [zs - zu, zs', zu - zr, zu', Wk states (8)] with input u and road velocity v.
+def road_band_filter(f_lo: float, f_hi: float, order: int = 8):
+    """(A, B, C, D) of the road-velocity shaping filter: Butterworth high-pass (2nd order) at ``f_lo``
+    times Butterworth low-pass (``order``, even) at ``f_hi`` [Hz]; unit gain in the band."""
+    check_range("band f_lo", f_lo, low=0.0, unit="Hz")
+    check_range("band f_hi", f_hi, low=float(f_lo), unit="Hz")
+    if order % 2 or order < 2:
+        raise ValueError(f"band order = {order!r}; allowed: an even integer >= 2")
+    wl, wh = 2 * math.pi * f_lo, 2 * math.pi * f_hi
+    sections = [((1.0, 0.0, 0.0), (1.0, math.sqrt(2.0) * wl, wl**2))]
+    for k in range(1, order // 2 + 1):
+        zeta = math.sin(math.pi * (2 * k - 1) / (2 * order))
+        sections.append(((0.0, 0.0, wh**2), (1.0, 2 * zeta * wh, wh**2)))
+    return cascade_sections(sections)
 
-    Returns ``A, B, E`` (x' = A x + B u + E v) and output rows ``(c, d)`` with
+
+def augmented_plant(car: QuarterCar, band: tuple[float, float] | None = None) -> dict[str, np.ndarray]:
+    """The linear car in x = [zs - zu, zs', zu - zr, zu', Wk states (8), road filter states] with input u
+    and white noise w: the road velocity v = w (``band`` None) or the band filter's output.
+
+    Returns ``A, B, E`` (x' = A x + B u + E w) and output rows ``(c, d)`` with
     y = c . x + d u for ``aw`` (Wk-weighted zs''), ``acc`` (zs''), ``tyre``
     (kt (zu - zr) / F0), ``travel`` (zs - zu [m]) and ``u`` [N].
     """
@@ -67,9 +93,18 @@ def augmented_plant(car: QuarterCar) -> dict[str, np.ndarray]:
     B = np.r_[B4, Bw * d_acc]
     E = np.zeros(n)
     E[2] = -1.0
+    if band is not None:  # v = C_r xi + D_r w, xi' = A_r xi + B_r w
+        Ar, Br, Cr, Dr = road_band_filter(*band)
+        nr = Ar.shape[0]
+        A = np.block([[A, np.outer(E, Cr)], [np.zeros((nr, n)), Ar]])
+        B = np.r_[B, np.zeros(nr)]
+        E = np.r_[E * Dr, Br]
+        c_acc = np.r_[c_acc, np.zeros(nr)]
+        n += nr
     F0 = (ms + mu) * GRAVITY
+    pad = np.zeros(n - 4 - nw)
     rows = {
-        "aw": (np.r_[Dw * A4[1], Cw], Dw * d_acc),
+        "aw": (np.r_[Dw * A4[1], Cw, pad], Dw * d_acc),
         "acc": (c_acc, d_acc),
         "tyre": (np.eye(n)[2] * kt / F0, 0.0),
         "travel": (np.eye(n)[0], 0.0),
@@ -78,11 +113,14 @@ def augmented_plant(car: QuarterCar) -> dict[str, np.ndarray]:
     return {"A": A, "B": B, "E": E, "rows": rows}
 
 
-def stationary_rms(car: QuarterCar, K: Any = None, w_road: float | None = None) -> dict[str, float]:
-    """RMS of every output of :func:`augmented_plant` under u = -K x (``K`` None: the passive car)."""
-    p = augmented_plant(car)
+def stationary_rms(
+    car: QuarterCar, K: Any = None, w_road: float | None = None, band: tuple[float, float] | None = None
+) -> dict[str, float]:
+    """RMS of every output of :func:`augmented_plant` under u = -K x (``K`` None: the passive car;
+    a K shorter than the state is padded with zeros: a controller that ignores the rest)."""
+    p = augmented_plant(car, band)
     n = p["A"].shape[0]
-    K = np.zeros(n) if K is None else np.asarray(K, float)
+    K = np.zeros(n) if K is None else np.r_[np.asarray(K, float), np.zeros(n - np.size(K))]
     w = iso_road_intensity() if w_road is None else float(w_road)
     Acl = p["A"] - np.outer(p["B"], K)
     if np.max(np.linalg.eigvals(Acl).real) >= 0:
@@ -96,12 +134,14 @@ def stationary_rms(car: QuarterCar, K: Any = None, w_road: float | None = None) 
     return out
 
 
-def optimal_gain(car: QuarterCar, q_tyre: float, r_force: float, q_travel: float = 0.0) -> np.ndarray:
-    """The H2-optimal full-state gain K (12,) for the cost in the module docstring."""
+def optimal_gain(
+    car: QuarterCar, q_tyre: float, r_force: float, q_travel: float = 0.0, band: tuple[float, float] | None = None
+) -> np.ndarray:
+    """The H2-optimal full-state gain K for the cost in the module docstring."""
     check_range("q_tyre", q_tyre, low=0.0)
     check_range("r_force", r_force, low=0.0)
     check_range("q_travel", q_travel, low=0.0, low_inclusive=True)
-    p = augmented_plant(car)
+    p = augmented_plant(car, band)
     (ca, da), (ct, _), (cr, _) = p["rows"]["aw"], p["rows"]["tyre"], p["rows"]["travel"]
     cr = cr / TRAVEL_REF
     Q = np.outer(ca, ca) + q_tyre * np.outer(ct, ct) + q_travel * np.outer(cr, cr)
@@ -118,16 +158,17 @@ def front(
     r_force: Any = (1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3),
     q_travel: float = 0.0,
     w_road: float | None = None,
+    band: tuple[float, float] | None = None,
 ) -> list[dict[str, float]]:
     """Every (q_tyre, r_force) point: RMS values and ratios to the passive car (``*_ratio``).
 
     ``q_tyre`` defaults to 25 values from 1 to 300, log spaced."""
     q_tyre = np.geomspace(1.0, 300.0, 25) if q_tyre is None else q_tyre
-    passive = stationary_rms(car, None, w_road)
+    passive = stationary_rms(car, None, w_road, band)
     rows = []
     for rf in r_force:
         for qt in q_tyre:
-            s = stationary_rms(car, optimal_gain(car, float(qt), float(rf), q_travel), w_road)
+            s = stationary_rms(car, optimal_gain(car, float(qt), float(rf), q_travel, band), w_road, band)
             row = {"q_tyre": float(qt), "r_force": float(rf), **s}
             for k in ("aw", "acc", "tyre", "travel"):
                 row[f"{k}_ratio"] = s[k] / passive[k]
@@ -150,12 +191,13 @@ def at_tyre_ratio(
     q_travel: float = 0.0,
     w_road: float | None = None,
     iters: int = 40,
+    band: tuple[float, float] | None = None,
 ) -> dict[str, float]:
     """The front's point at ``r_force`` whose tyre-load ratio is ``tyre_ratio`` (bisection on log q_tyre)."""
-    passive = stationary_rms(car, None, w_road)
+    passive = stationary_rms(car, None, w_road, band)
 
     def point(qt: float) -> dict[str, float]:
-        s = stationary_rms(car, optimal_gain(car, qt, r_force, q_travel), w_road)
+        s = stationary_rms(car, optimal_gain(car, qt, r_force, q_travel, band), w_road, band)
         row = {"q_tyre": qt, "r_force": float(r_force), **s}
         for k in ("aw", "acc", "tyre", "travel"):
             row[f"{k}_ratio"] = s[k] / passive[k]

@@ -107,3 +107,47 @@ def test_stationary_ratios_predict_simulated_lqr_rollouts():
     sim_ty = np.mean([float(r["lqr"][1] / r["passive"][1]) for r in res])
     assert sim_aw == pytest.approx(act["aw"] / pas["aw"], rel=0.05)
     assert sim_ty == pytest.approx(act["tyre"] / pas["tyre"], rel=0.05)
+
+
+def test_band_limited_road_matches_the_frequency_integral_and_the_generator():
+    """Band 0.22-56.6 Hz (the generator's at 20 m/s): passive RMS = the integral with the
+    Butterworth shaping, and within 3 % of simulated passive rollouts on generated roads."""
+    band = (0.22, 56.6)
+    A, B, C, D = hb.road_band_filter(*band)
+
+    def shaping(w):
+        return C @ np.linalg.solve(1j * w * np.eye(A.shape[0]) - A, B) + D
+
+    ms, mu, ks, cs, kt = _car()
+    W = hb.iso_road_intensity("C", 20.0)
+
+    def tyre(w):
+        s = 1j * w
+        M = np.array([[ms * s**2 + cs * s + ks, -(cs * s + ks)], [-(cs * s + ks), mu * s**2 + cs * s + ks + kt]])
+        zs, zu = np.linalg.solve(M, np.array([0.0, kt])) / s
+        return kt * (zu - 1 / s) / ((ms + mu) * G) * shaping(w)
+
+    val = sum(
+        si.quad(lambda w: abs(tyre(w)) ** 2, a, b, limit=400)[0]
+        for a, b in ((1e-3, 1.0), (1.0, 30.0), (30.0, 300.0), (300.0, 3e3), (3e3, 1e5))
+    )
+    got = hb.stationary_rms(CAR, None, W, band)
+    assert got["tyre"] == pytest.approx(np.sqrt(W * val / np.pi), rel=2e-4)
+    sims = []
+    for k in jax.random.split(jax.random.PRNGKey(3), 6):
+        road = q.roads.iso8608(k, "C", 20.0, 10.0, interp="bspline")
+        sims.append(
+            float(
+                costs.all_costs(q.simulate(CAR, q.Poles.paper(), road, scheme="passive", T=10.0), CAR, 1.0)["rms_tyre"]
+            )
+        )
+    assert np.mean(sims) == pytest.approx(got["tyre"], rel=0.03)
+
+
+def test_no_lqr_design_beats_the_bound_at_its_own_tyre_load():
+    band = (0.22, 56.6)
+    pas = hb.stationary_rms(CAR, band=band)
+    for w in (q.LQRWeights.default(), q.LQRWeights(q_acc=1.0, q_tyre=3.0, q_travel=0.1, r_force=0.01)):
+        s = hb.stationary_rms(CAR, np.asarray(lqr_gain(CAR, w)), band=band)
+        b = hb.at_tyre_ratio(CAR, 1e-4, s["tyre"] / pas["tyre"], iters=30, band=band)
+        assert b["aw_ratio"] <= s["aw"] / pas["aw"] + 1e-6
