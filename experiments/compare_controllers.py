@@ -53,7 +53,13 @@ from qcar_jax.scenarios import draw  # noqa: E402
 from qcar_jax.tune import parse_tune_config, run_tune  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-FAMILY_STYLE = {"chapter": ("C3", "s"), "extended": ("C0", "o"), "lqr": ("C2", "^")}
+FAMILY_STYLE = {
+    "chapter": ("C3", "s"),
+    "extended": ("C0", "o"),
+    "extended_bw": ("C1", "v"),
+    "extended_robust": ("C4", "D"),
+    "lqr": ("C2", "^"),
+}
 C_SKY = 3000.0  # [N s/m] of the fixed skyhook designs
 
 
@@ -62,6 +68,8 @@ def family_config(cfg: dict, family: str, w_tyre: float, quick: bool, start: obj
     parameters: the previous weight's result) or from the family's tables."""
     d = copy.deepcopy(cfg["tune"])
     for k, v in cfg["families"][family].items():
+        if k == "tyre_weights":  # the family's own weights (read by main)
+            continue
         if k == "tuning":
             d["tuning"].update(v)
         else:
@@ -175,8 +183,8 @@ def markdown(res: dict) -> str:
         "`w` = tyre-load weight of the tuning objective.",
         "",
         f"| design | family | tuning: Wk | tuning: tyre | tuning: peak u [N] | {tr}: Wk | {tr}: tyre | "
-        f"{tr}: RMS zs'' | {tr}: travel | {tr}: peak u [N] | {tr}: bounded | stable ms [kg] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        f"{tr}: RMS zs'' | {tr}: travel | {tr}: peak u [N] | {tr}: bounded | stable ms [kg] | fastest mode [rad/s] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["designs"]:
         a, b = r["eval"]["tuning"], r["eval"][tr]
@@ -185,7 +193,7 @@ def markdown(res: dict) -> str:
             f"| {r['label']} | {r['family']} | {_fmt(a['ratio_wk_rms_acc'])} | {_fmt(a['ratio_rms_tyre'])} | "
             f"{_fmt(a['max_peak_force'], 4)} | {_fmt(b['ratio_wk_rms_acc'])} | {_fmt(b['ratio_rms_tyre'])} | "
             f"{_fmt(b['ratio_rms_acc'])} | {_fmt(b['ratio_rms_travel'])} | {_fmt(b['max_peak_force'], 4)} | "
-            f"{b['stable']:.0%} | {_fmt(lo, 4)}-{_fmt(hi, 4)} |"
+            f"{b['stable']:.0%} | {_fmt(lo, 4)}-{_fmt(hi, 4)} | {_fmt(r['fastest_mode'], 2)} |"
         )
     lines += [
         "",
@@ -204,7 +212,7 @@ def markdown(res: dict) -> str:
             mark = "" if e["stable"] == 1.0 else " x"
             cells.append(f"{_fmt(e['ratio_wk_rms_acc'])} / {_fmt(e['ratio_rms_tyre'])}{mark}")
         lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
-    lines += ["", "## The H2 bound (any controller, linearised car, white road velocity)", ""]
+    lines += ["", "## The H2 bound (any controller, linearised car, Gaussian road)", ""]
     lines += res["bound_lines"]
     lines += ["", "![fronts](figures/compare_pareto.png)", "", "![held-out](figures/compare_heldout.png)", ""]
     return "\n".join(lines)
@@ -303,7 +311,9 @@ def main(argv: list[str] | None = None) -> int:
     warm = bool(cc.get("warm_start", True))
     for fam in cfg["families"]:
         start = None
-        for w in sorted(weights, reverse=True):  # continuation: each weight starts from the last result
+        fam_w = cfg["families"][fam].get("tyre_weights", weights)
+        fam_w = fam_w[:1] if args.quick else fam_w
+        for w in sorted(fam_w, reverse=True):  # continuation: each weight starts from the last result
             scheme, params, summary = tune_family(cfg, fam, w, out, args.quick, log, start if warm else None)
             start = params
             designs.append(
@@ -357,6 +367,7 @@ def main(argv: list[str] | None = None) -> int:
             passive=passive,
         )
         d["mass_range"] = cmp.mass_range(nominal, d["params"], d["scheme"], lo_ms, hi_ms)
+        d["fastest_mode"] = cmp.fastest_mode(nominal, d["params"], d["scheme"])
         log(
             f"  {d['label']:32s} tuning Wk {d['eval']['tuning']['ratio_wk_rms_acc']:.3f} "
             f"tyre {d['eval']['tuning']['ratio_rms_tyre']:.3f}"
@@ -423,7 +434,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"- **{fam}**: best within the limits {b['label']}: Wk ratio "
                 f"{_fmt(e['ratio_wk_rms_acc'])}, tyre {_fmt(e['ratio_rms_tyre'])}, peak u "
                 f"{_fmt(e['max_peak_force'], 4)} N: target {'MET' if ok else 'not met'} "
-                f"(comfort {_pct(1 - e['ratio_wk_rms_acc'])} than passive)."
+                f"(comfort {_pct(1 - e['ratio_wk_rms_acc'])} than passive); stable for ms "
+                f"{_fmt(b['mass_range'][0], 4)}-{_fmt(b['mass_range'][1], 4)} kg (controller at "
+                f"{float(nominal.ms):g} kg), fastest closed-loop mode {_fmt(b['fastest_mode'], 2)} rad/s."
             )
     if ext_best is None or ext_best["eval"][tr]["ratio_wk_rms_acc"] > target["comfort"]:
         got = "no design" if ext_best is None else f"Wk ratio {ext_best['eval'][tr]['ratio_wk_rms_acc']:.3f}"

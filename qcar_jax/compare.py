@@ -21,9 +21,9 @@ from .evaluate import batch_objective, passive_costs
 from .model import QuarterCar
 from .objective import Objective
 from .scenarios import Batch, ScenarioSpec, draw
-from .stability import stable_mass_range
+from .stability import closed_loop_eigenvalues, stable_mass_range
 
-__all__ = ["road_sets", "evaluate", "pareto", "mass_range", "RATIO_COSTS"]
+__all__ = ["road_sets", "evaluate", "pareto", "mass_range", "fastest_mode", "RATIO_COSTS"]
 
 RATIO_COSTS = ("wk_rms_acc", "rms_acc", "rms_tyre", "rms_travel", "peak_travel")
 
@@ -121,3 +121,12 @@ def mass_range(nominal: QuarterCar, params: Any, scheme: str, lo: float, hi: flo
         return lo, hi
     a, b = stable_mass_range(nominal, nominal, params, scheme, m, factors=(lo / ms0, hi / ms0), n=801)
     return float(a), float(b)
+
+
+def fastest_mode(nominal: QuarterCar, params: Any, scheme: str, m: int = 4) -> float:
+    """Largest |eigenvalue| [rad/s] of the loop linearised at rest (plant = nominal): the
+    bandwidth a digital implementation would have to resolve (0 for the passive car)."""
+    if scheme == "passive":
+        return 0.0
+    ev = np.asarray(closed_loop_eigenvalues(nominal, nominal, params, scheme, m))
+    return float(np.max(np.abs(ev)))
