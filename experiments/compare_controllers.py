@@ -148,6 +148,11 @@ def select(rows: list[dict], where: str, target: dict) -> dict | None:
     return min(ok, key=lambda r: r["eval"][where]["ratio_wk_rms_acc"]) if ok else None
 
 
+def _rel(path: str) -> str:
+    p = Path(path).resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
 def _pct(gain: float) -> str:
     return f"{100 * gain:.1f} % better" if gain >= 0 else f"{-100 * gain:.1f} % worse"
 
@@ -447,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     res = dict(
-        config_path=str(args.config),
+        config_path=_rel(args.config),
         config=cfg,
         quick=args.quick,
         provenance=provenance(cfg, cc["heldout_seed"]),
