@@ -404,8 +404,8 @@ def main(argv: list[str] | None = None) -> int:
         "content is unconstrained in frequency.",
     ]
 
-    for fam in FAMILY_STYLE:
-        best = select([d for d in designs if d["family"] == fam], tr, target)
+    best_of = {fam: select([d for d in designs if d["family"] == fam], tr, target) for fam in FAMILY_STYLE}
+    for best in best_of.values():
         if best:
             best["show_heldout"] = True
             best["label"] = best["label"] + " (best)"
@@ -414,12 +414,12 @@ def main(argv: list[str] | None = None) -> int:
             d["show_heldout"] = True
 
     verdict = []
-    ext_best = select([d for d in designs if d["family"] == "extended"], tr, target)
+    ext_best = best_of["extended"]
     for fam in FAMILY_STYLE:
         fam_rows = [d for d in designs if d["family"] == fam]
         if not fam_rows:
             continue
-        b = select(fam_rows, tr, target)
+        b = best_of[fam]
         if b is None:
             best_any = min(
                 fam_rows,

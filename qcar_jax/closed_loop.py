@@ -165,7 +165,7 @@ def closed_loop(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str,
     # eta = (y, y', -kt zu, -kt zu'); xi has no part linear in x; the lumped
     # term eps1 = -a . eta has one.
     S = true_observer_state(nominal, scheme, m)
-    return observer_loop(car, A, b_nl, b_road, F, a_nom, b_nom, c_y, S)
+    return assemble_loop(car, A, b_nl, b_road, F, a_nom, b_nom, c_y, S)
 
 
 def add_observer(A, F, K, a_nom, b_nom, nominal: QuarterCar, n_obs: int, model_based: bool):
@@ -184,8 +184,9 @@ def add_observer(A, F, K, a_nom, b_nom, nominal: QuarterCar, n_obs: int, model_b
     return A, c_y
 
 
-def observer_loop(car: QuarterCar, A, b_nl, b_road, F, a_nom, b_nom, c_y, S) -> ClosedLoop:
-    """The :class:`ClosedLoop` of an observer-based controller (no road feedback, no clipped force)."""
+def assemble_loop(car: QuarterCar, A, b_nl, b_road, F, a_nom, b_nom, c_y, S, F_road=None, semi=None) -> ClosedLoop:
+    """The :class:`ClosedLoop` of plant ``car`` (its nonlinearity) and the given matrices; ``F_road``
+    (road feedback of "lqr") and ``semi`` (clipped skyhook gains) default to none."""
     return ClosedLoop(
         A=A,
         b_nl=b_nl,
@@ -197,8 +198,8 @@ def observer_loop(car: QuarterCar, A, b_nl, b_road, F, a_nom, b_nom, c_y, S) -> 
         b_nom=b_nom,
         c_y=c_y,
         S=S,
-        F_road=jnp.zeros(()),
-        semi=jnp.zeros(2),
+        F_road=jnp.zeros(()) if F_road is None else F_road,
+        semi=jnp.zeros(2) if semi is None else semi,
     )
 
 
@@ -240,17 +241,4 @@ def _baseline_loop(car: QuarterCar, nominal: QuarterCar, params: Any, scheme: st
     b_road = jnp.zeros(N).at[1].set(F_road / ms).at[3].set((kt - F_road) / mu)  # u feeds zr forward
     a_nom, b_nom = nominal.flat_coefficients()
     c_y = jnp.zeros(N).at[0].set(nominal.ms).at[2].set(nominal.mu)
-    return ClosedLoop(
-        A=A,
-        b_nl=b_nl,
-        b_road=b_road,
-        F=F,
-        kns=jnp.asarray(car.kns),
-        cns=jnp.asarray(car.cns),
-        a_nom=a_nom,
-        b_nom=b_nom,
-        c_y=c_y,
-        S=S,
-        F_road=F_road,
-        semi=semi,
-    )
+    return assemble_loop(car, A, b_nl, b_road, F, a_nom, b_nom, c_y, S, F_road, semi)

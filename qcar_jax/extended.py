@@ -175,31 +175,28 @@ class Extended:
         return tuple(names)
 
     def flat_values(self) -> dict[str, float]:
-        v = {}
-        for k in self.flat_names():
-            v[k] = _get(self, k)
-        return {k: float(x) for k, x in v.items()}
+        return {k: float(_get(self, k)) for k in self.flat_names()}
 
     def with_flat(self, values: dict[str, Any]) -> Extended:
         """A copy with the named flat parameters replaced (traced values allowed; not validated)."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for vec in ("wc", "zc", "wo", "zo"):
+        for vec in _VECTORS:
             n = np.shape(fields[vec])[0]
             items = [values.get(f"{vec}{i + 1}") for i in range(n)]
             if any(x is not None for x in items):
                 old = fields[vec]
                 fields[vec] = jnp.stack([old[i] if x is None else jnp.asarray(x) for i, x in enumerate(items)])
-        for k in ("po", "kappa", "w_xi", "lam_s", "w_lo", "lam_u", "w_hi"):
-            if k in values:
-                fields[k] = values[k]
-        return jax.tree.unflatten(jax.tree.structure(self), [fields[n] for n in _LEAVES])
+        for k in set(values) & set(fields) - set(_VECTORS):
+            fields[k] = values[k]
+        leaves = [fields[f.name] for f in dataclasses.fields(self) if not f.metadata.get("static", False)]
+        return jax.tree.unflatten(jax.tree.structure(self), leaves)
 
 
-_LEAVES = ("wc", "zc", "wo", "zo", "po", "kappa", "w_xi", "lam_s", "w_lo", "lam_u", "w_hi")
+_VECTORS = ("wc", "zc", "wo", "zo")  # vector fields, named wc1, wc2, ... in the flat form
 
 
 def _get(ex: Extended, k: str) -> Any:
-    for vec in ("wc", "zc", "wo", "zo"):
+    for vec in _VECTORS:
         if k.startswith(vec) and k[len(vec) :].isdigit():
             return getattr(ex, vec)[int(k[len(vec) :]) - 1]
     return getattr(ex, k)
@@ -226,7 +223,7 @@ def filter_block(w: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def extended_loop(car: QuarterCar, nominal: QuarterCar, ex: Extended, scheme: str, m: int):
     """The :class:`~qcar_jax.closed_loop.ClosedLoop` of the extended controller."""
-    from .closed_loop import N_PLANT, add_observer, observer_loop, plant_block, true_observer_state
+    from .closed_loop import N_PLANT, add_observer, assemble_loop, plant_block, true_observer_state
     from .gains import n_disturbance_states, observer_gains
 
     r = n_disturbance_states(m)
@@ -279,4 +276,4 @@ def extended_loop(car: QuarterCar, nominal: QuarterCar, ex: Extended, scheme: st
 
     S_obs = true_observer_state(nominal, scheme, m)
     S = jnp.concatenate([S_obs, jnp.zeros((N - N_PLANT - n_obs, N_PLANT))])
-    return observer_loop(car, A, b_nl, b_road, F, a_nom, b_nom, c_y, S)
+    return assemble_loop(car, A, b_nl, b_road, F, a_nom, b_nom, c_y, S)

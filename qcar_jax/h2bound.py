@@ -44,14 +44,22 @@ from .costs import _wk_state_space, cascade_sections
 from .model import QuarterCar, check_range
 from .riccati import care, lyapunov
 
-__all__ = ["augmented_plant", "stationary_rms", "optimal_gain", "front", "iso_road_intensity"]
+__all__ = [
+    "augmented_plant",
+    "stationary_rms",
+    "optimal_gain",
+    "front",
+    "at_tyre_ratio",
+    "road_band_filter",
+    "iso_road_intensity",
+]
 
 
 def iso_road_intensity(road_class: str = "C", speed: float = 20.0) -> float:
     """Two-sided intensity of the road velocity [m^2/s] of an ISO 8608 class at ``speed`` (waviness 2)."""
-    from .roads import ISO8608_CLASSES
+    from .baselines import KalmanNoise
 
-    return 2 * math.pi**2 * ISO8608_CLASSES[road_class.upper()] * 0.1**2 * float(speed)
+    return float(KalmanNoise.iso8608(road_class, speed).w_road)
 
 
 def road_band_filter(f_lo: float, f_hi: float, order: int = 8):
@@ -165,23 +173,16 @@ def front(
     ``q_tyre`` defaults to 25 values from 1 to 300, log spaced."""
     q_tyre = np.geomspace(1.0, 300.0, 25) if q_tyre is None else q_tyre
     passive = stationary_rms(car, None, w_road, band)
-    rows = []
-    for rf in r_force:
-        for qt in q_tyre:
-            s = stationary_rms(car, optimal_gain(car, float(qt), float(rf), q_travel, band), w_road, band)
-            row = {"q_tyre": float(qt), "r_force": float(rf), **s}
-            for k in ("aw", "acc", "tyre", "travel"):
-                row[f"{k}_ratio"] = s[k] / passive[k]
-            rows.append(row)
-    return rows
+    return [_point(car, float(qt), float(rf), q_travel, w_road, band, passive) for rf in r_force for qt in q_tyre]
 
 
-def best_comfort(rows: list[dict[str, float]], tyre_ratio_max: float = 1.0, u_rms_max: float = math.inf) -> dict:
-    """The point of ``rows`` with the lowest ``aw_ratio`` among those within the tyre and force limits."""
-    ok = [r for r in rows if r["tyre_ratio"] <= tyre_ratio_max and r["u"] <= u_rms_max]
-    if not ok:
-        raise ValueError("best_comfort: no point of the front meets the limits")
-    return min(ok, key=lambda r: r["aw_ratio"])
+def _point(car, q_tyre, r_force, q_travel, w_road, band, passive) -> dict[str, float]:
+    """The optimal design at one weight set: its RMS values and ratios to ``passive``."""
+    s = stationary_rms(car, optimal_gain(car, q_tyre, r_force, q_travel, band), w_road, band)
+    row = {"q_tyre": q_tyre, "r_force": float(r_force), **s}
+    for k in ("aw", "acc", "tyre", "travel"):
+        row[f"{k}_ratio"] = s[k] / passive[k]
+    return row
 
 
 def at_tyre_ratio(
@@ -197,21 +198,20 @@ def at_tyre_ratio(
     passive = stationary_rms(car, None, w_road, band)
 
     def point(qt: float) -> dict[str, float]:
-        s = stationary_rms(car, optimal_gain(car, qt, r_force, q_travel, band), w_road, band)
-        row = {"q_tyre": qt, "r_force": float(r_force), **s}
-        for k in ("aw", "acc", "tyre", "travel"):
-            row[f"{k}_ratio"] = s[k] / passive[k]
-        return row
+        return _point(car, qt, r_force, q_travel, w_road, band, passive)
 
     lo, hi = math.log(1e-3), math.log(1e5)  # tyre ratio decreases with q_tyre
-    if point(math.exp(hi))["tyre_ratio"] > tyre_ratio:
+    best = point(math.exp(hi))  # the point at hi always meets the ratio
+    if best["tyre_ratio"] > tyre_ratio:
         raise ValueError(f"at_tyre_ratio: tyre_ratio = {tyre_ratio:g} is below what any q_tyre reaches")
-    if point(math.exp(lo))["tyre_ratio"] <= tyre_ratio:
-        return point(math.exp(lo))
+    first = point(math.exp(lo))
+    if first["tyre_ratio"] <= tyre_ratio:
+        return first
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
-        if point(math.exp(mid))["tyre_ratio"] > tyre_ratio:
+        p = point(math.exp(mid))
+        if p["tyre_ratio"] > tyre_ratio:
             lo = mid
         else:
-            hi = mid
-    return point(math.exp(hi))
+            hi, best = mid, p
+    return best

@@ -224,7 +224,7 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
     if not isinstance(files_t, dict):
         raise ValueError('designs.files: a table of name = "path/to/best_poles.json" (written by qcar-jax tune)')
     for name, path in files_t.items():
-        designs.append(_file_design(f"designs.files.{name}", name, path, base_dir, m))
+        designs.append(_file_design(f"designs.files.{name}", name, path, base_dir, nominal, m))
     return SweepConfig(
         car=car,
         nominal=nominal,
@@ -271,7 +271,7 @@ def _design_poles(where: str, spec: Any, scheme: str, tuned: dict) -> dict[str, 
     raise ValueError(f'{where} = {spec!r}: allowed "paper", "tuned", "tuned:robust" or a table of the five poles')
 
 
-def _file_design(where: str, name: str, path: Any, base_dir: Path, m: int) -> Design:
+def _file_design(where: str, name: str, path: Any, base_dir: Path, nominal: QuarterCar, m: int) -> Design:
     """A design from a tuning run's ``best_poles.json`` (its ``design`` entry) or a bare design table."""
     from .params import design_from_json
     from .simulate import check_params
@@ -287,7 +287,7 @@ def _file_design(where: str, name: str, path: Any, base_dir: Path, m: int) -> De
         raise ValueError(f"{where}: {path!r} is not JSON ({e})") from None
     scheme, params = design_from_json(data.get("design", data), where)
     try:
-        check_params(scheme, params, QuarterCar.paper(), m)
+        check_params(scheme, params, nominal, m)  # e.g. LQR solvable for the car the controller assumes
     except ValueError as e:
         raise ValueError(f"{where}: {e}") from None
     if isinstance(params, Poles):

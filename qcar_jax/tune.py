@@ -469,11 +469,11 @@ class Params:
         b = {k: (lo, hi) for k, lo, hi in cfg.bounds}
         linear = tuple(k in linear_names() for k in names)
 
-        def tr(k: str, x: float, lin: bool) -> float:
+        def tr(x: float, lin: bool) -> float:  # bounds live in theta's scale: linear or log
             return x if lin else math.log(x)
 
-        lo = tuple(tr(k, b[k][0], lin) if k in b else -math.inf for k, lin in zip(names, linear, strict=True))
-        hi = tuple(tr(k, b[k][1], lin) if k in b else math.inf for k, lin in zip(names, linear, strict=True))
+        lo = tuple(tr(b[k][0], lin) if k in b else -math.inf for k, lin in zip(names, linear, strict=True))
+        hi = tuple(tr(b[k][1], lin) if k in b else math.inf for k, lin in zip(names, linear, strict=True))
         return cls(names, lo, hi, tuple(k in cfg.free for k in names), tuple(init[k] for k in names), linear, cfg.poles)
 
     def theta0(self) -> np.ndarray:
@@ -506,11 +506,6 @@ class Params:
 
     def mask(self) -> np.ndarray:
         return np.asarray(self.free, dtype=float)
-
-
-def poles_dict(p: Any) -> dict[str, float]:
-    """``{name: value}`` of any controller's parameters (:func:`qcar_jax.params.flat_values`)."""
-    return flat_values(p)
 
 
 # ---------------------------------------------------------------------------
@@ -769,7 +764,7 @@ def run_tune(
         t0 = time.perf_counter()
         batch, passive = tuner.batch(step)
         loss, outb, g = tuner.value_and_grad(theta, batch, passive)
-        row = {"step": step, **_summaries(outb), **poles_dict(tuner.params.poles(theta))}
+        row = {"step": step, **_summaries(outb), **flat_values(tuner.params.poles(theta))}
         row["step_scale"] = st["step_scale"]
         theta, opt_state, st["step_scale"], reason, row["grad_norm"] = tuner.guarded_step(
             theta, opt_state, st["step_scale"], loss, outb, g, lambda th, b=batch, p=passive: tuner.value(th, b, p)
@@ -812,8 +807,8 @@ def run_tune(
     best = tuner.params.poles(st["best_theta"])
     result = {
         "scheme": cfg.scheme,
-        "initial_poles": poles_dict(cfg.poles),
-        "best_poles": poles_dict(best),
+        "initial_poles": flat_values(cfg.poles),
+        "best_poles": flat_values(best),
         "best_step": st["best_step"],
         "best_val_loss": st["best_val"],
         "initial_val_loss": init_val,
@@ -825,7 +820,7 @@ def run_tune(
         out / "best_poles.json",
         {
             "scheme": cfg.scheme,
-            "poles": poles_dict(best),
+            "poles": flat_values(best),
             "design": design_to_json(cfg.scheme, best),
             "val_loss": st["best_val"],
             "step": st["best_step"],

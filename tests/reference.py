@@ -614,6 +614,59 @@ def _validate(car, nominal, poles, scheme, T, t_eval, m):
     return plant, nom, poles, T, t_eval
 
 
+def integrate_segments(bounds, t_eval, M_aug, kns, cns, jac, jump, segment_road, rtol, atol, events=None):
+    """Radau from Y(0) = 0 over the road's smooth segments ``bounds``.
+
+    Y' = M_aug @ [Y, F_nl, zr, zr', zr''] with F_nl = kns d^3 + cns v |v| (d, v from Y[0..3]);
+    ``segment_road(ta, tb)`` gives t -> (zr, zr', zr'') on one segment; at each bound Y jumps
+    by -jump @ (change of (zr, zr')) so that the original state is continuous. ``events``: a
+    terminal divergence event (status 1 raises). Returns ``(ys, rs, (nfev, njev, nlu))``, rs the
+    (zr, zr') at t_eval that map Y back to X.
+    """
+    N = M_aug.shape[0]
+    buf = np.empty(N + 4)  # scratch [Y, F_nl, zr, zr', zr'']
+    ys = np.empty((N, t_eval.size))
+    rs = np.empty((2, t_eval.size))
+    # X(0) = 0; at later bounds X is continuous (Y jumps only if zr' does).
+    Y = np.zeros(N)
+    r_prev = np.zeros(2)
+    nfev = njev = nlu = 0
+    for i, (ta, tb) in enumerate(itertools.pairwise(bounds)):
+        rd = segment_road(ta, tb)
+
+        def fun(t, y, rd=rd):
+            # Y' = [M | g | H] @ [Y, F_nl, zr, zr', zr''], one matrix product.
+            x1, x2, x3, x4 = y[:4].tolist()
+            d, v = x1 - x3, x2 - x4
+            buf[:N] = y
+            buf[N] = kns * d * d * d + cns * v * abs(v)
+            buf[N + 1 :] = rd(t)
+            return M_aug @ buf
+
+        r_a = np.array(rd(ta)[:2], dtype=float)  # right limits at ta
+        Y = Y - jump @ (r_a - r_prev)
+        last = i == len(bounds) - 2
+        sel = (t_eval >= ta) & ((t_eval <= tb) if last else (t_eval < tb))
+        te = t_eval[sel]
+        if te.size == 0 or te[-1] != tb:
+            te = np.append(te, tb)  # the state at tb starts the next segment
+        sol = solve_ivp(fun, (ta, tb), Y, method=_Radau, t_eval=te, rtol=rtol, atol=atol, jac=jac, events=events)
+        if sol.status == 1:
+            raise RuntimeError(
+                f"closed loop diverged: |state| > {_DIVERGED:.0e} x its "
+                f"characteristic size at t = {sol.t_events[0][0]:.6g} s"
+            )
+        if sol.status != 0:
+            raise RuntimeError(f"Radau failed on [{ta}, {tb}]: {sol.message}")
+        nfev, njev, nlu = nfev + sol.nfev, njev + sol.njev, nlu + sol.nlu
+        k = int(sel.sum())
+        ys[:, sel] = sol.y[:, :k]
+        rs[:, sel] = np.array([rd(t)[:2] for t in te[:k]], dtype=float).reshape(k, 2).T
+        Y = sol.y[:, -1]
+        r_prev = np.array(rd(tb)[:2], dtype=float)  # left limits at tb
+    return ys, rs, (nfev, njev, nlu)
+
+
 def reference_simulate(
     car: Mapping[str, float],
     poles: Mapping[str, float],
@@ -695,10 +748,8 @@ def reference_simulate(
 
     diverged.terminal = True
 
-    N = 4 + n
     M, g_col = sysm.M, sysm.g[:, None]
-    M_aug = np.hstack([M, g_col, sysm.H])  # (N, N + 4)
-    buf = np.empty(N + 4)  # scratch [Y, F_nl, zr, zr', zr''] for fun
+    M_aug = np.hstack([M, g_col, sysm.H])  # (N, N + 4), N = 4 + n
     kns, cns = plant["kns"], plant["cns"]
 
     def jac(t, y):
@@ -721,46 +772,10 @@ def reference_simulate(
         fn = _paper_road_scalar if road_fn is paper_road else road_fn
         return lambda t: fn(min(max(t, lo), hi))
 
-    ys = np.empty((N, t_eval.size))
-    rs = np.empty((2, t_eval.size))  # (zr, zr') at t_eval, to map Y back to X
-    # X(0) = 0; at later bounds X is continuous (Y jumps only if zr' does).
-    Y = np.zeros(N)
-    r_prev = np.zeros(2)
-    nfev = njev = nlu = 0
     start = time.perf_counter()
-    for i, (ta, tb) in enumerate(itertools.pairwise(bounds)):
-        rd = segment_road(ta, tb)
-
-        def fun(t, y, rd=rd):
-            # Y' = [M | g | H] @ [Y, F_nl, zr, zr', zr''], one matrix product.
-            x1, x2, x3, x4 = y[:4].tolist()
-            d, v = x1 - x3, x2 - x4
-            buf[:N] = y
-            buf[N] = kns * d * d * d + cns * v * abs(v)
-            buf[N + 1 :] = rd(t)
-            return M_aug @ buf
-
-        r_a = np.array(rd(ta)[:2], dtype=float)  # right limits at ta
-        Y = Y - sysm.TinvQ @ (r_a - r_prev)
-        last = i == bounds.size - 2
-        sel = (t_eval >= ta) & ((t_eval <= tb) if last else (t_eval < tb))
-        te = t_eval[sel]
-        if te.size == 0 or te[-1] != tb:
-            te = np.append(te, tb)  # the state at tb starts the next segment
-        sol = solve_ivp(fun, (ta, tb), Y, method=_Radau, t_eval=te, rtol=rtol, atol=atol, jac=jac, events=diverged)
-        if sol.status == 1:
-            raise RuntimeError(
-                f"closed loop diverged: |state| > {_DIVERGED:.0e} x its "
-                f"characteristic size at t = {sol.t_events[0][0]:.6g} s"
-            )
-        if sol.status != 0:
-            raise RuntimeError(f"Radau failed on [{ta}, {tb}]: {sol.message}")
-        nfev, njev, nlu = nfev + sol.nfev, njev + sol.njev, nlu + sol.nlu
-        k = int(sel.sum())
-        ys[:, sel] = sol.y[:, :k]
-        rs[:, sel] = np.array([rd(t)[:2] for t in te[:k]], dtype=float).reshape(k, 2).T
-        Y = sol.y[:, -1]
-        r_prev = np.array(rd(tb)[:2], dtype=float)  # left limits at tb
+    ys, rs, (nfev, njev, nlu) = integrate_segments(
+        bounds, t_eval, M_aug, kns, cns, jac, sysm.TinvQ, segment_road, rtol, atol, events=diverged
+    )
     wall = time.perf_counter() - start
 
     X = sysm.T @ ys + sysm.Q @ rs

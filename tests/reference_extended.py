@@ -49,7 +49,6 @@ linear loop against the separation structure) and :func:`linear_sine_exact`
 
 from __future__ import annotations
 
-import itertools
 import math
 import sys
 import time
@@ -60,12 +59,11 @@ from pathlib import Path
 
 import numpy as np
 from numpy.polynomial import polynomial as npoly
-from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 from scipy.optimize import linear_sum_assignment
 
 sys.path.insert(0, str(Path(__file__).parent))
-from reference import PAPER_KNOTS, _Radau, paper_road  # noqa: E402
+from reference import PAPER_KNOTS, integrate_segments, paper_road  # noqa: E402
 
 __all__ = [
     "PAPER_KNOTS",
@@ -440,14 +438,12 @@ def reference_extended(
     z0 = max(float(np.max(np.abs(zr_s))), 1e-6)
     z1 = max(float(np.max(np.abs(zrd_s))), 1e-6)
     sysm = build_system(plant_d, nominal, params, scheme, z0)
-    N = sysm.M.shape[0]
     size = sysm.size.copy()
     size[:4] = [z0, z1, z0, z1]
     atol = atol_scale * size
     kns, cns = plant_d["kns"], plant_d["cns"]
     M, gcol = sysm.M, sysm.g[:, None]
     Maug = np.hstack([M, gcol, sysm.H])
-    buf = np.empty(N + 4)
 
     def jac(t, y):
         d, v = y[0] - y[2], y[1] - y[3]
@@ -456,41 +452,15 @@ def reference_extended(
         J[:, :4] += gcol * np.array([dk, dc, -dk, -dc])
         return J
 
-    ys = np.empty((N, t_eval.size))
-    rs = np.empty((2, t_eval.size))
-    Y = np.zeros(N)
-    r_prev = np.zeros(2)
-    nfev = njev = nlu = 0
-    start = time.perf_counter()
-    for i, (ta, tb) in enumerate(itertools.pairwise(bounds)):
+    def segment_road(ta, tb):
+        # clamp t into the open segment: zr'' may jump at the bounds
         lo, hi = float(np.nextafter(ta, np.inf)), float(np.nextafter(tb, -np.inf))
+        return lambda t: road(min(max(t, lo), hi))
 
-        def rd(t, lo=lo, hi=hi):
-            return road(min(max(t, lo), hi))
-
-        def fun(t, y, rd=rd):
-            d, v = y[0] - y[2], y[1] - y[3]
-            buf[:N] = y
-            buf[N] = kns * d * d * d + cns * v * abs(v)
-            buf[N + 1 :] = rd(t)
-            return Maug @ buf
-
-        r_a = np.array(rd(ta)[:2], dtype=float)
-        Y = Y - sysm.TinvQ @ (r_a - r_prev)  # X continuous; X(0) = 0
-        last = i == bounds.size - 2
-        sel = (t_eval >= ta) & ((t_eval <= tb) if last else (t_eval < tb))
-        te = t_eval[sel]
-        if te.size == 0 or te[-1] != tb:
-            te = np.append(te, tb)
-        sol = solve_ivp(fun, (ta, tb), Y, method=_Radau, t_eval=te, rtol=rtol, atol=atol, jac=jac)
-        if sol.status != 0:
-            raise RuntimeError(f"Radau failed on [{ta}, {tb}]: {sol.message}")
-        nfev, njev, nlu = nfev + sol.nfev, njev + sol.njev, nlu + sol.nlu
-        k = int(sel.sum())
-        ys[:, sel] = sol.y[:, :k]
-        rs[:, sel] = np.array([rd(t)[:2] for t in te[:k]], dtype=float).reshape(k, 2).T
-        Y = sol.y[:, -1]
-        r_prev = np.array(rd(tb)[:2], dtype=float)
+    start = time.perf_counter()
+    ys, rs, (nfev, njev, nlu) = integrate_segments(
+        bounds, t_eval, Maug, kns, cns, jac, sysm.TinvQ, segment_road, rtol, atol
+    )
     out = _outputs(sysm, plant_d, ys, rs, t_eval)
     out.update(nfev=nfev, njev=njev, nlu=nlu, wall_s=time.perf_counter() - start)
     return out
