@@ -21,7 +21,8 @@ REPO = Path(__file__).resolve().parents[1]
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_arguments(ap)
-    ap.set_defaults(out=str(REPO / "docs" / "benchmarks.md"))
+    # This script's job is to rewrite its own report (still refused for a file that is not one).
+    ap.set_defaults(out=str(REPO / "docs" / "benchmarks.md"), overwrite=True)
     args = ap.parse_args()
     args.full = True  # this script is the full version; `qcar-jax bench` is the quick one
     try:

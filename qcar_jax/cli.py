@@ -19,7 +19,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config) if args.config else parse_config(PAPER_CONFIG)
     print(f"Reproducing the chapter's simulation (section 5) into {args.out}/")
-    run_config(cfg, args.out)
+    run_config(cfg, args.out, verb="reproduce", overwrite=args.overwrite)
     print(f"Wrote figures fig03-fig16, summary.md and trajectories to {args.out}/")
     print((Path(args.out) / "summary.md").read_text())
     return 0
@@ -31,7 +31,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)
     print(f"Simulating {args.config} into {args.out}/")
-    run_config(cfg, args.out)
+    run_config(cfg, args.out, verb="simulate", overwrite=args.overwrite)
     print((Path(args.out) / "summary.md").read_text())
     return 0
 
@@ -59,7 +59,7 @@ def _tune(args: argparse.Namespace) -> int:
     print(
         f"{action} {cfg.scheme} poles from {args.config} into {args.out}/ ({cfg.steps} steps, batch {cfg.batch_size})"
     )
-    r = run_tune(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    r = run_tune(cfg, args.out, resume=args.resume, overwrite=args.overwrite, progress=not args.quiet)
     print((Path(args.out) / "summary.md").read_text())
     rej = r["rejected"]
     print(
@@ -80,18 +80,35 @@ def _sweep(args: argparse.Namespace) -> int:
         jax.distributed.initialize(**kw)  # no arguments: detected from Slurm, Open MPI or a TPU pod
     from .sweep import load_sweep_config, run_sweep
 
-    cfg = load_sweep_config(args.config)
+    cfg = load_sweep_config(args.config, _overrides(args.set))
     runs = len(cfg.designs) * len(cfg.roads)
     print(f"Sweep {args.config}: {cfg.n} scenarios x {runs} design/road runs into {args.out}/")
-    run_sweep(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    run_sweep(cfg, args.out, resume=args.resume, overwrite=args.overwrite, progress=not args.quiet)
     print((Path(args.out) / "summary.md").read_text())
     return 0
 
 
+BENCH_EXTRAS = ("scipy", "control", "diffrax", "cma")  # the `bench` extra of pyproject.toml
+
+
 def _bench(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    missing = [m for m in BENCH_EXTRAS if importlib.util.find_spec(m) is None]
+    if missing and not args.from_json:
+        raise ValueError(
+            f"bench: needs {', '.join(missing)} (the bench extra): pip install 'qcar_jax[bench]' "
+            '(from a clone: pip install -e ".[bench]")'
+        )
     from .bench.harness import bench
 
     return bench(args)
+
+
+OVERWRITE_HELP = (
+    "replace --out if it is an earlier `qcar-jax {verb}` output directory holding only its own files "
+    "(anything else at --out is never deleted: an error instead)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -100,15 +117,19 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reproduce", help="reproduce the chapter's Figs. 3-16 and a summary table")
     r.add_argument("--out", default="results/paper", help="output directory (default: results/paper)")
     r.add_argument("--config", default=None, help="TOML config (default: the built-in paper case)")
+    r.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP.format(verb="reproduce"))
     r.set_defaults(func=_reproduce)
     s = sub.add_parser("simulate", help="simulate a configured case, write trajectories and figures")
     s.add_argument("--config", required=True, help="TOML config, e.g. configs/paper.toml")
-    s.add_argument("--out", required=True, help="output directory")
+    s.add_argument("--out", required=True, help="output directory (must not exist yet, or be empty)")
+    s.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP.format(verb="simulate"))
     s.set_defaults(func=_simulate)
     t = sub.add_parser("tune", help="tune the poles by gradient descent over batches of scenarios")
     t.add_argument("--config", required=True, help="TOML tuning config, e.g. configs/tune.toml")
     t.add_argument("--out", required=True, help="run directory (history, checkpoints, plots, best poles)")
-    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t_mode = t.add_mutually_exclusive_group()
+    t_mode.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t_mode.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP.format(verb="tune"))
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.add_argument(
         "--set",
@@ -120,8 +141,16 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("sweep", help="robustness sweep / Monte Carlo study over plants and roads")
     w.add_argument("--config", required=True, help="TOML sweep config, e.g. configs/mc_sprung_mass.toml")
     w.add_argument("--out", required=True, help="run directory (chunks, summary, figures)")
-    w.add_argument("--resume", action="store_true", help="skip the chunks already in --out")
+    w_mode = w.add_mutually_exclusive_group()
+    w_mode.add_argument("--resume", action="store_true", help="skip the chunks already in --out")
+    w_mode.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP.format(verb="sweep"))
     w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.add_argument(
+        "--set",
+        action="append",
+        metavar="TABLE.KEY=VALUE",
+        help="override a config value (TOML syntax), e.g. --set sweep.n=100 (repeatable)",
+    )
     w.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first (multi-host)")
     w.add_argument("--coordinator", default=None, help="with --distributed: host:port of process 0")
     w.add_argument("--num-processes", type=int, default=None, help="with --coordinator: number of processes")

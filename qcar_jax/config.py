@@ -47,8 +47,8 @@ _ROAD_KEYS = {
     "paper": ({"kind"}, {"scale"}),
     "sine": ({"kind", "amplitude", "frequency"}, {"phase"}),
     "bump": ({"kind", "height", "start", "length"}, set()),
-    "iso8608": ({"kind", "road_class", "speed", "seed"}, {"dt", "waviness", "n_min", "n_max", "fade_in"}),
-    "samples": ({"kind", "file"}, set()),
+    "iso8608": ({"kind", "road_class", "speed", "seed"}, {"dt", "waviness", "n_min", "n_max", "fade_in", "interp"}),
+    "samples": ({"kind", "file"}, {"interp"}),
 }
 _SIM_REQUIRED = {"schemes", "T"}
 _SIM_OPTIONAL = {"save_dt", "dt", "m"}
@@ -284,6 +284,19 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"config: {path}: not valid TOML ({e})") from None
 
 
+def apply_overrides(data: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, Any]:
+    """Set ``{"table.key": value}`` overrides (``--set``) in a parsed TOML dictionary, in place."""
+    for dotted, value in (overrides or {}).items():
+        *heads, last = dotted.split(".")
+        t = data
+        for i, h in enumerate(heads):
+            t = t.setdefault(h, {})
+            if not isinstance(t, dict):
+                raise ValueError(f"--set {dotted}: {'.'.join(heads[: i + 1])} is a value, not a table")
+        t[last] = value
+    return data
+
+
 def load_config(path: str | Path) -> RunConfig:
     """Read and validate a TOML configuration file."""
     return parse_config(read_toml(path), base_dir=Path(path).parent)
@@ -313,7 +326,7 @@ def build_road(spec: dict[str, Any], T: float, base_dir: Path | str = ".") -> An
         arr = np.loadtxt(file, delimiter=",", comments="#", ndmin=2)
         if arr.shape[1] != 2:
             raise ValueError(f"road.file: {file} must have two columns t [s], zr [m]")
-        return roads_mod.from_samples(arr[:, 0], arr[:, 1])
+        return roads_mod.from_samples(arr[:, 0], arr[:, 1], interp=params.get("interp"))
     raise ValueError(f"road.kind = {kind!r}: allowed one of " + ", ".join(_ROAD_KEYS))
 
 

@@ -29,11 +29,11 @@ from .stability import closed_loop_abscissa
 __all__ = ["passive_costs", "batch_objective", "batch_rollouts"]
 
 
-def _road(zr: jax.Array, dt: float, interp: str = "linear") -> SampledRoad:
+def _road(zr: jax.Array, dt: float, interp: str = "bspline") -> SampledRoad:
     return SampledRoad(t=jnp.arange(zr.shape[-1]) * dt, zr=zr, spacing=dt, start=0.0, interp=interp)
 
 
-def _rollout(car, nominal, poles, zr, *, scheme, dt, m, digital=None, index=None, interp="linear"):
+def _rollout(car, nominal, poles, zr, *, scheme, dt, m, digital=None, index=None, interp="bspline"):
     road = _road(zr, dt, interp)
     if digital is None:
         return _simulate(car, nominal, poles, road, scheme=scheme, n_save=zr.shape[-1] - 1, n_sub=1, h=dt, m=m)

@@ -84,10 +84,12 @@ class SampledRoad:
     For measured or generated profiles. ``t`` must be strictly increasing and
     finite; ``duration`` is ``t[-1]``.
 
-    ``interp = "linear"`` (default): zr'' = 0 between samples and an impulse at
+    ``interp`` (default: ``"bspline"`` when the samples are uniformly spaced,
+    else ``"linear"``; the chosen one is stored in the field).
+    ``interp = "linear"``: zr'' = 0 between samples and an impulse at
     each; the simulator is exact for such a road when the samples fall on its
     step grid (as :func:`iso8608` arranges). ``interp = "bspline"`` (uniform
-    samples only): the uniform cubic B-spline with the samples as control points,
+    samples only; the default for them): the uniform cubic B-spline with the samples as control points,
     C2 (zr'' continuous, piecewise linear), exact for the simulator's cubic road
     polynomials when the samples fall on its grid. It smooths the samples
     slightly (gain (sinc(f h))^4 / (1 - (2/3) sin^2(pi f h)): -0.2 % at 0.03 /
@@ -106,11 +108,12 @@ class SampledRoad:
     # concrete t): evaluation is then an index computation, not a search.
     spacing: float | None = dataclasses.field(default=None, metadata=dict(static=True))
     start: float | None = dataclasses.field(default=None, metadata=dict(static=True))  # t[0] [s]
-    interp: str = dataclasses.field(default="linear", metadata=dict(static=True))  # "linear" | "bspline"
+    # "linear" | "bspline"; None: "bspline" for uniform samples (spacing known), else "linear"
+    interp: str | None = dataclasses.field(default=None, metadata=dict(static=True))
 
     def __post_init__(self) -> None:
         as_leaves(self)
-        if self.interp not in INTERPOLATIONS:
+        if self.interp is not None and self.interp not in INTERPOLATIONS:
             raise ValueError(f"road interp = {self.interp!r}; allowed: one of {', '.join(INTERPOLATIONS)}")
         t, z = _concrete(self.t), _concrete(self.zr)
         if t is not None:
@@ -130,6 +133,8 @@ class SampledRoad:
                 raise ValueError("road zr: heights must be finite")
             if t is not None and z.shape != t.shape:
                 raise ValueError(f"road zr: shape {z.shape} must equal the shape of t {t.shape}")
+        if self.interp is None:
+            object.__setattr__(self, "interp", "bspline" if self.spacing is not None else "linear")
         if self.interp == "bspline" and t is not None and self.spacing is None:
             raise ValueError('road interp = "bspline": needs uniformly spaced samples t')
 
@@ -279,9 +284,10 @@ def paper(scale: float = 1.0) -> PaperRoad:
     return PaperRoad(scale=scale)
 
 
-def from_samples(t: Any, zr: Any) -> SampledRoad:
-    """Piecewise-linear road through the samples (measured or generated)."""
-    return SampledRoad(t=t, zr=zr)
+def from_samples(t: Any, zr: Any, interp: str | None = None) -> SampledRoad:
+    """A road through the samples (measured or generated): a smooth cubic B-spline when
+    they are uniformly spaced, else piecewise linear (``interp`` chooses; see :class:`SampledRoad`)."""
+    return SampledRoad(t=t, zr=zr, interp=interp)
 
 
 def sine(amplitude: float, frequency: float, phase: float = 0.0) -> SineRoad:
@@ -306,7 +312,7 @@ def iso8608(
     n_max: float = 2.83,
     fade_in: float = 0.5,
     gd_n0: float | None = None,
-    interp: str = "linear",
+    interp: str = "bspline",
 ) -> SampledRoad:
     """Random road of ISO 8608 class A-H, driven at ``speed`` [m/s] for ``duration`` [s].
 
@@ -318,8 +324,9 @@ def iso8608(
     (``speed * dt`` metres): a :class:`SampledRoad` whose samples fall on the
     simulator's default step grid. The first ``fade_in`` seconds are faded in
     with a sin^2 ramp so the car starts at rest on a level road. ``interp``:
-    how the samples are joined (``"bspline"`` for a smooth road, see
-    :class:`SampledRoad`).
+    how the samples are joined (default ``"bspline"``, a smooth road whose 1-ms
+    costs are unbiased; ``"linear"`` joins them by straight lines, which biases
+    the costs of fast designs low, see :class:`SampledRoad`).
     """
     if not isinstance(road_class, str) or road_class.upper() not in ISO8608_CLASSES:
         raise ValueError(f"road_class = {road_class!r}; allowed: one of A, B, C, D, E, F, G, H")

@@ -10,7 +10,7 @@ from typing import Any
 import jax
 
 from .config import RunConfig
-from .io import atomic_dir, provenance, save_trajectory, write_json, write_text
+from .io import atomic_dir, check_out, provenance, save_trajectory, write_json, write_text
 from .plotting import scheme_figures, summary_markdown, summary_rows
 from .simulate import simulate
 
@@ -19,8 +19,14 @@ __all__ = ["run_config"]
 STARTUP = 0.05  # [s] excluded from the summary (the observer's initial transient)
 
 
-def run_config(cfg: RunConfig, out: str | Path, *, log: Any = print) -> dict[str, Any]:
+def run_config(
+    cfg: RunConfig, out: str | Path, *, log: Any = print, verb: str = "simulate", overwrite: bool = False
+) -> dict[str, Any]:
     """Simulate every scheme of ``cfg`` (plus the passive car), write ``out`` atomically.
+
+    ``out`` must not exist, or be an empty directory, or (with ``overwrite``) an
+    earlier output directory of ``verb`` holding only the files it wrote; anything
+    else is a ``ValueError`` raised before simulating, and nothing is touched.
 
     ``out`` receives ``<scheme>.npz`` / ``<scheme>.csv`` trajectories, the
     chapter-style figures for each active scheme (active vs passive),
@@ -28,6 +34,7 @@ def run_config(cfg: RunConfig, out: str | Path, *, log: Any = print) -> dict[str
     t = 0.05 s) and ``provenance.json`` (config, versions, timings).
     Returns the trajectories by scheme.
     """
+    check_out(out, verb, overwrite=overwrite)  # fail before simulating
     road = cfg.road()
     schemes = list(cfg.schemes)
     if "passive" not in schemes:
@@ -56,7 +63,7 @@ def run_config(cfg: RunConfig, out: str | Path, *, log: Any = print) -> dict[str
         )
         results[scheme] = tr
 
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, verb, overwrite=overwrite) as tmp:
         for scheme, tr in results.items():
             save_trajectory(tr, tmp, scheme)
         first = {"model": 3, "lumped": 10}

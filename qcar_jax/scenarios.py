@@ -236,7 +236,7 @@ class Batch:
     dt: float = dataclasses.field(metadata=dict(static=True))
     labels: tuple[str, ...] = dataclasses.field(metadata=dict(static=True))
     # how the road samples are joined (qcar_jax.roads.SampledRoad.interp)
-    road_interp: str = dataclasses.field(default="linear", metadata=dict(static=True))
+    road_interp: str = dataclasses.field(default="bspline", metadata=dict(static=True))
 
     def __len__(self) -> int:
         return int(self.zr.shape[0])
@@ -268,7 +268,13 @@ def _road_samples(opt: RoadOption, key: jax.Array, T: float, dt: float, n_t: int
 
 
 def draw(
-    spec: ScenarioSpec, car: QuarterCar, key: jax.Array, n: int, T: float, dt: float = 1e-3, road_interp: str = "linear"
+    spec: ScenarioSpec,
+    car: QuarterCar,
+    key: jax.Array,
+    n: int,
+    T: float,
+    dt: float = 1e-3,
+    road_interp: str = "bspline",
 ) -> Batch:
     """``n`` scenarios of ``spec`` around the plant ``car``, horizon ``T``, road samples every ``dt``
     (joined as ``road_interp``: "linear" or "bspline", see :class:`~qcar_jax.roads.SampledRoad`)."""

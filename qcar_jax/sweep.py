@@ -29,8 +29,6 @@ import dataclasses
 import functools
 import json
 import math
-import os
-import tempfile
 import time
 from functools import partial
 from pathlib import Path
@@ -41,11 +39,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .config import _check_keys, _number, parse_cars, parse_poles, read_toml
+from .config import _check_keys, _number, apply_overrides, parse_cars, parse_poles, read_toml
 from .costs import COST_NAMES, all_costs
-from .io import open_run_dir, write_json, write_text
+from .io import open_run_dir, seal_run_dir, write_json, write_npz, write_text
 from .model import Poles, QuarterCar
-from .roads import ISO8608_CLASSES, SampledRoad, iso8608, paper
+from .roads import INTERPOLATIONS, ISO8608_CLASSES, SampledRoad, iso8608, paper
 from .scenarios import CAR_FIELDS, Distribution
 from .simulate import _simulate
 from .stability import closed_loop_abscissa
@@ -53,7 +51,20 @@ from .stability import closed_loop_abscissa
 __all__ = ["SweepConfig", "parse_sweep_config", "load_sweep_config", "run_sweep", "load_results", "POLE_NAMES"]
 
 POLE_NAMES = tuple(f.name for f in dataclasses.fields(Poles))
-_SWEEP_KEYS = {"kind", "n", "seed", "chunk_size", "T", "dt", "m", "flat_mass", "t_start", "rattle_space", "force_limit"}
+_SWEEP_KEYS = {
+    "kind",
+    "n",
+    "seed",
+    "chunk_size",
+    "T",
+    "dt",
+    "m",
+    "flat_mass",
+    "t_start",
+    "rattle_space",
+    "force_limit",
+    "road_interp",
+}
 RECORDED = tuple(COST_NAMES) + ("stable", "alpha", "over_force", "over_rattle", "lifts_off")
 
 
@@ -100,6 +111,7 @@ class SweepConfig:
     t_start: float
     rattle_space: float
     force_limit: float
+    road_interp: str  # how road samples are joined (qcar_jax.roads.SampledRoad.interp)
     perturb: tuple[
         tuple[str, Distribution], ...
     ]  # montecarlo: ("car.ms", dist), ("nominal.kt", ...), ("poles.wo", ...)
@@ -109,11 +121,25 @@ class SweepConfig:
     raw: dict[str, Any]
 
 
-def _tuned_poles(base_dir: Path, path: str | None) -> dict[str, dict[str, float]]:
-    p = (base_dir / path) if path else None
-    if p is None or not p.is_file():
-        return {}
-    return json.loads(p.read_text())
+def _tuned_poles(base_dir: Path, path: Any) -> dict[str, dict[str, float]] | str:
+    """The tuned-poles file's entries, or why there are none (a message naming the key)."""
+    if path is None:
+        return "designs.tuned_file is not set (a JSON file written by experiments/tune_poles.py)"
+    if not isinstance(path, str) or not path:
+        raise ValueError(f"designs.tuned_file = {path!r}: must be a path (string), relative to the config's folder")
+    p = base_dir / path
+    if not p.is_file():
+        return (
+            f"designs.tuned_file = {path!r}: no such file {str(p.resolve())!r} (paths are relative to the "
+            "config's folder; run experiments/tune_poles.py, or copy the file beside the config)"
+        )
+    try:
+        data = json.loads(p.read_text())
+    except ValueError as e:
+        raise ValueError(f"designs.tuned_file = {path!r}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"designs.tuned_file = {path!r}: must hold a JSON object of scheme -> poles")
+    return data
 
 
 def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> SweepConfig:
@@ -152,6 +178,9 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
     flat_mass = sw.get("flat_mass", "nominal")
     if flat_mass not in ("nominal", "true"):
         raise ValueError(f"sweep.flat_mass = {flat_mass!r}: allowed one of nominal, true")
+    road_interp = sw.get("road_interp", "bspline")
+    if road_interp not in INTERPOLATIONS:
+        raise ValueError(f"sweep.road_interp = {road_interp!r}: allowed one of {', '.join(INTERPOLATIONS)}")
     t_start = number("t_start", 0.5, 0.0, inclusive=True)
     if t_start >= T:
         raise ValueError(f"sweep.t_start = {t_start:g}: must be below sweep.T = {T:g} s")
@@ -239,6 +268,7 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         t_start=t_start,
         rattle_space=rattle,
         force_limit=force,
+        road_interp=road_interp,
         perturb=tuple(perturb),
         grid=tuple(grid),
         roads=roads,
@@ -252,7 +282,7 @@ def _paper_poles() -> dict[str, float]:
     return {k: float(getattr(p, k)) for k in POLE_NAMES}
 
 
-def _design_poles(where: str, spec: Any, scheme: str, tuned: dict) -> dict[str, float]:
+def _design_poles(where: str, spec: Any, scheme: str, tuned: dict | str) -> dict[str, float]:
     if spec == "paper":
         return _paper_poles()
     if isinstance(spec, str) and spec.startswith("tuned"):
@@ -260,6 +290,8 @@ def _design_poles(where: str, spec: Any, scheme: str, tuned: dict) -> dict[str, 
         key = scheme + suffix.replace(":", "_") if suffix in ("", ":robust") else None
         if key is None:
             raise ValueError(f'{where} = {spec!r}: allowed "tuned" or "tuned:robust"')
+        if isinstance(tuned, str):
+            raise ValueError(f"{where} = {spec!r}: {tuned}")
         if key not in tuned:
             raise ValueError(
                 f"{where} = {spec!r}: no {key!r} entry in designs.tuned_file (run experiments/tune_poles.py)"
@@ -357,10 +389,12 @@ def _road_spec(where: str, t: Any) -> RoadSpec:
     raise ValueError(f"{where}.kind = {kind!r}: allowed one of paper, iso8608")
 
 
-def load_sweep_config(path: str | Path) -> SweepConfig:
-    return parse_sweep_config(
-        read_toml(path), base_dir=Path(path).parent
-    )  # designs.tuned_file is relative to the config
+def load_sweep_config(path: str | Path, overrides: dict[str, Any] | None = None) -> SweepConfig:
+    """Read and validate a sweep TOML file; ``overrides`` = {"table.key": value} applied first.
+
+    Paths in it (``designs.tuned_file``, ``designs.files``) are relative to the config's folder.
+    """
+    return parse_sweep_config(apply_overrides(read_toml(path), overrides), base_dir=Path(path).parent)
 
 
 # ---------------------------------------------------------------------------
@@ -428,7 +462,9 @@ def _road_chunk(indices: jax.Array, *, road: RoadSpec, T: float, dt: float) -> j
 
 
 @functools.lru_cache(maxsize=32)
-def _sharded_evaluate(mesh: Mesh, scheme: str, dt: float, m: int, t_start: float, rattle: float, force: float):
+def _sharded_evaluate(
+    mesh: Mesh, scheme: str, dt: float, m: int, t_start: float, rattle: float, force: float, interp: str
+):
     """``_evaluate`` as one jitted ``shard_map`` over the batch axis: every device runs the
     vmapped rollouts of its own slice, with no cross-device communication (letting the
     partitioner shard it instead inserted collectives around the eigenvalue custom call,
@@ -436,7 +472,7 @@ def _sharded_evaluate(mesh: Mesh, scheme: str, dt: float, m: int, t_start: float
     (:func:`_alpha`): LAPACK's eigenvalue routine deadlocked when two host CPU devices
     called it at once."""
     spec = PartitionSpec("batch")
-    fn = partial(_evaluate, scheme=scheme, dt=dt, m=m, t_start=t_start, rattle=rattle, force=force)
+    fn = partial(_evaluate, scheme=scheme, dt=dt, m=m, t_start=t_start, rattle=rattle, force=force, interp=interp)
     sharded = jax.shard_map(fn, mesh=mesh, in_specs=(spec, spec, spec, spec), out_specs=spec, check_vma=False)
     return jax.jit(sharded)
 
@@ -446,9 +482,9 @@ def _alpha(cars, noms, poles, *, scheme, m):
     return jax.vmap(lambda c, n, p: closed_loop_abscissa(c, n, p, scheme, m))(cars, noms, poles)
 
 
-def _evaluate(cars, noms, poles, zr, *, scheme, dt, m, t_start, rattle, force):
+def _evaluate(cars, noms, poles, zr, *, scheme, dt, m, t_start, rattle, force, interp):
     def one(car, nom, p, z):
-        road = SampledRoad(t=jnp.arange(z.shape[-1]) * dt, zr=z, spacing=dt, start=0.0)
+        road = SampledRoad(t=jnp.arange(z.shape[-1]) * dt, zr=z, spacing=dt, start=0.0, interp=interp)
         tr = _simulate(car, nom, p, road, scheme=scheme, n_save=z.shape[-1] - 1, n_sub=1, h=dt, m=m)
         c = all_costs(tr, car, t_start)
         c["over_force"] = (c["peak_force"] > force).astype(jnp.float64)
@@ -479,10 +515,7 @@ def _gather(res: dict[str, jax.Array]) -> dict[str, np.ndarray]:
 
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
+    write_npz(path, **arrays)
 
 
 def run_sweep(
@@ -490,13 +523,19 @@ def run_sweep(
     out_dir: str | Path,
     *,
     resume: bool = False,
+    overwrite: bool = False,
     progress: bool = True,
     stop_after_chunks: int | None = None,
     report: bool = True,
 ) -> dict[str, Any]:
-    """Run (or resume) a sweep into ``out_dir``; returns the summary dictionary."""
+    """Run (or resume) a sweep into ``out_dir``; returns the summary dictionary.
+
+    ``out_dir`` must be absent or empty, or an earlier sweep: continued with
+    ``resume``, replaced with ``overwrite`` (only if it holds nothing but its own
+    files); see :func:`qcar_jax.io.open_run_dir`.
+    """
     out = Path(out_dir)
-    open_run_dir(out, cfg.raw, cfg.seed, resume)
+    open_run_dir(out, cfg.raw, cfg.seed, resume, verb="sweep", overwrite=overwrite)
     (out / "chunks").mkdir(exist_ok=True)
 
     table = scenario_table(cfg)
@@ -539,7 +578,9 @@ def run_sweep(
                 else:
                     host_poles = _broadcast(des.params, chunk)
                     poles = jax.tree.map(put, host_poles)
-                f = _sharded_evaluate(mesh, des.scheme, cfg.dt, cfg.m, cfg.t_start, cfg.rattle_space, cfg.force_limit)
+                f = _sharded_evaluate(
+                    mesh, des.scheme, cfg.dt, cfg.m, cfg.t_start, cfg.rattle_space, cfg.force_limit, cfg.road_interp
+                )
                 res = _gather(f(cars, noms, poles, zr))
                 res["alpha"] = np.asarray(
                     _alpha(_as_car(car_d), _as_car(nom_d), host_poles, scheme=des.scheme, m=cfg.m)
@@ -576,6 +617,8 @@ def run_sweep(
         from .sweep_plots import sweep_figures
 
         sweep_figures(cfg, results, table, out)
+    if jax.process_index() == 0:
+        seal_run_dir(out, "sweep")
     return summary
 
 

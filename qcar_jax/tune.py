@@ -40,8 +40,6 @@ import dataclasses
 import io as _io
 import json
 import math
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -58,6 +56,7 @@ from .config import (
     _check_keys,
     _number,
     _parse_baselines,
+    apply_overrides,
     parse_cars,
     parse_extended,
     parse_poles,
@@ -65,7 +64,7 @@ from .config import (
 )
 from .costs import COST_NAMES, CostLimits
 from .evaluate import batch_objective, passive_costs
-from .io import open_run_dir, write_json, write_text
+from .io import atomic_file, check_out, open_run_dir, seal_run_dir, write_json, write_text
 from .model import Poles, QuarterCar
 from .objective import PENALTIES, WEIGHTABLE, Objective
 from .params import default_bounds, design_to_json, flat_names, flat_values, from_flat, linear_names
@@ -170,7 +169,7 @@ class TuneConfig:
     validation_seed: int
     raw: dict[str, Any]
     digital: Any = None  # a qcar_jax.digital.Digital: tune the sampled-data loop (the [digital] table)
-    road_interp: str = "linear"  # how road samples are joined ("bspline": smooth, see qcar_jax.roads.SampledRoad)
+    road_interp: str = "bspline"  # how road samples are joined ("linear": straight, biased; see roads.SampledRoad)
 
     def replace(self, **changes: Any) -> TuneConfig:
         return dataclasses.replace(self, **changes)
@@ -229,7 +228,7 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
             )
     validate_every = _int(tun, "validate_every", "tuning", 1) if "validate_every" in tun else 10
     checkpoint_every = _int(tun, "checkpoint_every", "tuning", 1) if "checkpoint_every" in tun else 10
-    road_interp = tun.get("road_interp", "linear")
+    road_interp = tun.get("road_interp", "bspline")
     if road_interp not in ("linear", "bspline"):
         raise ValueError(f"tuning.road_interp = {road_interp!r}: allowed one of linear, bspline")
     gradient = tun.get("gradient", "reverse")
@@ -436,14 +435,7 @@ def _spec_table(t: dict[str, Any]) -> dict[str, Any]:
 
 def load_tune_config(path: str | Path, overrides: dict[str, Any] | None = None) -> TuneConfig:
     """Read and validate a tuning TOML file; ``overrides`` = {"table.key": value} applied first."""
-    data = read_toml(path)
-    for dotted, value in (overrides or {}).items():
-        *heads, last = dotted.split(".")
-        t = data
-        for h in heads:
-            t = t.setdefault(h, {})
-        t[last] = value
-    return parse_tune_config(data)
+    return parse_tune_config(apply_overrides(read_toml(path), overrides))
 
 
 # ---------------------------------------------------------------------------
@@ -662,10 +654,8 @@ def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
         meta=np.array(json.dumps(meta)),
         **{f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)},
     )
-    fd, tmp = tempfile.mkstemp(prefix=".checkpoint.", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
+    with atomic_file(path, "wb") as f:
         f.write(buf.getvalue())
-    os.replace(tmp, path)
 
 
 def _load_checkpoint(path: Path, opt_state_like: Any) -> dict[str, Any]:
@@ -717,16 +707,25 @@ def run_tune(
     out_dir: str | Path,
     *,
     resume: bool = False,
+    overwrite: bool = False,
     progress: bool = True,
     stop_after: int | None = None,
     report: bool = True,
 ) -> dict[str, Any]:
-    """Run (or resume) a tuning run into ``out_dir``; returns the summary dictionary."""
+    """Run (or resume) a tuning run into ``out_dir``; returns the summary dictionary.
+
+    ``out_dir`` must be absent or empty, or an earlier tuning run: continued with
+    ``resume``, replaced with ``overwrite`` (only if it holds nothing but its own
+    files); see :func:`qcar_jax.io.open_run_dir`.
+    """
     out = Path(out_dir)
     ckpt = out / "checkpoint.npz"
+    check_out(out, "tune", resume=resume, overwrite=overwrite)  # --out is refused before anything else
     if resume and not ckpt.is_file():
         raise ValueError(f"--resume: no checkpoint in {str(out)!r} (start without --resume)")
-    open_run_dir(out, cfg.raw, cfg.seed, resume, extra={"resolved": resolved_config(cfg)})
+    open_run_dir(
+        out, cfg.raw, cfg.seed, resume, extra={"resolved": resolved_config(cfg)}, verb="tune", overwrite=overwrite
+    )
 
     t_call = time.perf_counter()
     tuner = Tuner(cfg)
@@ -832,4 +831,5 @@ def run_tune(
 
         result.update(write_report(cfg, tuner, out, history, cfg.poles, best, val_batch, val_passive))
     write_json(out / "summary.json", result)
+    seal_run_dir(out, "tune")
     return result

@@ -167,13 +167,14 @@ def test_failed_run_keeps_previous_output(tmp_path):
     from qcar_jax.io import atomic_dir
 
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "keep.txt").write_text("old")
-    with pytest.raises(RuntimeError), atomic_dir(out) as tmp:
+    with atomic_dir(out, "simulate") as tmp:
+        (tmp / "keep.txt").write_text("old")
+    with pytest.raises(RuntimeError), atomic_dir(out, "simulate", overwrite=True) as tmp:
         (tmp / "half.txt").write_text("partial")
         raise RuntimeError("boom")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
-    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    assert sorted(p.name for p in out.iterdir()) == [".qcar-jax-run.json", "keep.txt"]
+    assert (out / "keep.txt").read_text() == "old"
 
 
 def test_float32_mode_fails_loudly():

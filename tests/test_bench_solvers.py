@@ -129,7 +129,7 @@ def test_sampled_road_input_plateaus_and_is_not_met():
     )
     assert not m["met"] and m["rtol"] is None and "plateau" in m["note"], m
     # the plateau is the road, not the harness: qcar_jax on the same piecewise-linear road agrees
-    road = q.roads.from_samples(jnp.asarray(ref.t), jnp.asarray(S.paper_road_np(ref.t)[0]))
+    road = q.roads.from_samples(jnp.asarray(ref.t), jnp.asarray(S.paper_road_np(ref.t)[0]), interp="linear")
     tr = q.simulate(q.QuarterCar.paper(), q.Poles.paper(), road, scheme=SCHEME, T=T_s)
     assert _rel_err(m["run"].u, np.asarray(tr.u), ref.t) <= 1e-4
 

@@ -69,8 +69,8 @@ T_OWN = 3.0
 
 @pytest.mark.parametrize("scheme", ["model", "lumped", "passive"])
 def test_own_case_random_road_mismatched_plant_matches_reference(scheme):
-    # samples every 10 ms: the road is linear inside each 1 ms step
-    road = q.roads.iso8608(jax.random.PRNGKey(11), "C", 20.0, T_OWN, dt=0.01, fade_in=0.2)
+    # samples every 10 ms joined by straight lines (as the reference joins them): linear inside each 1 ms step
+    road = q.roads.iso8608(jax.random.PRNGKey(11), "C", 20.0, T_OWN, dt=0.01, fade_in=0.2, interp="linear")
     tr = q.simulate(PLANT, POLES, road, scheme=scheme, T=T_OWN, nominal=NOMINAL)
     assert bool(tr.stable)
     ref = R.reference_simulate(
@@ -83,4 +83,45 @@ def test_own_case_random_road_mismatched_plant_matches_reference(scheme):
         nominal=_car_dict(NOMINAL),
         rtol=1e-7,
     )
+    _check(tr, ref, scheme)
+
+
+def _scipy_bspline_road(t_samples, zr_samples):
+    """The uniform cubic B-spline with the samples as control points (ends clamped by repeating
+    the end samples), built with SciPy's BSpline: an independent form of the default road joins."""
+    from scipy.interpolate import BSpline
+
+    t_s, c = np.asarray(t_samples, dtype=float), np.asarray(zr_samples, dtype=float)
+    h = t_s[1] - t_s[0]
+    cc = np.concatenate([c[:1], c, c[-1:], c[-1:]])
+    knots = t_s[0] + (np.arange(cc.size + 4) - 3) * h
+    spl = BSpline(knots, cc, 3, extrapolate=True)
+    d1, d2 = spl.derivative(1), spl.derivative(2)
+
+    def road(t):
+        return spl(t), d1(t), d2(t)
+
+    return road
+
+
+@pytest.mark.parametrize("scheme", ["model", "passive"])
+def test_default_smooth_road_matches_reference(scheme):
+    """The default (B-spline) joins of a sampled road, against SciPy's BSpline in the reference."""
+    road = q.roads.iso8608(jax.random.PRNGKey(11), "C", 20.0, T_OWN, dt=0.01, fade_in=0.2)
+    assert road.interp == "bspline"
+    tr = q.simulate(PLANT, POLES, road, scheme=scheme, T=T_OWN, nominal=NOMINAL)
+    assert bool(tr.stable)
+    t_s = np.asarray(road.t)
+    ref = R.reference_simulate(
+        _car_dict(PLANT),
+        _pole_dict(POLES),
+        _scipy_bspline_road(t_s, np.asarray(road.zr)),
+        scheme=scheme,
+        T=T_OWN,
+        t_eval=np.asarray(tr.t),
+        nominal=_car_dict(NOMINAL),
+        knots=t_s[(t_s > 0) & (t_s < T_OWN)],
+        rtol=1e-7,
+    )
+    np.testing.assert_allclose(np.asarray(tr.zr), ref["zr"], rtol=0, atol=1e-12 * np.abs(ref["zr"]).max())
     _check(tr, ref, scheme)

@@ -25,7 +25,7 @@ def test_paper_road_is_c1_and_has_the_bump_and_dip():
 def test_sampled_road_is_piecewise_linear_and_grid_slicing_matches_evaluate():
     t = np.linspace(0.0, 2.0, 201)
     zr = np.sin(3 * t)
-    road = q.roads.from_samples(t, zr)
+    road = q.roads.from_samples(t, zr, interp="linear")
     assert road.spacing == pytest.approx(0.01)
     tt = jnp.array([0.005, 0.015, 1.234])
     z, zd, zdd = (np.asarray(v) for v in road.evaluate(tt))
@@ -34,6 +34,24 @@ def test_sampled_road_is_piecewise_linear_and_grid_slicing_matches_evaluate():
     fast = q.roads.on_grid(road, 0.01, 200, (0.0, 0.5, 1.0))
     slow = road.evaluate((jnp.arange(200)[:, None] + jnp.array([0.0, 0.5, 1.0])[None, :]) * 0.01)
     np.testing.assert_allclose(np.asarray(fast[0]), np.asarray(slow[0]), rtol=0, atol=1e-14)
+
+
+def test_default_joins_are_smooth_for_uniform_samples_and_linear_otherwise():
+    """B-spline joins (unbiased 1-ms costs) wherever they are defined; straight joins only when asked
+    for or when the samples are not uniformly spaced."""
+    t = np.linspace(0.0, 2.0, 201)
+    assert q.roads.from_samples(t, np.sin(3 * t)).interp == "bspline"
+    assert q.roads.iso8608(jax.random.PRNGKey(0), "C", 20.0, 1.0).interp == "bspline"
+    assert q.roads.iso8608(jax.random.PRNGKey(0), "C", 20.0, 1.0, interp="linear").interp == "linear"
+    tn = np.sort(np.concatenate([t, [0.0051]]))
+    uneven = q.roads.from_samples(tn, np.sin(3 * tn))
+    assert uneven.interp == "linear" and uneven.spacing is None
+    with pytest.raises(ValueError, match="bspline"):
+        q.roads.from_samples(tn, np.sin(3 * tn), interp="bspline")
+    # the default survives flattening (jit / vmap see a static field)
+    road = q.roads.from_samples(t, np.sin(3 * t))
+    again = jax.tree.unflatten(jax.tree.structure(road), jax.tree.leaves(road))
+    assert again.interp == "bspline"
 
 
 def test_iso8608_is_seeded_and_scales_with_class():

@@ -40,8 +40,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -50,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..io import write_json, write_text
+from ..io import atomic_file, write_json, write_text
 from ..tune import POLE_NAMES, Params, TuneConfig, Tuner, load_tune_config
 
 __all__ = [
@@ -658,15 +656,9 @@ def plot_dfo(result: dict[str, Any], path: str | Path) -> Path:
         fontsize=10,
     )
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        with atomic_file(path, "wb") as f:
+            fig.savefig(f, dpi=110, format="png")
     finally:
         plt.close(fig)
     return path

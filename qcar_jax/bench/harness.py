@@ -831,7 +831,7 @@ def run(sections: tuple[str, ...], quick: bool, devices: int = 2, data: dict | N
 
 def render(data: dict) -> str:
     meta = data["meta"]
-    L = ["# Benchmarks", ""]
+    L = [REPORT_TITLE, ""]
     L.append(
         f"Run {meta['date']} on {meta['cpu']} (JAX backend: {meta.get('backend', 'cpu').upper()}); versions: "
         + ", ".join(f"{k} {v}" for k, v in meta["versions"].items() if v)
@@ -882,8 +882,37 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--full", action="store_true", help="the full benchmark (tens of minutes) instead of the quick one")
     ap.add_argument("--only", default=None, help=f"comma-separated sections of: {', '.join(SECTIONS)}")
     ap.add_argument("--out", default=None, help="write the Markdown here (and the results as JSON beside it)")
+    ap.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace --out if it is an earlier benchmark report (--only updates one without it)",
+    )
     ap.add_argument("--devices", type=int, default=min(2, os.cpu_count() or 1), help="host devices for sharded rows")
     ap.add_argument("--from-json", default=None, help="only re-render the Markdown from a saved JSON")
+
+
+REPORT_TITLE = "# Benchmarks"  # the first line of every report (how an earlier report is recognised)
+
+
+def _check_report_out(out: Path, *, update: bool, overwrite: bool) -> None:
+    """``--out`` may be new, or an earlier report of this harness (replaced with --overwrite, updated with --only)."""
+    if out.is_dir():
+        raise ValueError(f"--out {str(out)!r}: is a directory; give the path of a Markdown file")
+    if not out.exists():
+        return
+    try:
+        ours = out.read_text().startswith(REPORT_TITLE + "\n")
+    except (OSError, UnicodeDecodeError):
+        ours = False
+    if not ours:
+        raise ValueError(
+            f"--out {str(out)!r}: exists and is not a qcar-jax benchmark report; nothing was changed (give a new path)"
+        )
+    if not (update or overwrite):
+        raise ValueError(
+            f"--out {str(out)!r}: holds an earlier benchmark report; nothing was changed "
+            "(pass --overwrite to replace it, or --only SECTIONS to update it)"
+        )
 
 
 def bench(args: argparse.Namespace) -> int:
@@ -891,6 +920,8 @@ def bench(args: argparse.Namespace) -> int:
     from qcar_jax.io import write_text
 
     out = Path(args.out) if args.out else None
+    if out is not None:
+        _check_report_out(out, update=bool(args.only), overwrite=getattr(args, "overwrite", False))
     if args.from_json:
         data = json.loads(Path(args.from_json).read_text())
         text = render(data)
