@@ -111,8 +111,40 @@ OVERWRITE_HELP = (
 )
 
 
+DESCRIPTION = """Simulate, tune and stress-test a nonlinear quarter-car active suspension under the
+chapter's flatness-based controller and GPI disturbance observers (and baselines)."""
+EPILOG = """examples:
+  qcar-jax reproduce --out results/paper          the chapter's Figs. 3-16 and a summary
+  qcar-jax simulate --config configs/paper.toml --out results/case
+  qcar-jax tune --config configs/tune.toml --out results/tune_model
+  qcar-jax sweep --config configs/mc_sprung_mass.toml --out results/mc
+  qcar-jax bench                                  the quick benchmark (needs the bench extra)
+
+--out is never a path holding anything qcar-jax did not write: an existing file or a
+foreign directory is an error (exit 2). Re-running into an earlier output needs --overwrite;
+tune and sweep continue an interrupted run with --resume. Errors in the input print one line
+"qcar-jax: error: ..." and exit with status 2."""
+
+
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("qcar_jax")
+    except metadata.PackageNotFoundError:  # run from a source tree without installing
+        from . import __version__
+
+        return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="qcar-jax", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="qcar-jax",
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--version", action="version", version=f"qcar-jax {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("reproduce", help="reproduce the chapter's Figs. 3-16 and a summary table")
     r.add_argument("--out", default="results/paper", help="output directory (default: results/paper)")

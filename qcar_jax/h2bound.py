@@ -52,6 +52,12 @@ __all__ = [
     "at_tyre_ratio",
     "road_band_filter",
     "iso_road_intensity",
+    "SENSOR_SETS",
+    "road_height_filter",
+    "sensor_plant",
+    "sensor_design",
+    "passive_sensor_rms",
+    "sensor_bound",
 ]
 
 
@@ -214,4 +220,272 @@ def at_tyre_ratio(
             lo = mid
         else:
             hi, best = mid, p
+    return best
+
+
+# ---------------------------------------------------------------------------
+# What a controller with given sensors can reach (LQG: Kalman filter + LQR)
+
+# Sensor sets of the buildable-design study: (signal, RMS noise) per channel; units m, m/s^2.
+#   S1: the chapter's, body and wheel positions; S2: a body accelerometer and a
+#   suspension-deflection sensor (what built active suspensions use).
+SENSOR_SETS: dict[str, tuple[tuple[str, float], ...]] = {
+    "S1": (("zs", 1e-4), ("zu", 1e-4)),
+    "S2": (("acc", 0.02), ("travel", 1e-4)),
+}
+SENSOR_SIGNALS = ("zs", "zu", "acc", "travel")
+
+
+def road_height_filter(f_lo: float, f_hi: float, order: int = 8):
+    """(A, B, C, D) of the road *height* shaping filter whose derivative is :func:`road_band_filter`'s
+    output: zr = s^-1 HP2(s) LP(s) w = s / (s^2 + sqrt(2) w_lo s + w_lo^2) LP(s) w (D = 0; the
+    road velocity is C A x, since C B = 0)."""
+    check_range("band f_lo", f_lo, low=0.0, unit="Hz")
+    check_range("band f_hi", f_hi, low=float(f_lo), unit="Hz")
+    if order % 2 or order < 2:
+        raise ValueError(f"band order = {order!r}; allowed: an even integer >= 2")
+    wl, wh = 2 * math.pi * f_lo, 2 * math.pi * f_hi
+    sections = [((0.0, 1.0, 0.0), (1.0, math.sqrt(2.0) * wl, wl**2))]
+    for k in range(1, order // 2 + 1):
+        zeta = math.sin(math.pi * (2 * k - 1) / (2 * order))
+        sections.append(((0.0, 0.0, wh**2), (1.0, 2 * zeta * wh, wh**2)))
+    return cascade_sections(sections)
+
+
+def sensor_plant(
+    car: QuarterCar, band: tuple[float, float], actuator_hz: float | None = 20.0
+) -> dict[str, np.ndarray | dict]:
+    """The linear car with the Wk filter, a band-limited road *height* filter and a first-order actuator.
+
+    State x = [zs - zu, zs', zu - zr, zu', Wk (8), road height filter (nr), F (applied force, if
+    ``actuator_hz``)], input the commanded force u [N], white noise w (road velocity before the
+    band filter). Returns ``A, B, E`` and output rows ``(c, d)`` for ``aw``, ``acc``, ``tyre``,
+    ``travel``, ``u`` (the applied force) and the measurable signals ``zs``, ``zu`` [m].
+    """
+    base = augmented_plant(car, None)
+    A0, B0, E0 = base["A"], base["B"], base["E"]
+    n0 = A0.shape[0]
+    Ar, Br, Cr, Dr = road_height_filter(*band)
+    if abs(float(Dr)) > 0 or abs(float(np.ravel(Cr @ Br)[0])) > 1e-12 * np.linalg.norm(Cr) * np.linalg.norm(Br):
+        raise AssertionError("road height filter: needs relative degree >= 2")
+    Cr, Br = np.ravel(Cr), np.ravel(Br)
+    nr = Ar.shape[0]
+    Cv = Cr @ Ar  # road velocity = Cv . xi
+    A = np.block([[A0, np.outer(E0, Cv)], [np.zeros((nr, n0)), Ar]])
+    B = np.r_[B0, np.zeros(nr)]
+    E = np.r_[np.zeros(n0), Br]
+    pad = np.zeros(nr)
+    rows = {k: (np.r_[c, pad], d) for k, (c, d) in base["rows"].items()}
+    n = n0 + nr
+    e = np.eye(n)
+    rows["zr"] = (np.r_[np.zeros(n0), Cr], 0.0)
+    rows["zu"] = (e[2] + rows["zr"][0], 0.0)  # zu = (zu - zr) + zr
+    rows["zs"] = (e[0] + rows["zu"][0], 0.0)  # zs = (zs - zu) + zu
+    if actuator_hz is not None:  # F' = wa (u - F): the plant is driven by F, the controller commands u
+        check_range("actuator_hz", actuator_hz, low=0.0, unit="Hz")
+        wa = 2 * math.pi * float(actuator_hz)
+        A = np.block([[A, B[:, None]], [np.zeros((1, n)), np.array([[-wa]])]])
+        B = np.r_[np.zeros(n), wa]
+        E = np.r_[E, 0.0]
+        rows = {k: (np.r_[c, d], 0.0) for k, (c, d) in rows.items()}
+        rows["u"] = (np.eye(n + 1)[n], 0.0)
+    return {"A": A, "B": B, "E": E, "rows": rows}
+
+
+def _sensors(sensors: Any) -> tuple[tuple[str, float], ...] | None:
+    if sensors is None:
+        return None
+    if isinstance(sensors, str):
+        if sensors not in SENSOR_SETS:
+            raise ValueError(f"sensors = {sensors!r}; allowed: None (full information), {', '.join(SENSOR_SETS)}")
+        return SENSOR_SETS[sensors]
+    out = []
+    for item in sensors:
+        if not (isinstance(item, tuple | list) and len(item) == 2):
+            raise ValueError(f"sensors: each entry must be (signal, rms noise), got {item!r}")
+        name, rms = item
+        if name not in SENSOR_SIGNALS:
+            raise ValueError(f"sensors: signal {name!r}; allowed: {', '.join(SENSOR_SIGNALS)}")
+        check_range(f"sensors {name} noise rms", rms, low=0.0)
+        out.append((name, float(rms)))
+    if not out:
+        raise ValueError("sensors: need at least one (signal, rms noise) channel")
+    return tuple(out)
+
+
+def _sylvester(F: np.ndarray, G: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """X with F X + X G' + M = 0 (dense Kronecker solve; n <= 30 here)."""
+    n, m = M.shape
+    L = np.kron(F, np.eye(m)) + np.kron(np.eye(n), G)  # row-major vec(F X + X G')
+    return np.linalg.solve(L, -M.reshape(n * m)).reshape(n, m)
+
+
+def _lyap(F: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """The covariance X with F X + X F' + M = 0."""
+    X = _sylvester(F, F, M)
+    return 0.5 * (X + X.T)
+
+
+def _scaled(p: dict, w_road: float) -> tuple[np.ndarray, np.ndarray]:
+    """A diagonal state scaling S (x = S x~): each state's stationary RMS in the passive car."""
+    A, E = p["A"], p["E"]
+    P = _lyap(A, w_road * np.outer(E, E))
+    s = np.sqrt(np.maximum(np.diag(P), 0.0))
+    s = np.where(s > 0, s, 1.0)
+    return s, P
+
+
+def sensor_design(
+    car: QuarterCar,
+    sensors: Any,
+    q_tyre: float,
+    r_force: float,
+    *,
+    band: tuple[float, float],
+    Ts: float = 1e-3,
+    actuator_hz: float | None = 20.0,
+    w_road: float | None = None,
+    q_travel: float = 0.0,
+) -> dict[str, Any]:
+    """The LQG-optimal controller for the module's cost from ``sensors``, and its stationary RMS.
+
+    ``sensors``: ``None`` (full information: the whole state, the road filter's included), a
+    key of :data:`SENSOR_SETS` or ``((signal, rms), ...)`` with signals of
+    :data:`SENSOR_SIGNALS`. Each channel carries white noise of RMS ``rms`` sampled every
+    ``Ts`` seconds, modelled in continuous time by its equivalent intensity rms^2 Ts
+    (the Kalman filter sees the same information density as a sampled filter at rates far
+    above the loop's bandwidth; sampling and hold effects themselves are not in this bound).
+    For a linear plant with Gaussian road and noise no causal controller with these measurements
+    does better (separation theorem). Returns RMS of every output (``aw``, ``acc``, ``tyre``,
+    ``travel``, ``u``: applied force) and the gains ``K`` (u = -K x_hat), ``L`` (Kalman).
+    """
+    chans = _sensors(sensors)
+    check_range("Ts", Ts, low=0.0, unit="s")
+    check_range("q_tyre", q_tyre, low=0.0)
+    check_range("r_force", r_force, low=0.0)
+    check_range("q_travel", q_travel, low=0.0, low_inclusive=True)
+    p = sensor_plant(car, band, actuator_hz)
+    w = iso_road_intensity() if w_road is None else float(w_road)
+    check_range("w_road", w, low=0.0)
+    s, _ = _scaled(p, w)
+    Si = 1.0 / s
+    A = (Si[:, None] * p["A"]) * s[None, :]  # S^-1 A S
+    B = Si * p["B"]
+    E = Si * p["E"]
+    rows = {k: (c * s, d) for k, (c, d) in p["rows"].items()}
+    n = A.shape[0]
+    (ca, da), (ct, _), (cr, _) = rows["aw"], rows["tyre"], rows["travel"]
+    cr = cr / TRAVEL_REF
+    Q = np.outer(ca, ca) + q_tyre * np.outer(ct, ct) + q_travel * np.outer(cr, cr)
+    N = (ca * da)[:, None]
+    R = np.array([[da**2 + r_force / FORCE_REF**2]])
+    X = np.asarray(care(*(jnp.asarray(x) for x in (A, B[:, None], Q, R, N))))
+    K = np.linalg.solve(R, B[None, :] @ X + N.T)[0]
+    W = w * np.outer(E, E)
+    F = A - np.outer(B, K)
+    if chans is None:
+        Acl = F
+        cov = _lyap(F, W)
+        out_rows = {k: c - d * K for k, (c, d) in rows.items()}
+        cmd = -K
+        L = None
+    else:
+        if any(rows[name][1] != 0.0 for name, _ in chans):
+            raise AssertionError("sensor rows with a feed-through of u")
+        rms = np.array([r for _, r in chans])
+        if np.any(rms <= 0):
+            raise ValueError("sensors: noise rms must be > 0 (None: full information)")
+        Cn = np.stack([rows[name][0] for name, _ in chans]) / rms[:, None]  # in units of the noise RMS
+        V = np.eye(len(chans)) * Ts
+        Pf = np.asarray(care(jnp.asarray(A.T), jnp.asarray(Cn.T), jnp.asarray(W), jnp.asarray(V)))
+        L = Pf @ Cn.T / Ts
+        # [x; e], e = x - x_hat: x' = F x + B K e + E w,  e' = (A - L Cn) e + E w - L v
+        Gm = A - L @ Cn
+        H = np.outer(B, K)
+        Q12 = W  # E w drives x and e alike
+        Q22 = W + Ts * (L @ L.T)
+        P22 = _lyap(Gm, Q22)
+        P12 = _sylvester(F, Gm, H @ P22 + Q12)
+        P11 = _lyap(F, W + H @ P12.T + P12 @ H.T)
+        cov = np.block([[P11, P12], [P12.T, P22]])
+        Acl = np.block([[F, H], [np.zeros((n, n)), Gm]])
+        out_rows = {k: np.r_[c - d * K, d * K] for k, (c, d) in rows.items()}  # u = -K x + K e
+        cmd = np.r_[-K, K]
+    if np.max(np.linalg.eigvals(Acl).real) >= 0:
+        raise ValueError("sensor_design: the optimal loop is not stable (a weight or the band is degenerate)")
+    out = {k: float(np.sqrt(max(c @ cov @ c, 0.0))) for k, c in out_rows.items()}
+    out["u_cmd"] = float(np.sqrt(max(cmd @ cov @ cmd, 0.0)))
+    return {"rms": out, "K": K / s, "L": None if L is None else s[:, None] * L, "scale": s, "plant": p}
+
+
+def passive_sensor_rms(car: QuarterCar, band: tuple[float, float], w_road: float | None = None) -> dict[str, float]:
+    """Stationary RMS of the passive car on the band-limited road (the ratios' denominators)."""
+    p = sensor_plant(car, band, None)
+    w = iso_road_intensity() if w_road is None else float(w_road)
+    _, P = _scaled(p, w)
+    return {k: float(np.sqrt(max(c @ P @ c, 0.0))) for k, (c, _) in p["rows"].items()}
+
+
+def sensor_bound(
+    car: QuarterCar,
+    sensors: Any,
+    *,
+    band: tuple[float, float],
+    tyre_ratio: float = 1.0,
+    travel_rms_max: float | None = None,
+    r_force: float = 1e-4,
+    Ts: float = 1e-3,
+    actuator_hz: float | None = 20.0,
+    w_road: float | None = None,
+    iters: int = 30,
+) -> dict[str, float]:
+    """The lowest Wk comfort ratio (to the passive car) reachable from ``sensors`` with the RMS dynamic
+    tyre load at ``tyre_ratio`` x passive (bisection on log q_tyre of :func:`sensor_design`).
+
+    ``travel_rms_max`` [m]: also keep the RMS suspension travel at or below it (an outer bisection
+    on log q_travel; without it the optimum lets the body float far from the wheel: with position
+    sensors the travel RMS reaches 0.2-0.3 m)."""
+    check_range("tyre_ratio", tyre_ratio, low=0.0)
+    passive = passive_sensor_rms(car, band, w_road)
+    kw = dict(band=band, Ts=Ts, actuator_hz=actuator_hz, w_road=w_road)
+
+    def at_tyre(q_travel: float) -> dict[str, float]:
+        def point(qt: float) -> dict[str, float]:
+            r = sensor_design(car, sensors, qt, r_force, q_travel=q_travel, **kw)["rms"]
+            row = {"q_tyre": qt, "q_travel": q_travel, "r_force": r_force, **r}
+            for k in ("aw", "acc", "tyre", "travel"):
+                row[f"{k}_ratio"] = r[k] / passive[k]
+            return row
+
+        lo, hi = math.log(1e-3), math.log(1e5)
+        best = point(math.exp(hi))
+        if best["tyre_ratio"] > tyre_ratio:
+            raise ValueError(f"sensor_bound: tyre_ratio = {tyre_ratio:g} is below what any q_tyre reaches")
+        first = point(math.exp(lo))
+        if first["tyre_ratio"] <= tyre_ratio:
+            return first
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            pt = point(math.exp(mid))
+            if pt["tyre_ratio"] > tyre_ratio:
+                lo = mid
+            else:
+                hi, best = mid, pt
+        return best
+
+    free = at_tyre(0.0)
+    if travel_rms_max is None or free["travel"] <= travel_rms_max:
+        return free
+    check_range("travel_rms_max", travel_rms_max, low=0.0, unit="m")
+    lo, hi = math.log(1e-4), math.log(1e4)  # RMS travel falls as q_travel grows
+    best = at_tyre(math.exp(hi))
+    if best["travel"] > travel_rms_max:
+        raise ValueError(f"sensor_bound: travel_rms_max = {travel_rms_max:g} m is below what any q_travel reaches")
+    for _ in range(max(8, iters // 2)):
+        mid = 0.5 * (lo + hi)
+        pt = at_tyre(math.exp(mid))
+        if pt["travel"] > travel_rms_max:
+            lo = mid
+        else:
+            hi, best = mid, pt
     return best

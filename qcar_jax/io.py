@@ -258,6 +258,24 @@ def save_trajectory(traj: Any, directory: Path, name: str) -> None:
             w.writerow([f"{v:.10g}" for v in row])
 
 
+def _git_state() -> dict[str, Any] | None:
+    """The commit of the source tree qcar_jax runs from (and whether it had changes), if it is a git checkout."""
+    import subprocess
+
+    src = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        res = subprocess.run(["git", *args], cwd=src, capture_output=True, text=True, timeout=10, check=True)
+        return res.stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return None  # an installed copy (no checkout), or git is missing
+    return {"commit": commit, "dirty": dirty}
+
+
 def provenance(config: Any = None, seed: Any = None) -> dict[str, Any]:
     """Versions, machine, time, and the config / seed that made a result."""
     import jax
@@ -282,6 +300,7 @@ def provenance(config: Any = None, seed: Any = None) -> dict[str, Any]:
         versions["optax"] = optax.__version__
     return {
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "git": _git_state(),
         "machine": f"{platform.machine()} {platform.system()} ({os.cpu_count()} cpus)",
         "jax_backend": jax.default_backend(),
         "versions": versions,

@@ -98,3 +98,21 @@ def test_reproduce_writes_figs_3_to_16(tmp_path):
     for scheme in ("model", "lumped"):
         assert float(summ["zs"][f"{scheme}_peak"]) < 0.2 * float(summ["zs"]["passive_peak"])
         assert float(summ["zs_ddot"][f"{scheme}_rms"]) < float(summ["zs_ddot"]["passive_rms"])
+
+
+def test_version_and_plain_help(capsys):
+    import pytest
+
+    from qcar_jax.io import provenance
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out.strip()
+    assert out.startswith("qcar-jax ") and out.split()[1][0].isdigit()
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert "``" not in text and "--overwrite" in text  # plain text, not reStructuredText
+    git = provenance()["git"]  # this test runs from a checkout
+    assert git is None or (len(git["commit"]) == 40 and isinstance(git["dirty"], bool))

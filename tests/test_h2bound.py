@@ -151,3 +151,93 @@ def test_no_lqr_design_beats_the_bound_at_its_own_tyre_load():
         s = hb.stationary_rms(CAR, np.asarray(lqr_gain(CAR, w)), band=band)
         b = hb.at_tyre_ratio(CAR, 1e-4, s["tyre"] / pas["tyre"], iters=30, band=band)
         assert b["aw_ratio"] <= s["aw"] / pas["aw"] + 1e-6
+
+
+# ---------------------------------------------------------------------------
+# Sensor-limited bounds (Kalman filter + LQR from noisy measurements)
+
+BAND = (0.22, 56.6)
+
+
+def test_road_height_filter_realises_the_band_and_the_passive_car_agrees():
+    """The height filter's derivative is the velocity band filter; the passive car's RMS from the
+    height-filter plant equals the one from the velocity-filter plant (two realisations)."""
+    import scipy.signal as ss
+
+    Ar, Br, Cr, Dr = hb.road_height_filter(*BAND)
+    Av, Bv, Cv, Dv = hb.road_band_filter(*BAND)
+    w = np.geomspace(0.05, 2e3, 400)
+    _, Hz = ss.freqs_zpk(*ss.ss2zpk(Ar, Br.reshape(-1, 1), Cr.reshape(1, -1), Dr), worN=w)
+    _, Hv = ss.freqs_zpk(*ss.ss2zpk(Av, Bv.reshape(-1, 1), Cv.reshape(1, -1), Dv), worN=w)
+    np.testing.assert_allclose(1j * w * Hz, Hv, rtol=1e-7, atol=1e-10)
+    a = hb.passive_sensor_rms(CAR, BAND)
+    b = hb.stationary_rms(CAR, None, band=BAND)
+    for k in ("aw", "acc", "tyre", "travel"):
+        assert a[k] == pytest.approx(b[k], rel=1e-8), k
+    # zr: RMS from the covariance vs the frequency integral (W / pi) int |H_z|^2 dw
+    W = hb.iso_road_intensity()
+    wi = np.geomspace(1e-3, 1e4, 200001)
+    _, H = ss.freqs_zpk(*ss.ss2zpk(Ar, Br.reshape(-1, 1), Cr.reshape(1, -1), Dr), worN=wi)
+    want = np.sqrt(W / np.pi * si.trapezoid(np.abs(H) ** 2, wi))
+    assert a["zr"] == pytest.approx(want, rel=1e-4)
+
+
+def _scipy_lqg(p, sensors, q_tyre, r_force, Ts, W):
+    """The same LQG design and its stationary RMS, with SciPy's Riccati and Lyapunov solvers."""
+    A, B, E = p["A"], p["B"][:, None], p["E"][:, None]
+    P0 = sl.solve_continuous_lyapunov(A, -W * E @ E.T)
+    s = np.sqrt(np.diag(P0))
+    s[s == 0] = 1e3  # the actuator's force (no variance in the passive car): 1 kN
+    S, Si = np.diag(s), np.diag(1 / s)
+    A, B, E = Si @ A @ S, Si @ B, Si @ E
+    rows = {k: (c @ S, d) for k, (c, d) in p["rows"].items()}
+    (ca, da), (ct, _) = rows["aw"], rows["tyre"]
+    Q = np.outer(ca, ca) + q_tyre * np.outer(ct, ct)
+    N = (ca * da)[:, None]
+    R = np.array([[da**2 + r_force / 1e6]])
+    X = sl.solve_continuous_are(A, B, Q, R, s=N)
+    K = np.linalg.solve(R, B.T @ X + N.T)
+    C = np.stack([rows[name][0] / rms for name, rms in sensors])
+    V = Ts * np.eye(len(sensors))
+    Pf = sl.solve_continuous_are(A.T, C.T, W * E @ E.T, V)
+    L = Pf @ C.T @ np.linalg.inv(V)
+    n = A.shape[0]
+    # states [x; x_hat]
+    Acl = np.block([[A, -B @ K], [L @ C, A - B @ K - L @ C]])
+    G = np.block([[E, np.zeros((n, len(sensors)))], [np.zeros((n, 1)), L]])
+    cov = sl.solve_continuous_lyapunov(Acl, -G @ np.diag(np.r_[W, np.full(len(sensors), Ts)]) @ G.T)
+    out = {}
+    for k, (c, d) in rows.items():
+        cc = np.r_[c, -d * K[0]]
+        out[k] = float(np.sqrt(cc @ cov @ cc))
+    return out
+
+
+@pytest.mark.parametrize("sensors", ["S1", "S2"])
+def test_sensor_design_matches_scipy(sensors):
+    p = hb.sensor_plant(CAR, BAND, 20.0)
+    W = hb.iso_road_intensity()
+    got = hb.sensor_design(CAR, sensors, 10.0, 1e-3, band=BAND, Ts=1e-3, w_road=W)["rms"]
+    want = _scipy_lqg(p, hb.SENSOR_SETS[sensors], 10.0, 1e-3, 1e-3, W)
+    for k in ("aw", "acc", "tyre", "travel", "u"):
+        assert got[k] == pytest.approx(want[k], rel=1e-6), k
+
+
+def test_information_orders_the_bounds():
+    """At the same weights the optimal cost J = aw^2 + q tyre^2 + r (u_cmd / 1 kN)^2 grows as the
+    controller knows less: full information <= any sensor set, and more noise costs more."""
+    kw = dict(band=BAND, Ts=1e-3)
+
+    def J(sensors):
+        r = hb.sensor_design(CAR, sensors, 10.0, 1e-3, **kw)["rms"]
+        return r["aw"] ** 2 + 10.0 * r["tyre"] ** 2 + 1e-3 * (r["u_cmd"] / 1e3) ** 2
+
+    full = J(None)
+    quiet = J((("zs", 1e-5), ("zu", 1e-5)))
+    s1 = J("S1")
+    noisy = J((("zs", 1e-3), ("zu", 1e-3)))
+    assert full < quiet < s1 < noisy
+    with pytest.raises(ValueError, match="sensors"):
+        hb.sensor_design(CAR, (("zr", 1e-4),), 10.0, 1e-3, **kw)
+    with pytest.raises(ValueError, match="sensors"):
+        hb.sensor_design(CAR, "S3", 10.0, 1e-3, **kw)
