@@ -95,7 +95,7 @@ def _scipy_kalman(c, noise):
 
 
 def _iso_road(seconds=2.0, seed=0):
-    return q.roads.iso8608(jax.random.PRNGKey(seed), "C", 20.0, seconds)
+    return q.roads.iso8608(jax.random.PRNGKey(seed), "C", 20.0, seconds, interp="linear")  # lsim joins samples so
 
 
 def _lsim(Acl, Bcl, Ccl, Dcl, road):

@@ -132,7 +132,7 @@ def test_kill_and_resume_gives_the_same_results(tmp_path):
     with pytest.raises(S.SweepInterrupted):
         S.run_sweep(cfg, tmp_path / "killed", progress=False, report=False, stop_after_chunks=2)
     assert len(list((tmp_path / "killed" / "chunks").glob("chunk_*.npz"))) == 2  # kept what it finished
-    with pytest.raises(ValueError, match="not empty"):
+    with pytest.raises(ValueError, match="holds an earlier `qcar-jax sweep` run"):
         S.run_sweep(cfg, tmp_path / "killed", progress=False, report=False)
     S.run_sweep(cfg, tmp_path / "killed", resume=True, progress=False, report=False)
     a, b = S.load_results(tmp_path / "full"), S.load_results(tmp_path / "killed")

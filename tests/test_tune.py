@@ -222,7 +222,7 @@ def test_resume_after_a_kill_ends_exactly_like_an_uninterrupted_run(tmp_path):
     with pytest.raises(T.Interrupted):
         T.run_tune(cfg, tmp_path / "killed", progress=False, report=False, stop_after=3)
     # the kill came after step 3; the last checkpoint is at step 2
-    with pytest.raises(ValueError, match="exists and is not empty"):
+    with pytest.raises(ValueError, match="holds an earlier `qcar-jax tune` run"):
         T.run_tune(cfg, tmp_path / "killed", progress=False, report=False)
     resumed = T.run_tune(cfg, tmp_path / "killed", resume=True, progress=False, report=False)
     assert resumed["best_poles"] == full["best_poles"]  # bit for bit
