@@ -11,11 +11,18 @@ whether it stayed bounded, whether each limit was exceeded, and the
 spectral abscissa of the loop linearised at rest.
 
 Scale: scenarios go through one jitted, vmapped function in chunks of
-``chunk_size`` (memory bounded whatever ``n``), the chunk's batch axis sharded
-over every available device with ``jax.sharding`` (Mesh + NamedSharding);
-each finished chunk is written atomically to ``DIR/chunks/`` and a killed run
-keeps them (``--resume`` skips them). Diverging rollouts are counted and
-reported, their costs left out of the statistics.
+``chunk_size`` (memory bounded whatever ``n``). A chunk is the unit of work and
+of storage: it always runs whole, at the same batch shape, on one device
+(chunk ``c`` on device ``c mod D`` of the ``D`` devices of all processes, the
+devices working on their chunks at once), so its numbers do not depend on how
+many devices or processes ran the sweep: XLA's CPU code for a vmapped rollout
+changes with the batch shape (the reductions and some products are vectorised
+differently), and splitting a chunk over devices changed results by up to
+1e-10 relative. Each finished chunk is written atomically to ``DIR/chunks/``
+by the process that ran it and a killed run keeps them (``--resume`` skips
+them, on any number of devices or processes). Diverging rollouts are counted
+and reported, their costs left out of the statistics. Multi-host: see
+``docs/multihost.md``.
 
 The measured flat output (and the whole controller model) uses the nominal
 sprung mass (``flat_mass = "nominal"``, the realistic case) or the plant's
@@ -39,7 +46,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .config import _check_keys, _number, parse_cars, parse_poles, read_toml
 from .costs import COST_NAMES, all_costs
@@ -428,17 +434,12 @@ def _road_chunk(indices: jax.Array, *, road: RoadSpec, T: float, dt: float) -> j
 
 
 @functools.lru_cache(maxsize=32)
-def _sharded_evaluate(mesh: Mesh, scheme: str, dt: float, m: int, t_start: float, rattle: float, force: float):
-    """``_evaluate`` as one jitted ``shard_map`` over the batch axis: every device runs the
-    vmapped rollouts of its own slice, with no cross-device communication (letting the
-    partitioner shard it instead inserted collectives around the eigenvalue custom call,
-    which deadlocked XLA's CPU devices). The spectral abscissa is computed apart
-    (:func:`_alpha`): LAPACK's eigenvalue routine deadlocked when two host CPU devices
-    called it at once."""
-    spec = PartitionSpec("batch")
-    fn = partial(_evaluate, scheme=scheme, dt=dt, m=m, t_start=t_start, rattle=rattle, force=force)
-    sharded = jax.shard_map(fn, mesh=mesh, in_specs=(spec, spec, spec, spec), out_specs=spec, check_vma=False)
-    return jax.jit(sharded)
+def _evaluator(scheme: str, dt: float, m: int, t_start: float, rattle: float, force: float):
+    """``_evaluate`` jitted for one scheme; it runs on the device its (committed) inputs are on.
+    The spectral abscissa is computed apart (:func:`_alpha`), one chunk at a time while no
+    rollout runs: LAPACK's eigenvalue routine deadlocked when two host CPU devices called it
+    at once."""
+    return jax.jit(partial(_evaluate, scheme=scheme, dt=dt, m=m, t_start=t_start, rattle=rattle, force=force))
 
 
 @partial(jax.jit, static_argnames=("scheme", "m"))
@@ -463,19 +464,36 @@ def _evaluate(cars, noms, poles, zr, *, scheme, dt, m, t_start, rattle, force):
 # The run
 
 
-def _put(x: Any, sharding: NamedSharding) -> jax.Array:
-    """A global array sharded along the batch axis; every process holds the same ``x``
-    (scenarios are generated deterministically), so each takes its own shards from it."""
-    x = np.asarray(x)
-    return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+def _from_process_0(ok: bool) -> bool:
+    """Process 0's ``ok`` on every process (a collective: every process must call it)."""
+    if jax.process_count() == 1:
+        return ok
+    from jax.experimental import multihost_utils
+
+    return bool(multihost_utils.broadcast_one_to_all(np.int32(ok)))
 
 
-def _gather(res: dict[str, jax.Array]) -> dict[str, np.ndarray]:
+def _barrier(name: str) -> None:
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
-        res = multihost_utils.process_allgather(res, tiled=True)
-    return {k: np.asarray(v) for k, v in res.items()}
+        multihost_utils.sync_global_devices(name)
+
+
+def _done_chunks(out: Path, chunk: int, n: int) -> set[int]:
+    """Indices of the chunk files in ``out/chunks``, each checked to hold its scenarios."""
+    done = set()
+    for p in (out / "chunks").glob("chunk_*.npz"):
+        c = int(p.stem.split("_")[1])
+        with np.load(p) as z:
+            idx = z["index"]
+        if not np.array_equal(idx, np.arange(c * chunk, min((c + 1) * chunk, n))):
+            raise ValueError(
+                f"--resume: {p} holds scenarios other than chunk {c} of {chunk} (of n = {n}): "
+                "not written by this sweep's layout; start a new --out"
+            )
+        done.add(c)
+    return done
 
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -496,87 +514,140 @@ def run_sweep(
 ) -> dict[str, Any]:
     """Run (or resume) a sweep into ``out_dir``; returns the summary dictionary."""
     out = Path(out_dir)
-    open_run_dir(out, cfg.raw, cfg.seed, resume)
-    (out / "chunks").mkdir(exist_ok=True)
-
+    pid, n_proc = jax.process_index(), jax.process_count()
+    if resume and (not out.exists() or (out.is_dir() and not any(out.iterdir()))):
+        resume = False  # killed before it wrote anything: start afresh
     table = scenario_table(cfg)
-    _save_npz(out / "scenarios.npz", {k.replace(".", "__"): v for k, v in table.items()})
-    devices = jax.devices()
-    mesh = Mesh(np.array(devices), ("batch",))
-    shard = NamedSharding(mesh, PartitionSpec("batch"))
+    err: Exception | None = None
+    if pid == 0:  # multi-host: process 0 prepares the run directory, the others wait for its verdict
+        try:
+            open_run_dir(out, cfg.raw, cfg.seed, resume)
+            (out / "chunks").mkdir(exist_ok=True)
+            _save_npz(out / "scenarios.npz", {k.replace(".", "__"): v for k, v in table.items()})
+        except Exception as e:  # noqa: BLE001  (re-raised below, after telling the other processes)
+            err = e
+    if not _from_process_0(err is None):
+        raise err if err is not None else ValueError(f"--out {str(out)!r}: refused by process 0 (see its message)")
+
+    devices = jax.devices()  # every process's, in the same order everywhere
     nd = len(devices)
-    chunk = int(math.ceil(cfg.chunk_size / nd) * nd)  # a multiple of the device count
+    chunk = cfg.chunk_size
     n_chunks = int(math.ceil(cfg.n / chunk))
-    done = {int(p.stem.split("_")[1]) for p in (out / "chunks").glob("chunk_*.npz")}
-    todo = [c for c in range(n_chunks) if c not in done]
+    done = _done_chunks(out, chunk, cfg.n)
+    # Chunk c runs on device c mod nd; this process runs the chunks of its own devices.
+    queues = {d: [c for c in range(d, n_chunks, nd) if c not in done] for d in range(nd)}
+    queues = {d: q for d, q in queues.items() if devices[d].process_index == pid and q}
+    n_mine = sum(len(q) for q in queues.values())
     n_runs = len(cfg.designs) * len(cfg.roads)
     try:
         from tqdm.auto import tqdm
     except ImportError:  # pragma: no cover
         tqdm = None
-    bar = (
-        tqdm(total=n_chunks * chunk * n_runs, initial=len(done) * chunk * n_runs, unit="rollout", disable=not progress)
-        if tqdm
-        else None
-    )
+    bar = tqdm(total=n_mine * chunk * n_runs, unit="rollout", disable=not progress) if tqdm else None
     t_start = time.perf_counter()
     simulated = 0
-    for count, c in enumerate(todo):
-        idx = np.arange(c * chunk, (c + 1) * chunk)
-        valid = idx < cfg.n
-        idx_c = np.minimum(idx, cfg.n - 1)  # pad the last chunk by repeating the last scenario
-        car_d, nom_d, pol_d = _field_arrays(cfg, table, idx_c)
-        put = partial(_put, sharding=shard)
-        cars = _as_car({k: put(jnp.asarray(v)) for k, v in car_d.items()})
-        noms = _as_car({k: put(jnp.asarray(v)) for k, v in nom_d.items()})
-        arrays: dict[str, np.ndarray] = {"index": idx[valid]}
-        for road in cfg.roads:
-            zr = put(_road_chunk(jnp.asarray(idx_c), road=road, T=cfg.T, dt=cfg.dt))
-            for des in cfg.designs:
-                if des.params is None:
-                    poles = _as_poles(dict(des.poles), {k: put(jnp.asarray(v)) for k, v in pol_d.items()}, chunk)
-                    host_poles = _as_poles(dict(des.poles), {k: jnp.asarray(v) for k, v in pol_d.items()}, chunk)
-                else:
-                    host_poles = _broadcast(des.params, chunk)
-                    poles = jax.tree.map(put, host_poles)
-                f = _sharded_evaluate(mesh, des.scheme, cfg.dt, cfg.m, cfg.t_start, cfg.rattle_space, cfg.force_limit)
-                res = _gather(f(cars, noms, poles, zr))
-                res["alpha"] = np.asarray(
-                    _alpha(_as_car(car_d), _as_car(nom_d), host_poles, scheme=des.scheme, m=cfg.m)
-                )
-                for k in RECORDED:
-                    arrays[f"{road.name}|{des.key}|{k}"] = res[k][valid]
-                simulated += chunk
-                if bar is not None:
-                    bar.update(chunk)
-        if jax.process_index() == 0:  # multi-host: every process computes its shards, one writes
+    written = 0
+    for r in range(max((len(q) for q in queues.values()), default=0)):
+        # One chunk per local device at once (asynchronous dispatch), then their abscissas in turn.
+        rnd = [(q[r], _dispatch(cfg, table, q[r], devices[d])) for d, q in queues.items() if r < len(q)]
+        jax.block_until_ready([job["pending"] for _, job in rnd])
+        for c, job in rnd:
+            arrays = _finish(cfg, job)
             _save_npz(out / "chunks" / f"chunk_{c:05d}.npz", arrays)
-        if stop_after_chunks is not None and count + 1 >= stop_after_chunks:
+            simulated += chunk * n_runs
+            written += 1
             if bar is not None:
-                bar.close()
-            raise SweepInterrupted(f"stopped after {count + 1} chunks")
+                bar.update(chunk * n_runs)
+            if stop_after_chunks is not None and written >= stop_after_chunks:
+                if bar is not None:
+                    bar.close()
+                raise SweepInterrupted(f"stopped after {written} chunks")
     if bar is not None:
         bar.close()
+    _barrier("qcar_jax.sweep.chunks_written")
     wall = time.perf_counter() - t_start
     results = load_results(out)
+    if len(results.get("index", [])) != cfg.n:
+        raise ValueError(
+            f"--out {str(out)!r}: {len(results.get('index', []))} of {cfg.n} scenarios in chunks/ after every "
+            "process finished: the processes must share the run directory (one file system)"
+        )
     summary = summarize(cfg, results)
     summary["run"] = {
         "devices": nd,
+        "processes": n_proc,
         "device_kind": devices[0].platform,
         "chunk_size": chunk,
         "chunks": n_chunks,
-        "rollouts_this_call": simulated,
+        "rollouts_this_call": simulated,  # by this process
         "wall_s_this_call": wall,
         "scenario_s_per_wall_s": simulated * cfg.T / wall if wall > 0 and simulated else None,
     }
-    write_json(out / "summary.json", summary)
-    write_text(out / "summary.md", summary_markdown(cfg, summary))
-    _write_csv(out / "summary.csv", summary)
-    if report:
-        from .sweep_plots import sweep_figures
+    err = None
+    if pid == 0:  # process 0 writes the summary and figures; the others return once they are there
+        try:
+            write_json(out / "summary.json", summary)
+            write_text(out / "summary.md", summary_markdown(cfg, summary))
+            _write_csv(out / "summary.csv", summary)
+            if report:
+                from .sweep_plots import sweep_figures
 
-        sweep_figures(cfg, results, table, out)
+                sweep_figures(cfg, results, table, out)
+        except Exception as e:  # noqa: BLE001  (re-raised below, after telling the other processes)
+            err = e
+    if not _from_process_0(err is None):
+        raise err if err is not None else RuntimeError(f"process 0 failed to write the summary in {str(out)!r}")
     return summary
+
+
+def _dispatch(cfg: SweepConfig, table: dict[str, np.ndarray], c: int, device: Any) -> dict[str, Any]:
+    """Start every road x design rollout of chunk ``c`` on ``device``; returns the pending results.
+
+    The last chunk is padded to ``chunk_size`` by repeating the last scenario, so every chunk
+    has the same batch shape."""
+    chunk = cfg.chunk_size
+    idx = np.arange(c * chunk, (c + 1) * chunk)
+    valid = idx < cfg.n
+    idx_c = np.minimum(idx, cfg.n - 1)
+    car_d, nom_d, pol_d = _field_arrays(cfg, table, idx_c)
+
+    def put(x: Any) -> jax.Array:
+        return jax.device_put(np.asarray(x), device)
+
+    cars = _as_car({k: put(v) for k, v in car_d.items()})
+    noms = _as_car({k: put(v) for k, v in nom_d.items()})
+    host_poles = {}
+    for des in cfg.designs:
+        if des.params is None:
+            host_poles[des.key] = _as_poles(dict(des.poles), {k: jnp.asarray(v) for k, v in pol_d.items()}, chunk)
+        else:
+            host_poles[des.key] = _broadcast(des.params, chunk)
+    pending = {}
+    for road in cfg.roads:
+        zr = _road_chunk(put(idx_c), road=road, T=cfg.T, dt=cfg.dt)
+        for des in cfg.designs:
+            f = _evaluator(des.scheme, cfg.dt, cfg.m, cfg.t_start, cfg.rattle_space, cfg.force_limit)
+            pending[(road.name, des.key)] = f(cars, noms, jax.tree.map(put, host_poles[des.key]), zr)
+    return {"index": idx[valid], "valid": valid, "car": car_d, "nom": nom_d, "poles": host_poles, "pending": pending}
+
+
+def _finish(cfg: SweepConfig, job: dict[str, Any]) -> dict[str, np.ndarray]:
+    """A dispatched chunk's arrays, its abscissas computed here (on the default device)."""
+    valid = job["valid"]
+    arrays: dict[str, np.ndarray] = {"index": job["index"]}
+    alpha = {
+        des.key: np.asarray(
+            _alpha(_as_car(job["car"]), _as_car(job["nom"]), job["poles"][des.key], scheme=des.scheme, m=cfg.m)
+        )
+        for des in cfg.designs
+    }
+    for road in cfg.roads:
+        for des in cfg.designs:
+            res = {k: np.asarray(v) for k, v in job["pending"][(road.name, des.key)].items()}
+            res["alpha"] = alpha[des.key]
+            for k in RECORDED:
+                arrays[f"{road.name}|{des.key}|{k}"] = res[k][valid]
+    return arrays
 
 
 class SweepInterrupted(Exception):
