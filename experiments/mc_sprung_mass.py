@@ -21,7 +21,7 @@ import sys
 import tomllib
 from pathlib import Path
 
-# One JAX device per core, before JAX starts: the sweep shards each chunk over them.
+# One JAX device per core, before JAX starts: the sweep runs a chunk on each at once.
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
 
 from qcar_jax.io import write_text  # noqa: E402

@@ -523,6 +523,8 @@ def run_sweep(
         try:
             open_run_dir(out, cfg.raw, cfg.seed, resume)
             (out / "chunks").mkdir(exist_ok=True)
+            for tmp in [*out.glob(".scenarios.npz.*"), *(out / "chunks").glob(".chunk_*.npz.*")]:
+                tmp.unlink(missing_ok=True)  # temporary files of writes that were killed (none run now)
             _save_npz(out / "scenarios.npz", {k.replace(".", "__"): v for k, v in table.items()})
         except Exception as e:  # noqa: BLE001  (re-raised below, after telling the other processes)
             err = e

@@ -29,8 +29,9 @@ allowed range); frozen parameters keep their initial values. The run
 directory holds the resolved config, ``history.csv``,
 ``best_poles.json``, ``checkpoint.npz`` (every ``checkpoint_every`` steps,
 written atomically), ``summary.md`` / ``summary.json`` and plots; ``--resume``
-continues from the checkpoint and ends exactly where an uninterrupted run
-with the same config ends.
+continues from the checkpoint (from step 0 if the run was killed before its
+first one) and ends exactly where an uninterrupted run with the same config
+ends, bit for bit (tested with SIGKILLs at seeded random points).
 """
 
 from __future__ import annotations
@@ -724,15 +725,17 @@ def run_tune(
     """Run (or resume) a tuning run into ``out_dir``; returns the summary dictionary."""
     out = Path(out_dir)
     ckpt = out / "checkpoint.npz"
-    if resume and not ckpt.is_file():
-        raise ValueError(f"--resume: no checkpoint in {str(out)!r} (start without --resume)")
+    if resume and (not out.exists() or (out.is_dir() and not any(out.iterdir()))):
+        resume = False  # killed before it wrote anything: start afresh
     open_run_dir(out, cfg.raw, cfg.seed, resume, extra={"resolved": resolved_config(cfg)})
+    for p in out.glob(".checkpoint.*"):  # a temporary file of a checkpoint write that was killed
+        p.unlink(missing_ok=True)
 
     t_call = time.perf_counter()
     tuner = Tuner(cfg)
     theta0 = jnp.asarray(tuner.params.theta0())
     val_batch, val_passive = tuner.validation_batch()
-    if resume:
+    if resume and ckpt.is_file():
         st = _load_checkpoint(ckpt, tuner.opt.init(theta0))
     else:
         st = dict(

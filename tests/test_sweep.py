@@ -195,7 +195,7 @@ def test_four_host_devices_give_identical_results(tmp_path):
         assert summ["run"]["devices"] == nd
     assert outs[1].keys() == outs[4].keys()
     for k in outs[1]:
-        np.testing.assert_allclose(outs[1][k], outs[4][k], rtol=1e-12, atol=0, err_msg=k)
+        np.testing.assert_array_equal(outs[1][k], outs[4][k], err_msg=k)  # bit for bit: chunks run whole
 
 
 def test_design_files_of_any_structure_run_and_match_direct_simulation(tmp_path):

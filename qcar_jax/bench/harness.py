@@ -748,7 +748,7 @@ def render_sweeps(rows: list[dict]) -> list[str]:
             f"- 10 000 15-s Monte Carlo rollouts in under 60 s: **{verdict}** ("
             + "; ".join(f"{r['wall_s']:.1f} s with {r.get('devices', 1)} host device(s)" for r in big)
             + "). On a CPU, one JAX device per core (`XLA_FLAGS=--xla_force_host_platform_device_count=2`) lets "
-            "the sweep shard each chunk over the cores; with one device XLA runs the scan on about one core."
+            "the sweep run a chunk on each core at once; with one device XLA runs the scan on about one core."
         )
     L.append("")
     return L
