@@ -90,9 +90,7 @@ def check_out(out: str | Path, verb: str, *, resume: bool = False, overwrite: bo
     if out.exists() and not out.is_dir():
         raise ValueError(f"{where}: is an existing file; give a directory that does not exist yet (or is empty)")
     if not out.exists() or not any(out.iterdir()):
-        if resume:
-            raise ValueError(f"{where} --resume: there is no run to resume (start without --resume)")
-        return "new"
+        return "new"  # with resume too: a run killed before it wrote anything starts afresh
     marker = _read_marker(out)
     if marker is None and resume and _legacy_run(out):
         return "resume"  # a run directory from before run markers (config.json with its hash)
