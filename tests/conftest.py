@@ -1,5 +1,7 @@
-"""Test configuration: float64 and loud broadcasting, as in diffrax's test suite."""
+"""Test configuration: float64 and loud broadcasting, as in diffrax's test suite; compiled
+programs released before the process runs out of memory mappings."""
 
+import gc
 import os
 
 import jax
@@ -21,8 +23,49 @@ if _cache:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _free_compiled_programs():
-    """Drop the jit caches after each test module (compiled programs pile up otherwise)."""
-    yield
+# Every live XLA:CPU executable keeps its JIT-compiled code in its own memory mappings
+# (~10-30 each), and jit caches keep every program a test compiled alive. A process may hold
+# at most vm.max_map_count mappings (65530 by default); at the limit LLVM's mmap fails
+# ("LLVM compilation error: Cannot allocate memory") and the process dies (segfault/abort
+# inside XLA). The programs the whole suite compiles need more than that (measured: the
+# per-module peaks add up past 65530; tests/test_digital.py alone reaches ~16k), so the
+# caches are dropped after every module and, within a module, whenever the count passes a
+# third of the limit.
+# tests/xla_map_limit_repro.py reproduces the crash; tests/test_memory_maps.py checks
+# that releasing the caches gives the mappings back.
+def _max_map_count() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 65530
+
+
+MAX_MAPS = _max_map_count()
+CLEAR_AT = MAX_MAPS // 3
+
+
+def n_maps() -> int:
+    """This process's memory mappings (0 where /proc is absent)."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return f.read().count(b"\n")
+    except OSError:
+        return 0
+
+
+def release_compiled_programs() -> None:
+    """Drop every jit cache, then collect the cycles that may still hold executables."""
     jax.clear_caches()
+    gc.collect()
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_teardown(item, nextitem):
+    """After a test's fixtures are torn down: release compiled programs at the end of each
+    module, or sooner when the mappings pass a third of the limit."""
+    result = yield
+    module = getattr(item, "module", None)
+    if nextitem is None or getattr(nextitem, "module", None) is not module or n_maps() > CLEAR_AT:
+        release_compiled_programs()
+    return result
