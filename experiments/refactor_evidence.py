@@ -78,7 +78,13 @@ def _designs():
     for method in ("zoh", "tustin"):
         out.append((f"digital_{method}", "model", DIGITAL_POLES, None, Digital(Ts=5e-4, method=method, **common)))
     out.append(
-        ("digital_zoh_delay_lumped", "lumped", DIGITAL_POLES, None, Digital(Ts=5e-4, method="zoh", delay=True, **common))
+        (
+            "digital_zoh_delay_lumped",
+            "lumped",
+            DIGITAL_POLES,
+            None,
+            Digital(Ts=5e-4, method="zoh", delay=True, **common),
+        )
     )
     out.append(("digital_euler_clean", "model", DIGITAL_POLES, None, Digital(Ts=2.5e-4, method="euler")))
     return out
@@ -94,7 +100,11 @@ def _roads(store: Path, save: bool):
         interp: SampledRoad(t=d["t"], zr=d["zr"], spacing=float(d["spacing"]), start=0.0, interp=interp)
         for interp in ("linear", "bspline")
     }
-    return [("paper", q.roads.paper(), T_PAPER), ("iso_linear", iso["linear"], T_ISO), ("iso_bspline", iso["bspline"], T_ISO)]
+    return [
+        ("paper", q.roads.paper(), T_PAPER),
+        ("iso_linear", iso["linear"], T_ISO),
+        ("iso_bspline", iso["bspline"], T_ISO),
+    ]
 
 
 def _run(scheme, params, nominal, digital, road, T, objects: bool):
@@ -144,7 +154,8 @@ def main(argv):
                 if rel > case_worst[0]:
                     case_worst = (rel, k)
             missing = set(old.files) ^ set(arrays)
-            print(f"{tag}: max rel diff {case_worst[0]:.3e} ({case_worst[1]}){' MISSING ' + str(missing) if missing else ''}", flush=True)
+            note = f" MISSING {sorted(missing)}" if missing else ""
+            print(f"{tag}: max rel diff {case_worst[0]:.3e} ({case_worst[1]}){note}", flush=True)
             if case_worst[0] > worst[0]:
                 worst = (case_worst[0], f"{tag}.{case_worst[1]}")
     if mode == "compare":

@@ -7,13 +7,21 @@ from ._x64 import enable_x64, require_x64
 
 enable_x64()
 
-from . import baselines, costs, digital, gains, objective, riccati, roads, scenarios, stability  # noqa: E402
+from . import baselines, controllers, costs, digital, gains, objective, riccati, roads, scenarios, stability  # noqa: E402
 from .baselines import LQG, KalmanNoise, LQRWeights, Skyhook  # noqa: E402
 from .closed_loop import SCHEMES, closed_loop  # noqa: E402
+from .controllers import AbstractController, FixedOrder  # noqa: E402
+from .digital import Digital  # noqa: E402
+from .extended import Extended  # noqa: E402
 from .model import Poles, QuarterCar  # noqa: E402
 from .simulate import Trajectory, simulate  # noqa: E402
 
 __all__ = [
+    "AbstractController",
+    "Digital",
+    "Extended",
+    "FixedOrder",
+    "controllers",
     "KalmanNoise",
     "LQG",
     "LQRWeights",
@@ -36,4 +44,15 @@ __all__ = [
     "roads",
     "simulate",
 ]
-__version__ = "0.1.0"
+
+
+def _version() -> str:
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version("qcar_jax")
+    except importlib.metadata.PackageNotFoundError:  # not installed (a bare checkout on the path)
+        return "0.1.0"
+
+
+__version__ = _version()

@@ -40,7 +40,6 @@ gains reach 2e22; the balancing is exact, so only rounding changes).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from functools import partial
 from typing import Any, NamedTuple
@@ -49,11 +48,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .closed_loop import N_PLANT, check_scheme, plant_block, true_observer_state
-from .gains import controller_alpha, design_coefficients, n_disturbance_states, observer_gains
+from .controllers import AbstractController, from_scheme
+from .controllers.base import Realisation
+from .inputs import check_inputs as _check_inputs
+from .inputs import check_scheme
 from .integrators import ROAD_NODES, balance, etd_weights, phi_weights, step_matrix
-from .model import Poles, QuarterCar, _concrete, as_leaves, check_range, pytree_dataclass
+from .loop import N_PLANT, plant_block, signal_matrix
+from .model import Poles, QuarterCar, check_range
 from .roads import on_grid
+from .rollout import PlantState, Trajectory, _checkpointed_scan, plant_nl, plant_substep
+from .sampling import METHODS, Digital, _unchecked_digital, grid, replace_unchecked
+
+_REEXPORTS = (grid, replace_unchecked)
 
 __all__ = [
     "METHODS",
@@ -61,6 +67,9 @@ __all__ = [
     "DiscreteObserver",
     "observer_matrices",
     "discrete_observer",
+    "discrete_controller",
+    "DiscreteController",
+    "rollout_digital",
     "simulate_digital",
     "simulate_samples",
     "Samples",
@@ -73,97 +82,7 @@ __all__ = [
     "stable_rates",
 ]
 
-METHODS = ("zoh", "euler", "tustin")
 _PLANT_DIGITAL = 6  # zs, zs', zu, zu', f (force applied), c (command held)
-
-
-@pytree_dataclass
-class Digital:
-    """Settings of a digital controller and its sensors and actuator (a pytree).
-
-    Leaves (differentiable where that makes sense; validated when concrete):
-
-    Attributes:
-      Ts: sample period [s], > 0. ``simulate`` needs it concrete (it sets the grid).
-      noise_rms_zs, noise_rms_zu: RMS of white measurement noise on zs, zu [m], >= 0
-        (independent Gaussian samples, one per controller sample; needs ``key``).
-      quant_step: ADC quantisation step of zs and zu [m], >= 0 (0: off);
-        measured = step * round(value / step).
-      umax: actuator force limit [N], > 0 (inf: off); the command is clipped.
-      actuator_hz: bandwidth of a first-order actuator [Hz], > 0 (``None`` or inf: off,
-        the force equals the held command).
-      bias_zs, bias_zu: constant sensor biases [m] (finite).
-      key: ``jax.random.PRNGKey`` for the noise (required if any noise RMS > 0).
-
-    Static:
-      method: observer discretisation, ``"zoh"`` | ``"euler"`` | ``"tustin"``.
-      delay: one-sample computation delay (the command computed at t_k is applied at t_{k+1}).
-    """
-
-    Ts: Any  # sample period [s]
-    method: str = dataclasses.field(default="zoh", metadata=dict(static=True))
-    delay: bool = dataclasses.field(default=False, metadata=dict(static=True))
-    noise_rms_zs: Any = 0.0  # [m]
-    noise_rms_zu: Any = 0.0  # [m]
-    quant_step: Any = 0.0  # [m], 0: off
-    umax: Any = math.inf  # [N], inf: off
-    actuator_hz: Any = None  # [Hz], None: off
-    bias_zs: Any = 0.0  # [m]
-    bias_zu: Any = 0.0  # [m]
-    key: Any = None  # PRNG key for the noise
-
-    def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"Digital.method = {self.method!r}; allowed: one of {', '.join(METHODS)}")
-        if not isinstance(self.delay, (bool, np.bool_)):
-            raise ValueError(f"Digital.delay = {self.delay!r}; allowed: True or False")
-        object.__setattr__(self, "delay", bool(self.delay))
-        a = _concrete(self.actuator_hz) if self.actuator_hz is not None else None
-        if a is not None and a.ndim == 0 and a == np.inf:
-            object.__setattr__(self, "actuator_hz", None)
-        key = self.key
-        noise_raw = {name: _concrete(getattr(self, name)) for name in ("noise_rms_zs", "noise_rms_zu")}
-        Ts = self.Ts
-        as_leaves(self)
-        object.__setattr__(self, "key", key)
-        if isinstance(Ts, (int, float, np.number)) and not isinstance(Ts, bool):
-            # kept a Python float: simulate needs it concrete (it sets the grid), also
-            # when the Digital is built inside traced code
-            object.__setattr__(self, "Ts", float(Ts))
-        check_range("Digital.Ts", self.Ts, low=0.0, unit="s")
-        check_range("Digital.noise_rms_zs", self.noise_rms_zs, low=0.0, low_inclusive=True, unit="m")
-        check_range("Digital.noise_rms_zu", self.noise_rms_zu, low=0.0, low_inclusive=True, unit="m")
-        check_range("Digital.quant_step", self.quant_step, low=0.0, low_inclusive=True, unit="m")
-        u = _concrete(self.umax)
-        if u is not None and (np.any(np.isnan(u)) or np.any(u <= 0)):
-            raise ValueError(f"Digital.umax = {float(np.ravel(u)[0]):g} is out of range; allowed range is (0, inf] N")
-        if self.actuator_hz is not None:
-            check_range("Digital.actuator_hz", self.actuator_hz, low=0.0, unit="Hz")
-        check_range("Digital.bias_zs", self.bias_zs, unit="m")
-        check_range("Digital.bias_zu", self.bias_zu, unit="m")
-        if self.key is None:
-            # (a traced noise level needs a key too: it may be positive)
-            for name, c in noise_raw.items():
-                if c is None or np.any(c > 0):
-                    v = "traced" if c is None else f"{float(np.max(c)):g} m"
-                    raise ValueError(
-                        f"Digital.key: measurement noise (Digital.{name} = {v}) needs a seed: "
-                        "pass key=jax.random.PRNGKey(seed)"
-                    )
-
-    @classmethod
-    def at_rate(cls, rate_hz: float, **kwargs: Any) -> Digital:
-        """The same settings from a sample rate [Hz] (> 0) instead of a period."""
-        check_range("controller_rate", rate_hz, low=0.0, unit="Hz")
-        return cls(Ts=1.0 / rate_hz, **kwargs)
-
-    def replace(self, **changes: Any) -> Digital:
-        """A copy with some fields changed (validated like the constructor)."""
-        return dataclasses.replace(self, **changes)
-
-    @property
-    def has_lag(self) -> bool:
-        return self.actuator_hz is not None
 
 
 # ---------------------------------------------------------------------------
@@ -180,27 +99,17 @@ class ObserverMatrices(NamedTuple):
     c_y: jax.Array  # (2,): y = c_y @ (zs, zu) with the nominal masses [kg]
 
 
-def observer_matrices(nominal: QuarterCar, poles: Poles, scheme: str, m: int = 4) -> ObserverMatrices:
-    """The observer and control law of ``scheme`` (the blocks of :func:`~qcar_jax.closed_loop`)."""
+def _controller(poles: Any, scheme: str | None, m: int) -> AbstractController:
+    if isinstance(poles, AbstractController):
+        return poles
     check_scheme(scheme)
-    r = n_disturbance_states(m)
-    n = 4 + r
-    a_nom, b_nom = nominal.flat_coefficients()
-    alpha = controller_alpha(poles.wc, poles.zc)
-    c = design_coefficients(poles.wo, poles.zo, poles.po, m)
-    model_based = scheme in ("model", "passive")
-    K = observer_gains(c, a_nom if model_based else None)
-    A_o = jnp.zeros((n, n)).at[jnp.arange(n - 1), jnp.arange(1, n)].set(1.0)
-    if model_based:
-        A_o = A_o.at[3, :4].add(-a_nom)
-    Acl = A_o.at[:, 0].add(-K)
-    if scheme == "passive":
-        F = jnp.zeros(n)
-    else:
-        eta_part = (a_nom - alpha) if scheme == "model" else -alpha
-        F = jnp.concatenate([eta_part, jnp.array([-1.0]), jnp.zeros(r - 1)]) / b_nom
-    bu = jnp.zeros(n).at[3].set(b_nom)
-    return ObserverMatrices(Acl=Acl, bu=bu, K=K, F=F, c_y=jnp.stack([nominal.ms, nominal.mu]))
+    return from_scheme(scheme, poles, m)
+
+
+def observer_matrices(nominal: QuarterCar, poles: Poles, scheme: str, m: int = 4) -> ObserverMatrices:
+    """The observer and control law of a chapter ``scheme`` (its family's realisation)."""
+    real = _controller(poles, scheme, m).realisation(nominal)
+    return ObserverMatrices(Acl=real.A, bu=real.Bu, K=real.By[:, 0], F=real.C, c_y=real.Cy[0])
 
 
 class DiscreteObserver(NamedTuple):
@@ -225,14 +134,46 @@ class DiscreteObserver(NamedTuple):
     dBy: jax.Array  # (n,): By / Ts
 
 
-def discrete_observer(obs: ObserverMatrices, Ts: Any, method: str) -> DiscreteObserver:
-    """Discretise the observer of :func:`observer_matrices` with sample period ``Ts`` [s]."""
+class DiscreteController(NamedTuple):
+    """Any realisation discretised, in balanced coordinates (x_c = d * w_b).
+
+    w_{k+1} = Ad w_k + Bu c_k + By v_k,  x_hat_k = C w_k + Du c_k + Dy v_k,
+    u_k = F x_hat_k + Dd v_k (F acts on balanced states, F = C_real * d), v_k = Cy y_m,k.
+    ``dAd, dBu, dBy`` hold the delta form (Ad - I) / Ts, Bu / Ts, By / Ts.
+    """
+
+    Ad: jax.Array  # (n, n)
+    Bu: jax.Array  # (n,)
+    By: jax.Array  # (n, p)
+    C: jax.Array  # (n, n)
+    Du: jax.Array  # (n,)
+    Dy: jax.Array  # (n, p)
+    F: jax.Array  # (n,)
+    Dd: jax.Array  # (p,)
+    Cy: jax.Array  # (p, n_meas)
+    d: jax.Array  # (n,)
+    dAd: jax.Array  # (n, n)
+    dBu: jax.Array  # (n,)
+    dBy: jax.Array  # (n, p)
+
+
+def discrete_controller(real: Realisation, Ts: Any, method: str) -> DiscreteController:
+    """Discretise the realisation x' = A x + Bu u + By v with sample period ``Ts`` [s].
+
+    ``"zoh"`` (exact for held inputs), ``"euler"`` (forward Euler) or ``"tustin"``
+    (bilinear, with a feedthrough), see the module docstring.
+    """
     if method not in METHODS:
         raise ValueError(f"Digital.method = {method!r}; allowed: one of {', '.join(METHODS)}")
-    n = obs.Acl.shape[0]
-    d = jnp.exp2(balance(obs.Acl))
-    A = obs.Acl * d[None, :] / d[:, None]
-    B = jnp.stack([obs.bu / d, obs.K / d], axis=1)  # (n, 2)
+    n = real.A.shape[0]
+    p = real.By.shape[1]
+    if n == 0:  # a static law
+        z = jnp.zeros((0, 0))
+        e, ep = jnp.zeros(0), jnp.zeros((0, p))
+        return DiscreteController(z, e, ep, z, e, ep, e, real.D, real.Cy, e, z, e, ep)
+    d = jnp.exp2(balance(real.A))
+    A = real.A * d[None, :] / d[:, None]
+    B = jnp.concatenate([(real.Bu / d)[:, None], real.By / d[:, None]], axis=1)  # (n, 1 + p)
     eye = jnp.eye(n)
     if method == "zoh":
         # phi_1(Ts A) from the augmented exponential, its input columns the identity and B:
@@ -242,29 +183,50 @@ def discrete_observer(obs: ObserverMatrices, Ts: Any, method: str) -> DiscreteOb
         dAd = A @ phi1
         dB = P[0][:, n:] / Ts
         Ad = E
-        C, D = eye, jnp.zeros((n, 2))
+        C, D = eye, jnp.zeros((n, 1 + p))
     elif method == "euler":
         dAd, dB = A, B
         Ad = eye + Ts * A
-        C, D = eye, jnp.zeros((n, 2))
+        C, D = eye, jnp.zeros((n, 1 + p))
     else:  # tustin
         Minv = jnp.linalg.inv(eye - 0.5 * Ts * A)
         dAd = A @ Minv
         dB = Minv @ B
         Ad = eye + Ts * dAd
         C, D = Minv, 0.5 * Ts * dB
-    return DiscreteObserver(
+    return DiscreteController(
         Ad=Ad,
         Bu=Ts * dB[:, 0],
-        By=Ts * dB[:, 1],
+        By=Ts * dB[:, 1:],
         C=C,
         Du=D[:, 0],
-        Dy=D[:, 1],
-        F=obs.F * d,
+        Dy=D[:, 1:],
+        F=real.C * d,
+        Dd=real.D,
+        Cy=real.Cy,
         d=d,
         dAd=dAd,
         dBu=dB[:, 0],
-        dBy=dB[:, 1],
+        dBy=dB[:, 1:],
+    )
+
+
+def discrete_observer(obs: ObserverMatrices, Ts: Any, method: str) -> DiscreteObserver:
+    """Discretise the observer of :func:`observer_matrices` with sample period ``Ts`` [s]."""
+    real = Realisation(A=obs.Acl, Bu=obs.bu, By=obs.K[:, None], C=obs.F, D=jnp.zeros(1), Cy=obs.c_y[None, :], S=None)
+    dc = discrete_controller(real, Ts, method)
+    return DiscreteObserver(
+        Ad=dc.Ad,
+        Bu=dc.Bu,
+        By=dc.By[:, 0],
+        C=dc.C,
+        Du=dc.Du,
+        Dy=dc.Dy[:, 0],
+        F=dc.F,
+        d=dc.d,
+        dAd=dc.dAd,
+        dBu=dc.dBu,
+        dBy=dc.dBy[:, 0],
     )
 
 
@@ -284,30 +246,10 @@ def _plant_matrices(car: QuarterCar, wa: Any) -> tuple[jax.Array, jax.Array, jax
 # The rollout
 
 
-def grid(T: float, save_dt: float, Ts: float, dt: float | None) -> tuple[int, int, int, float]:
-    """(n_save, samples per save, substeps per sample, substep) of a digital rollout; errors name the field."""
-    check_range("Digital.Ts", Ts, low=0.0, unit="s")
-    k = int(round(save_dt / Ts))
-    if k < 1 or abs(k * Ts - save_dt) > 1e-9 * save_dt:
-        raise ValueError(
-            f"Digital.Ts = {Ts:g} s must divide save_dt = {save_dt:g} s (a whole number of samples per saved point)"
-        )
-    n_save = int(round(T / save_dt))
-    if dt is None:
-        n_sub = max(1, int(math.ceil(Ts / 1e-3 - 1e-9)))  # plant substeps of at most 1 ms
-    else:
-        check_range("dt", dt, low=0.0, high=float(Ts), unit="s")
-        n_sub = int(round(Ts / dt))
-        if abs(n_sub * dt - Ts) > 1e-9 * Ts:
-            raise ValueError(f"dt = {dt:g} s must divide Digital.Ts = {Ts:g} s")
-    return n_save, k, n_sub, Ts / n_sub
-
-
 def simulate_digital(car, nominal, poles, road, digital: Digital, *, scheme, n_save, k, n_sub, h, m):
-    """The jitted digital rollout (use ``simulate(..., digital=...)``, which validates the arguments)."""
-    return _simulate_digital(
-        car, nominal, poles, road, digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m
-    )
+    """The jitted digital rollout of ``(scheme, poles)`` (use ``simulate(..., digital=...)``, which validates)."""
+    ctrl = _controller(poles, scheme, m)
+    return rollout_digital(car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h)
 
 
 class Samples(NamedTuple):
@@ -323,11 +265,11 @@ class Samples(NamedTuple):
 
 def simulate_samples(
     car: QuarterCar,
-    poles: Poles,
+    poles: Any,
     road: Any,
     digital: Digital,
     *,
-    scheme: str,
+    scheme: str | None = None,
     T: float,
     nominal: QuarterCar | None = None,
     save_dt: float = 1e-3,
@@ -335,25 +277,52 @@ def simulate_samples(
     m: int = 4,
 ) -> tuple[Any, Samples]:
     """``simulate(..., digital=digital)`` and the controller's per-sample signals (:class:`Samples`)."""
-    from .simulate import _check_inputs
-
     if digital is None:
         raise ValueError("digital: simulate_samples needs a Digital")
-    nominal, (n_save, k, n_sub, h) = _check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital)
-    return _simulate_digital(
-        car, nominal, poles, road, digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m, diagnostics=True
+    ctrl, nominal, (n_save, k, n_sub, h) = _check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital)
+    return rollout_digital(car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h, diagnostics=True)
+
+
+def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, n_sub, h, m, diagnostics=False):
+    """Old entry point of the batch code (``(scheme, poles)``; unchecked)."""
+    ctrl = _controller(poles, scheme, m)
+    return rollout_digital(
+        car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h, diagnostics=diagnostics
     )
 
 
-@partial(jax.jit, static_argnames=("scheme", "n_save", "k", "n_sub", "h", "m", "diagnostics"))
-def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, n_sub, h, m, diagnostics=False):
-    from .simulate import BOUNDS, Trajectory, _checkpointed_scan
+class DigitalState(NamedTuple):
+    """The digital rollout's carry: the plant (+ actuator) state, the controller state, the next command."""
 
+    plant: PlantState  # balanced [zs, zs', zu, zu', f, c], history, ok
+    w: jax.Array  # balanced controller state
+    c_next: jax.Array  # the command applied at the next sample (with delay)
+
+
+def _channels(measures: tuple[str, ...], digital: Digital, nz: jax.Array):
+    """Per measured channel: bias, noise and whether it is quantised (the position sensors zs, zu only)."""
+    zero = jnp.zeros(())
+    bias = jnp.stack([digital.bias_zs if s == "zs" else digital.bias_zu if s == "zu" else zero for s in measures])
+    noise = jnp.stack([nz[0] if s == "zs" else nz[1] if s == "zu" else zero for s in measures])
+    quant = np.array([s in ("zs", "zu") for s in measures])
+    return bias, noise, quant
+
+
+@partial(jax.jit, static_argnames=("n_save", "k", "n_sub", "h", "diagnostics"))
+def rollout_digital(car, nominal, ctrl, road, digital, *, n_save, k, n_sub, h, diagnostics=False):
+    """The digital loop of plant ``car`` and ANY controller family ``ctrl`` (its realisation discretised).
+
+    What it reads: the family's ``measures`` sampled every Ts. Noise, bias and the ADC
+    step act on the position sensors zs and zu; velocities and the road height (the
+    idealised families' signals: skyhook, LQR) are sampled exactly. A semi-active
+    family's clip (``ctrl.force``) acts on the sampled signals.
+    """
     Ts = n_sub * h
     n_samples = n_save * k
-    obs = observer_matrices(nominal, poles, scheme, m)
-    dob = discrete_observer(obs, Ts, digital.method)
-    n = obs.Acl.shape[0]
+    real = ctrl.realisation(nominal)
+    dob = discrete_controller(real, Ts, digital.method)
+    n = real.A.shape[0]
+    measures = ctrl.measures
     a_nom, b_nom = nominal.flat_coefficients()
 
     lag = digital.has_lag
@@ -363,14 +332,13 @@ def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, 
     A_pb = A_p * dp[None, :] / dp[:, None]
     w = etd_weights(A_pb, bn_p / dp, br_p / dp, h)
     sm = step_matrix(w, dp)
-    Np = _PLANT_DIGITAL
 
     # Road nodes of every substep, grouped (save point, sample, substep).
     zr_nodes = on_grid(road, h, n_samples * n_sub, ROAD_NODES)[0].reshape(n_save, k, n_sub, len(ROAD_NODES))
     zr_save = on_grid(road, k * Ts, n_save + 1)
     zr_save = jnp.stack([v[:, 0] for v in zr_save], axis=1)  # (n_save + 1, 3)
 
-    # Measurement noise, one pair per sample (the samples at t = 0 .. T).
+    # Measurement noise, one pair (zs, zu) per sample (the samples at t = 0 .. T).
     if digital.key is None:
         noise = jnp.zeros((n_samples + 1, 2))
     else:
@@ -378,65 +346,58 @@ def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, 
         noise = jax.random.normal(digital.key, (n_samples + 1, 2)) * rms[None, :]
     noise = noise.reshape(-1, 2)
     noise0, noise_rest = noise[0], noise[1:].reshape(n_save, k, 2)
-    bias = jnp.stack([digital.bias_zs, digital.bias_zu])
     q = digital.quant_step
     umax = digital.umax
-    c_y = obs.c_y
+    c_y = jnp.stack([nominal.ms, nominal.mu])
+    i_zs = measures.index("zs") if "zs" in measures else None
+    i_zu = measures.index("zu") if "zu" in measures else None
     feedthrough = digital.method == "tustin"
-    # Without delay, the tustin algebraic loop u = F (C w + Du u + Dy y) solved for u.
+    # Without delay, the tustin algebraic loop u = F (C w + Du u + Dy v) + Dd v solved for u.
     loop_gain = 1.0 / (1.0 - dob.F @ dob.Du) if feedthrough else 1.0
 
-    def nl(dd, dv):
-        dd = jnp.clip(dd, -10.0, 10.0)
-        dv = jnp.clip(dv, -1e3, 1e3)
-        return car.kns * dd**3 + car.cns * dv * jnp.abs(dv)
+    def nl(dd, dv, *vel):
+        return plant_nl(car.kns, car.cns, dd, dv)
 
-    def measure(x, nz):
-        raw = jnp.stack([x[0], x[2]]) + bias + nz
+    def measure(P, zr, nz):
+        source = {"zs": P[0], "zs_dot": P[1], "zu": P[2], "zu_dot": P[3], "zr": zr}
+        bias, noise_k, quant = _channels(measures, digital, nz)
+        raw = jnp.stack([source[s] for s in measures]) + bias + noise_k
         qs = jnp.where(q > 0, q, 1.0)
-        meas = jnp.where(q > 0, qs * jnp.round(raw / qs), raw)
-        return c_y @ meas, meas
+        rounded = jnp.where(q > 0, qs * jnp.round(raw / qs), raw)
+        meas = rounded if quant.all() else jnp.where(quant, rounded, raw)
+        zs_m = meas[i_zs] if i_zs is not None else P[0]
+        zu_m = meas[i_zu] if i_zu is not None else P[2]
+        pos = jnp.stack([zs_m, zu_m])
+        return dob.Cy @ meas, meas, c_y @ pos, pos
 
-    def sample(carry, nz):
-        """The controller cycle at a sample instant: measure, command, observer update."""
-        Pb, hist, wb, c_prev, ok = carry
+    def sample(carry, nz, zr):
+        """The controller cycle at a sample instant: measure, command, controller update."""
+        Pb, hist, ok = carry.plant
+        wb, c_prev = carry.w, carry.c_next
         P = dp * Pb
-        y, meas = measure(P, nz)
+        v, meas, y, pos = measure(P, zr, nz)
         if digital.delay:
             c = c_prev
-            z_hat = dob.C @ wb + dob.Du * c + dob.Dy * y
-            u = dob.F @ z_hat
+            z_hat = dob.C @ wb + dob.Du * c + dob.Dy @ v
+            u = ctrl.force(dob.F @ z_hat + dob.Dd @ v, meas)
             c_next = jnp.clip(u, -umax, umax)
         else:
-            u = loop_gain * (dob.F @ (dob.C @ wb + dob.Dy * y))
+            u = ctrl.force(loop_gain * (dob.F @ (dob.C @ wb + dob.Dy @ v) + dob.Dd @ v), meas)
             c = jnp.clip(u, -umax, umax)
-            z_hat = dob.C @ wb + dob.Du * c + dob.Dy * y
+            z_hat = dob.C @ wb + dob.Du * c + dob.Dy @ v
             c_next = c
-        wb_new = dob.Ad @ wb + dob.Bu * c + dob.By * y
+        wb_new = dob.Ad @ wb + dob.Bu * c + dob.By @ v
         P_new = P.at[5].set(c)
         if not lag:
             P_new = P_new.at[4].set(c)
         good = ok & jnp.isfinite(jnp.sum(wb_new)) & jnp.isfinite(c)
-        new = (P_new / dp, hist, wb_new, c_next, good)
+        new = DigitalState(PlantState(P_new / dp, hist, good), wb_new, c_next)
         carry = jax.tree.map(lambda a, b: jnp.where(good, a, b), new, carry)
-        diag = jnp.stack([meas[0], meas[1], y, u, c]) if diagnostics else None
+        diag = jnp.stack([pos[0], pos[1], y, u, c]) if diagnostics else None
         return carry, (z_hat, diag)
 
     def substep(carry, zr4):
-        Pb, hist, wb, c_prev, ok = carry
-        o = sm.G @ jnp.concatenate([Pb, zr4, hist])
-        Pc = o[:Np] + sm.g_new * nl(o[Np], o[Np + 1])
-        zs, zs_d, zu, zu_d = dp[0] * Pc[0], dp[1] * Pc[1], dp[2] * Pc[2], dp[3] * Pc[3]
-        good = (
-            ok
-            & jnp.isfinite(jnp.sum(Pc))
-            & (jnp.abs(zs - zu) <= BOUNDS["suspension travel |zs - zu| [m]"])
-            & (jnp.abs(zu - zr4[-1]) <= BOUNDS["tyre deflection |zu - zr| [m]"])
-            & (jnp.abs(zs) <= BOUNDS["body displacement |zs| [m]"])
-            & (jnp.maximum(jnp.abs(zs_d), jnp.abs(zu_d)) <= BOUNDS["velocities |zs'|, |zu'| [m/s]"])
-        )
-        new_hist = jnp.concatenate([hist[1:], nl(zs - zu, zs_d - zu_d)[None]])
-        return (jnp.where(good, Pc, Pb), jnp.where(good, new_hist, hist), wb, c_prev, good), None
+        return carry._replace(plant=plant_substep(sm, dp, nl, 2, carry.plant, zr4)), None
 
     def period(carry, xs):
         """Integrate the plant over one sample period, then run the controller cycle at its end."""
@@ -445,12 +406,12 @@ def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, 
             carry, _ = substep(carry, zr_sub[0])
         else:
             carry, _ = jax.lax.scan(substep, carry, zr_sub)
-        return sample(carry, nz)
+        return sample(carry, nz, zr_sub[-1, -1])
 
-    signals = _digital_outputs(car, nominal, scheme, A_p, bn_p, br_p, dp, a_nom, b_nom)
+    signals = _digital_outputs(car, nominal, ctrl, A_p, bn_p, br_p, dp, a_nom, b_nom)
 
     def outputs(carry, z_hat, zr3):
-        return signals(carry[0], z_hat * dob.d, zr3) | {"ok": carry[4]}
+        return signals(carry.plant.X, z_hat * dob.d, zr3) | {"ok": carry.plant.ok}
 
     def save_step(carry, xs):
         zr_k, nz_k, zr3 = xs
@@ -465,14 +426,18 @@ def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, 
             out["samples"] = diag
         return carry, out
 
-    carry0 = (jnp.zeros(Np), jnp.zeros(len(ROAD_NODES)), jnp.zeros(n), jnp.array(0.0), jnp.array(True))
-    carry0, (z_hat0, diag0) = sample(carry0, noise0)
+    Np = _PLANT_DIGITAL
+    carry0 = DigitalState(
+        PlantState(jnp.zeros(Np), jnp.zeros(len(ROAD_NODES)), jnp.array(True)), jnp.zeros(n), jnp.array(0.0)
+    )
+    carry0, (z_hat0, diag0) = sample(carry0, noise0, zr_save[0, 0])
     first = outputs(carry0, z_hat0, zr_save[0])
     outs = _checkpointed_scan(save_step, carry0, (zr_nodes, noise_rest, zr_save[1:]), n_save)
     samples = outs.pop("samples", None)
     outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
     plant, est, truth = outs["plant"], outs["estimates"], outs["truth"]
     names = ("zs", "zs_dot", "zu", "zu_dot", "zr", "zr_dot", "u", "zs_ddot", "zu_ddot")
+    extra = {"x_hat": outs["x_hat"]} if "x_hat" in outs else {}
     traj = Trajectory(
         t=jnp.arange(n_save + 1) * (k * Ts),
         **{name: plant[:, i] for i, name in enumerate(names)},
@@ -482,6 +447,7 @@ def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, 
         flat_hat=est[:, :4],
         ok=outs["ok"],
         save_dt=k * Ts,
+        **extra,
     )
     if not diagnostics:
         return traj
@@ -489,15 +455,19 @@ def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, 
     return traj, Samples(jnp.arange(n_samples + 1) * Ts, *(sm_all[:, i] for i in range(5)))
 
 
-def _digital_outputs(car, nominal, scheme, A, bn, br, dp, a_nom, b_nom):
+def _digital_outputs(car, nominal, ctrl, A, bn, br, dp, a_nom, b_nom):
     """Signals at a saved instant (right limits: after that sample's command update).
 
     ``u`` is the force applied, f. The flat output's derivatives come from
     P' = A P + b_nl nl + b_road zr differentiated along the trajectory (as in
     the continuous simulator), and the true disturbance from y'''' like the
     observer's model: y'''' + a . y - b f (model) or y'''' - b f (lumped).
+    Estimates: the observer's eta1..eta4, xi1 (chapter families), else zeros;
+    a Kalman family's x_hat.
     """
     ms_n, mu_n = nominal.ms, nominal.mu
+    observer = ctrl.estimates == "observer"
+    kalman = ctrl.estimates == "kalman"
 
     def outputs(Pb, z_hat, zr3):
         zr, zr_d, zr_dd = zr3[0], zr3[1], zr3[2]
@@ -516,12 +486,15 @@ def _digital_outputs(car, nominal, scheme, A, bn, br, dp, a_nom, b_nom):
         y = jnp.stack([ms_n * zs + mu_n * zu, ms_n * zs_d + mu_n * zu_d, ms_n * P1[1] + mu_n * P1[3]])
         y = jnp.concatenate([y, (ms_n * P2[1] + mu_n * P2[3])[None]])
         y4 = ms_n * P3[1] + mu_n * P3[3]
-        disturbance = y4 - b_nom * f if scheme == "lumped" else y4 + a_nom @ y - b_nom * f
-        return dict(
+        disturbance = y4 - b_nom * f if ctrl.lumped else y4 + a_nom @ y - b_nom * f
+        out = dict(
             plant=jnp.stack([zs, zs_d, zu, zu_d, zr, zr_d, f, P1[1], P1[3]]),
-            estimates=z_hat[:5],
+            estimates=z_hat[:5] if observer else jnp.zeros(5),
             truth=jnp.concatenate([y, disturbance[None]]),
         )
+        if kalman:
+            out["x_hat"] = z_hat[:5]
+        return out
 
     return outputs
 
@@ -538,21 +511,23 @@ def _phi1(A: jax.Array, h: Any) -> jax.Array:
 
 
 def sampled_loop_delta(
-    car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, digital: Digital, m: int = 4
+    car: QuarterCar, nominal: QuarterCar, poles: Any, scheme: str | None, digital: Digital, m: int = 4
 ) -> jax.Array:
     """Delta form of the loop's one-period map: Phi = I + Ts * Delta (balanced error coordinates).
 
-    State [plant x (4, + the actuator force f with a lag), observer w (n), (+ the
+    Any controller family (``poles`` a controller object, or today's ``(poles, scheme)``).
+    State [plant x (4, + the actuator force f with a lag), controller w (n), (+ the
     delayed command with ``delay``)]; linearised at rest (the spring and damper
-    nonlinearities have zero slope there; saturation and quantisation are inactive,
-    noise and bias do not enter). The eigenvalues mu of Delta give those of the
-    monodromy matrix as 1 + Ts mu without the cancellation of forming I + Ts Delta.
+    nonlinearities have zero slope there; saturation, quantisation and a semi-active
+    clip are left out, noise and bias do not enter). The eigenvalues mu of Delta give
+    those of the monodromy matrix as 1 + Ts mu without the cancellation of forming
+    I + Ts Delta.
     """
-    check_scheme(scheme)
+    ctrl = _controller(poles, scheme, m)
     Ts = digital.Ts
-    obs = observer_matrices(nominal, poles, scheme, m)
-    dob = discrete_observer(obs, Ts, digital.method)
-    n = obs.Acl.shape[0]
+    real = ctrl.realisation(nominal)
+    dob = discrete_controller(real, Ts, digital.method)
+    n = real.A.shape[0]
     lag = digital.has_lag
     wa = 2 * jnp.pi * digital.actuator_hz if lag else 0.0
     A6, _, _ = _plant_matrices(car, wa)
@@ -567,31 +542,32 @@ def sampled_loop_delta(
     phi = _phi1(Apb, Ts)
     dPx = (Apb @ phi) * dpl[:, None] / dpl[None, :]
     dPc = (phi @ (Bp / dpl)) * dpl
-    # Observer in its balanced coordinates; y = cy_x @ x.
-    cy_x = jnp.zeros(npl).at[0].set(obs.c_y[0]).at[2].set(obs.c_y[1])
+    # Controller in its balanced coordinates; v = Cx @ x.
+    M, _ = signal_matrix(ctrl.measures)
+    Cx = dob.Cy @ jnp.zeros((M.shape[0], npl)).at[:, :N_PLANT].set(M)
     F_C = dob.F @ dob.C
     if digital.delay:
-        # Extra state: the command applied next sample. c_k = state; c_next = F z_hat.
+        # Extra state: the command applied next sample. c_k = state; c_next = F z_hat + Dd v.
         N = npl + n + 1
         ic = npl + n
         D = jnp.zeros((N, N))
         D = D.at[:npl, :npl].set(dPx).at[:npl, ic].set(dPc)
-        D = D.at[npl:ic, :npl].set(jnp.outer(dob.dBy, cy_x))
+        D = D.at[npl:ic, :npl].set(dob.dBy @ Cx)
         D = D.at[npl:ic, npl:ic].set(dob.dAd).at[npl:ic, ic].set(dob.dBu)
-        row_x = (dob.F @ dob.Dy) * cy_x
+        row_x = (dob.F @ dob.Dy + dob.Dd) @ Cx
         row = jnp.concatenate([row_x, F_C, (dob.F @ dob.Du)[None] - 1.0]) / Ts
         D = D.at[ic].set(row)
     else:
         g = 1.0 / (1.0 - dob.F @ dob.Du)
-        kx = g * (dob.F @ dob.Dy) * cy_x  # c_k = kx @ x + kw @ w
+        kx = (g * (dob.F @ dob.Dy + dob.Dd)) @ Cx  # c_k = kx @ x + kw @ w
         kw = g * F_C
         N = npl + n
         D = jnp.zeros((N, N))
         D = D.at[:npl, :npl].set(dPx + jnp.outer(dPc, kx)).at[:npl, npl:].set(jnp.outer(dPc, kw))
-        D = D.at[npl:, :npl].set(jnp.outer(dob.dBy, cy_x) + jnp.outer(dob.dBu, kx))
+        D = D.at[npl:, :npl].set(dob.dBy @ Cx + jnp.outer(dob.dBu, kx))
         D = D.at[npl:, npl:].set(dob.dAd + jnp.outer(dob.dBu, kw))
-    # Error coordinates (w - S x, S the true observer state in balanced units), then balance.
-    S = true_observer_state(nominal, scheme, m) / dob.d[:, None]
+    # Error coordinates (w - S x, S the true controller state in balanced units), then balance.
+    S = real.S / dob.d[:, None]
     T = jnp.eye(N).at[npl : npl + n, :N_PLANT].set(-S)
     Ti = jnp.eye(N).at[npl : npl + n, :N_PLANT].set(S)
     Dy = T @ D @ Ti
@@ -660,26 +636,30 @@ def sampled_spectral_radius(
 
 
 def continuous_abscissa(
-    car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, actuator_hz: Any = None, m: int = 4
+    car: QuarterCar, nominal: QuarterCar, poles: Any, scheme: str | None, actuator_hz: Any = None, m: int = 4
 ) -> jax.Array:
-    """Spectral abscissa [1/s] of the continuous loop, with an optional first-order actuator.
+    """Spectral abscissa [1/s] of the continuous loop, with an optional first-order actuator (any family).
 
-    Without the actuator this is :func:`qcar_jax.stability.closed_loop_abscissa`.
+    Without the actuator this is :func:`qcar_jax.stability.closed_loop_abscissa`. With one,
+    the controller's own model input is the command c (what it computes), the plant gets f.
     """
     from .stability import closed_loop_abscissa, spectral_abscissa
 
+    ctrl = _controller(poles, scheme, m)
     if actuator_hz is None:
-        return closed_loop_abscissa(car, nominal, poles, scheme, m)
-    obs = observer_matrices(nominal, poles, scheme, m)
-    n = obs.Acl.shape[0]
+        return closed_loop_abscissa(car, nominal, ctrl, ctrl.scheme, m)
+    real = ctrl.realisation(nominal)
+    n = real.A.shape[0]
     A6, _, _ = _plant_matrices(car, 2 * jnp.pi * actuator_hz)
     Ap, Bp = A6[:5, :5], A6[:5, 5]
-    cy_x = jnp.zeros(5).at[0].set(obs.c_y[0]).at[2].set(obs.c_y[1])
+    M, _ = signal_matrix(ctrl.measures)
+    Cx = real.Cy @ jnp.zeros((M.shape[0], 5)).at[:, :N_PLANT].set(M)
+    Dx = real.D @ Cx  # c = C x_c + Dx x
     N = 5 + n
     A = jnp.zeros((N, N))
-    A = A.at[:5, :5].set(Ap).at[:5, 5:].set(jnp.outer(Bp, obs.F))
-    A = A.at[5:, :5].set(jnp.outer(obs.K, cy_x)).at[5:, 5:].set(obs.Acl + jnp.outer(obs.bu, obs.F))
-    S = true_observer_state(nominal, scheme, m)
+    A = A.at[:5, :5].set(Ap + jnp.outer(Bp, Dx)).at[:5, 5:].set(jnp.outer(Bp, real.C))
+    A = A.at[5:, :5].set(real.By @ Cx + jnp.outer(real.Bu, Dx)).at[5:, 5:].set(real.A + jnp.outer(real.Bu, real.C))
+    S = real.S
     T = jnp.eye(N).at[5:, :N_PLANT].set(-S)
     Ti = jnp.eye(N).at[5:, :N_PLANT].set(S)
     Ay = T @ A @ Ti
@@ -687,42 +667,13 @@ def continuous_abscissa(
     return spectral_abscissa(Ay * e[None, :] / e[:, None])
 
 
-@partial(jax.jit, static_argnames=("scheme", "method", "delay", "lag", "m"))
-def _abscissa_over_rates(car, nominal, poles, Ts, act, *, scheme, method, delay, lag, m):
+@partial(jax.jit, static_argnames=("method", "delay", "lag"))
+def _abscissa_over_rates(car, nominal, ctrl, Ts, act, *, method, delay, lag):
     def one(ts):
         dig = _unchecked_digital(ts, method, delay, act if lag else None)
-        return sampled_abscissa(car, nominal, poles, scheme, dig, m)
+        return sampled_abscissa(car, nominal, ctrl, None, dig)
 
     return jax.vmap(one)(Ts)
-
-
-def replace_unchecked(digital: Digital, **changes: Any) -> Digital:
-    """A copy with some fields changed, without validation (inside traced code)."""
-    obj = object.__new__(Digital)
-    for f in dataclasses.fields(Digital):
-        object.__setattr__(obj, f.name, changes.get(f.name, getattr(digital, f.name)))
-    return obj
-
-
-def _unchecked_digital(Ts, method, delay, actuator_hz) -> Digital:
-    """A Digital built inside traced code (skips the eager validation)."""
-    obj = object.__new__(Digital)
-    vals = dict(
-        Ts=Ts,
-        method=method,
-        delay=delay,
-        noise_rms_zs=0.0,
-        noise_rms_zu=0.0,
-        quant_step=0.0,
-        umax=math.inf,
-        actuator_hz=actuator_hz,
-        bias_zs=0.0,
-        bias_zu=0.0,
-        key=None,
-    )
-    for k, v in vals.items():
-        object.__setattr__(obj, k, v)
-    return obj
 
 
 def stable_rates(
@@ -741,14 +692,12 @@ def stable_rates(
     out = _abscissa_over_rates(
         car,
         nominal,
-        poles,
+        _controller(poles, scheme, m),
         jnp.asarray(1.0 / rates),
         act,
-        scheme=scheme,
         method=digital.method,
         delay=digital.delay,
         lag=digital.has_lag,
-        m=m,
     )
     return np.asarray(out)
 

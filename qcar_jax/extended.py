@@ -40,9 +40,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .model import Poles, QuarterCar, as_leaves, check_range, pytree_dataclass
+from .model import Poles, as_leaves, check_range, pytree_dataclass
 
-__all__ = ["Extended", "controller_alpha_factors", "design_coefficients_factors", "check_extended", "N_REF"]
+__all__ = [
+    "Extended",
+    "controller_alpha_factors",
+    "design_coefficients_factors",
+    "check_extended",
+    "N_REF",
+    "filter_block",
+]
 
 N_REF = 4  # order of each reference filter
 W_MAX = 1e5  # [rad/s] upper end of every frequency's allowed range
@@ -219,61 +226,3 @@ def filter_block(w: jax.Array) -> tuple[jax.Array, jax.Array]:
     A = A.at[N_REF - 1].set(-jnp.stack([w**4, 4 * w**3, 6 * w**2, 4 * w]))
     b = jnp.zeros(N_REF).at[N_REF - 1].set(w**4)
     return A, b
-
-
-def extended_loop(car: QuarterCar, nominal: QuarterCar, ex: Extended, scheme: str, m: int):
-    """The :class:`~qcar_jax.closed_loop.ClosedLoop` of the extended controller."""
-    from .closed_loop import N_PLANT, add_observer, assemble_loop, plant_block, true_observer_state
-    from .gains import n_disturbance_states, observer_gains
-
-    r = n_disturbance_states(m)
-    n_obs = 4 + r
-    o = N_PLANT
-    i_xf = o + n_obs  # index of xf (if lowpass)
-    i_ref = i_xf + int(ex.lowpass)  # first reference filter state (if reference)
-    N = i_ref + 2 * N_REF * int(ex.reference)
-    ms, mu = car.ms, car.mu
-
-    a_nom, b_nom = nominal.flat_coefficients()
-    alpha = controller_alpha_factors(ex.wc, ex.zc)
-    c = design_coefficients_factors(ex.wo, ex.zo, ex.po)
-    model_based = scheme == "model"
-    K = observer_gains(c, a_nom if model_based else None)
-
-    # Control law u = F @ X.
-    eta_part = (a_nom - alpha) if model_based else -alpha
-    F = jnp.zeros(N).at[o : o + 4].set(eta_part)
-    if ex.lowpass:
-        F = F.at[i_xf].set(-ex.kappa)
-    else:
-        F = F.at[o + 4].set(-ex.kappa)
-    if ex.reference:
-        # R_k = lam_s ms_nom p_lo_k + lam_u mu_nom p_hi_k, k = 0..4 (R_4 from the filter equation)
-        for j, (lam, mass, w) in enumerate(((ex.lam_s, nominal.ms, ex.w_lo), (ex.lam_u, nominal.mu, ex.w_hi))):
-            s = i_ref + j * N_REF
-            A_f, b_f = filter_block(w)
-            g = lam * mass
-            # + alpha . R_{0..3} + R_4, with R_4 = A_f[3] @ p + b_f[3] zu
-            F = F.at[s : s + N_REF].add(g * (alpha + A_f[N_REF - 1]))
-            F = F.at[2].add(g * b_f[N_REF - 1])
-    F = F / b_nom
-
-    A, b_nl, b_road = plant_block(car, N)
-    A = A.at[1, :].add(F / ms)
-    A = A.at[3, :].add(-F / mu)
-
-    # Observer: z' = A_o z + b_nom u e_eta4 + K (y - eta1) (as the chapter's).
-    A, c_y = add_observer(A, F, K, a_nom, b_nom, nominal, n_obs, model_based)
-
-    if ex.lowpass:
-        A = A.at[i_xf, o + 4].add(ex.w_xi).at[i_xf, i_xf].add(-ex.w_xi)
-    if ex.reference:
-        for j, w in enumerate((ex.w_lo, ex.w_hi)):
-            s = i_ref + j * N_REF
-            A_f, b_f = filter_block(w)
-            A = A.at[s : s + N_REF, s : s + N_REF].add(A_f)
-            A = A.at[s : s + N_REF, 2].add(b_f)  # driven by the measured zu
-
-    S_obs = true_observer_state(nominal, scheme, m)
-    S = jnp.concatenate([S_obs, jnp.zeros((N - N_PLANT - n_obs, N_PLANT))])
-    return assemble_loop(car, A, b_nl, b_road, F, a_nom, b_nom, c_y, S)

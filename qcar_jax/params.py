@@ -12,12 +12,15 @@ writes / reads a design as JSON.
 
 from __future__ import annotations
 
+import math
+import re
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
 from .baselines import BASELINES, LQG, KalmanNoise, LQRWeights, Skyhook
+from .controllers.fixed_order import FixedOrder
 from .extended import KAPPA_MAX, LAM_MAX, Extended
 from .model import Poles
 
@@ -28,21 +31,26 @@ __all__ = [
     "flat_values",
     "from_flat",
     "linear_names",
+    "is_linear",
     "default_bounds",
     "design_to_json",
     "design_from_json",
 ]
 
-STRUCTURES = ("poles", "extended", "baseline")
+STRUCTURES = ("poles", "extended", "baseline", "fixed_order")
 _LINEAR = {"kappa": (0.0, KAPPA_MAX), "lam_s": (-LAM_MAX, LAM_MAX), "lam_u": (-LAM_MAX, LAM_MAX)}
+# FixedOrder's scalars: log-rates, damping logits and gains, all unbounded and linear
+_FIXED_ORDER = re.compile(r"^(log_rate\d+|log_wn\d+|zeta_logit\d+|B\d+_\d+|D\d+)$")
 
 
 def structure_of(params: Any) -> str:
-    """``"poles"``, ``"extended"`` or ``"baseline"``."""
+    """``"poles"``, ``"extended"``, ``"baseline"`` or ``"fixed_order"``."""
     if isinstance(params, Poles):
         return "poles"
     if isinstance(params, Extended):
         return "extended"
+    if isinstance(params, FixedOrder):
+        return "fixed_order"
     if isinstance(params, (Skyhook, LQRWeights, LQG)):
         return "baseline"
     raise ValueError(f"controller parameters: unknown type {type(params).__name__}")
@@ -55,21 +63,21 @@ def _leaf_names(params: Any) -> list[str]:
 
 def flat_names(params: Any) -> tuple[str, ...]:
     """The scalars' names, in a fixed order."""
-    if isinstance(params, Extended):
+    if isinstance(params, (Extended, FixedOrder)):
         return params.flat_names()
     return tuple(_leaf_names(params))
 
 
 def flat_values(params: Any) -> dict[str, float]:
     """``{name: value}`` (concrete parameters)."""
-    if isinstance(params, Extended):
+    if isinstance(params, (Extended, FixedOrder)):
         return params.flat_values()
     return {n: float(v) for n, v in zip(_leaf_names(params), jax.tree.leaves(params), strict=True)}
 
 
 def from_flat(template: Any, values: dict[str, Any]) -> Any:
     """``template`` with the named scalars replaced (values may be traced; not validated)."""
-    if isinstance(template, Extended):
+    if isinstance(template, (Extended, FixedOrder)):
         return template.with_flat(values)
     names = _leaf_names(template)
     unknown = set(values) - set(names)
@@ -84,8 +92,16 @@ def linear_names() -> tuple[str, ...]:
     return tuple(_LINEAR)
 
 
+def is_linear(name: str) -> bool:
+    """Whether the scalar ``name`` is tuned on a linear scale (else it is positive, tuned in log space)."""
+    return name in _LINEAR or bool(_FIXED_ORDER.match(name))
+
+
 def default_bounds(name: str) -> tuple[float, float] | None:
-    """Bounds applied when a linear scalar is tuned without explicit ones (its allowed range)."""
+    """Bounds applied when a linear scalar is tuned without explicit ones (its allowed range;
+    FixedOrder's scalars are unbounded)."""
+    if _FIXED_ORDER.match(name):
+        return (-math.inf, math.inf)
     return _LINEAR.get(name)
 
 
@@ -94,6 +110,8 @@ def design_to_json(scheme: str, params: Any) -> dict[str, Any]:
     d: dict[str, Any] = {"scheme": scheme, "structure": structure_of(params), "values": flat_values(params)}
     if isinstance(params, Extended):
         d.update(m=params.m, lowpass=params.lowpass, reference=params.reference)
+    if isinstance(params, FixedOrder):
+        d.update(n_real=params.n_real, n_pair=params.n_pair)
     return d
 
 
@@ -120,6 +138,9 @@ def design_from_json(d: dict[str, Any], where: str = "design") -> tuple[str, Any
                 for name in ("wc", "zc", "wo", "zo")
             }
             return scheme, Extended(**vec, **v, lowpass=bool(d.get("lowpass")), reference=bool(d.get("reference")))
+        if structure == "fixed_order":
+            fo = FixedOrder.zeros(int(d.get("n_real", 0)), int(d.get("n_pair", 0)))
+            return scheme, fo.with_flat(v).replace()
         if structure == "baseline":
             if scheme == "lqg":
                 w = {k.split(".", 1)[1]: x for k, x in v.items() if k.startswith("weights.")}

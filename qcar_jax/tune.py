@@ -68,7 +68,7 @@ from .evaluate import batch_objective, passive_costs
 from .io import open_run_dir, write_json, write_text
 from .model import Poles, QuarterCar
 from .objective import PENALTIES, WEIGHTABLE, Objective
-from .params import default_bounds, design_to_json, flat_names, flat_values, from_flat, linear_names
+from .params import default_bounds, design_to_json, flat_names, flat_values, from_flat, is_linear
 from .scenarios import Batch, ScenarioSpec, draw
 
 __all__ = ["TuneConfig", "parse_tune_config", "load_tune_config", "run_tune", "Params", "POLE_NAMES"]
@@ -92,7 +92,7 @@ _TUNING_KEYS = {
     "structure",
     "road_interp",
 }
-_SCHEMES = ("model", "lumped") + BASELINES
+_SCHEMES = ("model", "lumped") + BASELINES + ("fixed_order",)
 
 _OPT_KEYS = {"name", "learning_rate", "schedule", "decay_rate", "warmup_steps", "clip_norm"}
 _OBJ_KEYS = {
@@ -189,7 +189,8 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         data,
         "config",
         {"car", "tuning", "objective", "scenarios"},
-        {"nominal", "meta", "optimizer", "validation", "digital", "poles", "extended"} | set(_BASELINE_TABLES),
+        {"nominal", "meta", "optimizer", "validation", "digital", "poles", "extended", "fixed_order"}
+        | set(_BASELINE_TABLES),
     )
     car, nominal = parse_cars(data)
     tun = data["tuning"]
@@ -222,7 +223,7 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
     for f in free:
         if f not in names:
             raise ValueError(f"tuning.free: unknown parameter {f!r} (allowed: {', '.join(names)})")
-        if f not in linear_names() and not init[f] > 0:
+        if not is_linear(f) and not init[f] > 0:
             raise ValueError(
                 f"tuning.free: {f} = {init[f]:g} is tuned in log space and must start > 0 "
                 "(give it a positive initial value or leave it out of tuning.free)"
@@ -246,7 +247,7 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         ):
             raise ValueError(f"tuning.bounds.{k} = {v!r}: must be [low, high] numbers")
         lo, hi = float(v[0]), float(v[1])
-        if k in linear_names():
+        if is_linear(k):
             if not lo < hi:
                 raise ValueError(f"tuning.bounds.{k} = {v!r}: need low < high")
         elif not 0 < lo < hi:
@@ -256,7 +257,7 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
             raise ValueError(f"tuning.bounds.{k} = [{lo:g}, {hi:g}]: excludes the initial value {k} = {p0:g}")
         bounds.append((k, lo, hi))
     for k in free:  # linear parameters: bounded by their allowed range unless given
-        if k in linear_names() and k not in bnd_t:
+        if is_linear(k) and k not in bnd_t:
             lo, hi = default_bounds(k)
             if not lo < init[k] < hi:
                 raise ValueError(
@@ -356,9 +357,45 @@ def _parse_digital_for(data: dict[str, Any], dt: float, scheme: str, params: Any
     return parse_digital(data["digital"], dt)
 
 
+_FIXED_ORDER_KEYS = {"n_real", "n_pair", "rate", "wn", "zeta", "B", "D"}
+
+
+def parse_fixed_order(table: dict[str, Any]) -> Any:
+    """The ``[fixed_order]`` table: a :class:`~qcar_jax.controllers.FixedOrder` to start from.
+
+    ``n_real`` / ``n_pair`` (default 1, 1): the order n = n_real + 2 n_pair; ``rate``, ``wn``
+    [rad/s], ``zeta`` (0 < zeta < 1): every initial pole; ``B`` (n x 2 list) and ``D`` (2 numbers)
+    the initial gains (default zero: the passive car).
+    """
+    from .controllers import FixedOrder
+
+    _check_keys(table, "fixed_order", set(), _FIXED_ORDER_KEYS)
+    n_real = _int(table, "n_real", "fixed_order", 0) if "n_real" in table else 1
+    n_pair = _int(table, "n_pair", "fixed_order", 0) if "n_pair" in table else 1
+    kw = {k: _number(table, k, "fixed_order") for k in ("rate", "wn", "zeta") if k in table}
+    for k in ("rate", "wn"):
+        if k in kw and not kw[k] > 0:
+            raise ValueError(f"fixed_order.{k} = {kw[k]:g}: allowed range is (0, inf) rad/s")
+    if "zeta" in kw and not 0 < kw["zeta"] < 1:
+        raise ValueError(f"fixed_order.zeta = {kw['zeta']:g}: allowed range is (0, 1)")
+    try:
+        fo = FixedOrder.zeros(n_real, n_pair, **kw)
+    except ValueError as e:
+        raise ValueError(f"fixed_order: {e}") from None
+    gains = {k: table[k] for k in ("B", "D") if k in table}
+    return fo.replace(**gains) if gains else fo
+
+
 def _initial_params(data: dict[str, Any], scheme: str, m: int, nominal: QuarterCar) -> Any:
     """The initial parameters: [poles] (+ [extended]) for the chapter's schemes, a baseline's tables else."""
     tun = data["tuning"]
+    if scheme == "fixed_order":
+        structure = tun.get("structure", "fixed_order")
+        if structure != "fixed_order":
+            raise ValueError(f"tuning.structure = {structure!r}: scheme fixed_order takes structure fixed_order")
+        return parse_fixed_order(data.get("fixed_order", {}))
+    if "fixed_order" in data:
+        raise ValueError('fixed_order: only for tuning.scheme = "fixed_order"')
     structure = tun.get("structure", "baseline" if scheme in BASELINES else "poles")
     if scheme in BASELINES:
         if structure != "baseline":
@@ -467,7 +504,7 @@ class Params:
         names = flat_names(cfg.poles)
         init = flat_values(cfg.poles)
         b = {k: (lo, hi) for k, lo, hi in cfg.bounds}
-        linear = tuple(k in linear_names() for k in names)
+        linear = tuple(is_linear(k) for k in names)
 
         def tr(x: float, lin: bool) -> float:  # bounds live in theta's scale: linear or log
             return x if lin else math.log(x)

@@ -52,6 +52,7 @@ import numpy as np
 
 from ..io import write_json, write_text
 from ..tune import POLE_NAMES, Params, TuneConfig, Tuner, load_tune_config
+from .paths import config_path
 
 __all__ = [
     "METHODS",
@@ -202,8 +203,6 @@ def make_problem(quick: bool = False, seed: int = 0, config: str | Path | None =
     if key in _PROBLEMS:
         return _PROBLEMS[key]
     if config is None:
-        from .harness import config_path
-
         config = config_path("tune.toml")
     cfg = load_tune_config(config, comparison_overrides(quick, seed))
     t0 = time.perf_counter()

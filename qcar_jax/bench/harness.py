@@ -40,20 +40,13 @@ from typing import Any
 
 import numpy as np
 
+from .paths import config_path
+
 __all__ = ["SECTIONS", "QUICK_SECTIONS", "run", "render", "main"]
 
 SECTIONS = ("solvers", "batches", "profile", "gradients", "compile", "limits", "dfo", "sweeps")
 QUICK_SECTIONS = ("solvers", "batches", "profile", "gradients", "compile", "limits")
 SLOW = (4.0, 0.7, 80.0, 3.0, 80.0)  # moderate poles that stay bounded on rough roads (wc, zc, wo, zo, po)
-
-
-def config_path(name: str) -> Path:
-    """``configs/NAME`` of this clone: from the working directory, or beside the package (editable install)."""
-    for root in (Path.cwd(), Path(__file__).resolve().parents[2]):
-        p = root / "configs" / name
-        if p.is_file():
-            return p
-    raise FileNotFoundError(f"configs/{name} not found: run the benchmark from the root of a qcar_jax clone")
 
 
 def _log(msg: str) -> None:
@@ -238,13 +231,16 @@ def _rebuilt_step(car, poles, h: float = 1e-3):
 
     Returns ``(step(level), n_state, n_hist, d)`` (``d``: the balancing, zs = d[0] X[:, 0]);
     ``step(level)`` is a scan body on carry ``(X (B, N), hist (B, 4), ok (B,))`` and input ``zr4 (B, 4)``; level 0: the
-    matrix-vector product only; 1: + the scalar nonlinearity and its history; 2: + the
-    bound checks and freeze (what ``simulate`` does per step).
+    matrix-vector product only; 1: + the scalar nonlinearity and its history; 2: the
+    simulator's own substep (:func:`qcar_jax.rollout.plant_substep`, vmapped: + the bound
+    checks on the physical states and the freeze).
     """
+    import jax
     import jax.numpy as jnp
 
     from qcar_jax.closed_loop import closed_loop
     from qcar_jax.integrators import ROAD_NODES, balance, etd_weights, step_matrix
+    from qcar_jax.rollout import PlantState, plant_nl, plant_substep
 
     cl = closed_loop(car, car, poles, "model")
     N = cl.A.shape[0]
@@ -254,8 +250,11 @@ def _rebuilt_step(car, poles, h: float = 1e-3):
     A_bal = A_y * d[None, :] / d[:, None]
     sm = step_matrix(etd_weights(A_bal, (Tm @ cl.b_nl) / d, (Tm @ cl.b_road) / d, h), d)
 
-    def nl(dd, dv):
-        return cl.kns * jnp.clip(dd, -10, 10) ** 3 + cl.cns * jnp.clip(dv, -1e3, 1e3) * jnp.abs(dv)
+    def nl(dd, dv, *vel):
+        return plant_nl(cl.kns, cl.cns, dd, dv)
+
+    # level 2 is the simulator's own substep (bounds on the physical states), batched
+    full = jax.vmap(lambda X, hist, ok, zr4: plant_substep(sm, d, nl, 2, PlantState(X, hist, ok), zr4))
 
     def make(level):
         def step(carry, zr4):
@@ -268,9 +267,7 @@ def _rebuilt_step(car, poles, h: float = 1e-3):
             new_hist = jnp.concatenate([hist[:, 1:], nl(zs - zu, d[1] * Xc[:, 1] - d[3] * Xc[:, 3])[:, None]], 1)
             if level == 1:
                 return (Xc, new_hist, ok), None
-            good = ok & jnp.isfinite(jnp.sum(Xc, 1)) & (jnp.abs(zs - zu) <= 1.0) & (jnp.abs(zu - zr4[:, -1]) <= 1.0)
-            good = good & (jnp.abs(zs) <= 10.0) & (jnp.maximum(jnp.abs(Xc[:, 1]), jnp.abs(Xc[:, 3])) <= 100.0)
-            return (jnp.where(good[:, None], Xc, X), jnp.where(good[:, None], new_hist, hist), good), None
+            return tuple(full(X, hist, ok, zr4)), None
 
         return step
 
@@ -364,7 +361,7 @@ def gradient_case(mode: str, n_batch: int, repeats: int, horizon: float = 15.0) 
     """
     import jax.numpy as jnp
 
-    import qcar_jax.simulate as sim
+    import qcar_jax.rollout as sim
     from qcar_jax.tune import Tuner, load_tune_config
 
     if mode == "reverse_nockpt":
