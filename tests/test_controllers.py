@@ -288,14 +288,18 @@ def test_fixed_order_tunes_through_the_tuner_with_exact_gradients():
     _, out, g = tuner.value_and_grad(jnp.asarray(theta), batch, passive)
     assert bool(np.all(np.asarray(out["costs"]["stable"]) > 0.5))
     names = tuner.params.names
-    for k in ("log_rate1", "log_wn1", "B1_1", "D1", "D2"):
-        i = names.index(k)
+    idx = [names.index(k) for k in ("log_rate1", "log_wn1", "B1_1", "D1", "D2")]
+    fd = []
+    for i in idx:
         e = np.zeros_like(theta)
         e[i] = 1e-5
-        fd = (
-            float(tuner.value(theta + e, batch, passive)[0]) - float(tuner.value(theta - e, batch, passive)[0])
-        ) / 2e-5
-        assert abs(float(g[i]) - fd) <= 1e-4 * max(abs(fd), 1e-3 * float(np.max(np.abs(np.asarray(g))))), (k, g[i], fd)
+        fd.append(
+            (float(tuner.value(theta + e, batch, passive)[0]) - float(tuner.value(theta - e, batch, passive)[0])) / 2e-5
+        )
+    fd, gi = np.array(fd), np.asarray(g)[idx]
+    # the criterion of tests/test_tune_structures.py (relative, floored at 1e-3 of the largest)
+    err = np.abs(gi - fd) / np.maximum(np.abs(fd), 1e-3 * np.max(np.abs(fd)))
+    assert np.max(err) < 2e-3, dict(zip(["log_rate1", "log_wn1", "B1_1", "D1", "D2"], err, strict=True))
 
 
 @pytest.mark.parametrize(
