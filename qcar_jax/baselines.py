@@ -337,6 +337,22 @@ _lqr_problem_jit = jax.jit(lqr_problem)
 _kalman_problem_jit = jax.jit(kalman_problem)
 
 
+def _margin(*mats: Any) -> float:
+    """:func:`~qcar_jax.riccati.hamiltonian_margin`, NaN if the matrices overflow or R is singular."""
+    mats = [np.asarray(m, dtype=float) for m in mats]
+    if not all(np.all(np.isfinite(m)) for m in mats):
+        return math.nan
+    try:
+        with np.errstate(all="ignore"):
+            return hamiltonian_margin(*mats)
+    except np.linalg.LinAlgError:
+        return math.nan
+
+
+def _overflow(margin: float) -> str:
+    return "" if margin == margin else " (its matrices overflow or are singular: values too large or too far apart)"
+
+
 def _concrete_scalars(*trees: Any) -> bool:
     leaves = [x for t in trees for x in jax.tree.leaves(t)]
     return all(_scalar(x) is not None for x in leaves)
@@ -354,22 +370,24 @@ def check_baseline(scheme: str, params: Any, nominal: QuarterCar, name: str = "p
     if scheme in ("lqr", "lqg"):
         w = params if scheme == "lqr" else params.weights
         if _concrete_scalars(w, nominal):
-            margin = hamiltonian_margin(*_lqr_problem_jit(nominal, w))
+            margin = _margin(*_lqr_problem_jit(nominal, w))
             if not margin > HAMILTONIAN_TOL:
                 zero = [f"LQRWeights.{k}" for k in ("q_acc", "q_tyre", "q_travel") if float(getattr(w, k)) == 0]
                 raise ValueError(
                     "LQRWeights: the LQR problem has no stabilising solution for this nominal car "
                     f"(Hamiltonian eigenvalues on the imaginary axis, margin {margin:.2g}): a lightly damped "
                     "mode is not stabilisable or not seen by the cost"
+                    + _overflow(margin)
                     + (f"; make {' or '.join(zero)} > 0" if zero else "")
                 )
     if scheme == "lqg" and _concrete_scalars(params.noise, nominal):
         A, _, C, W, V = (np.asarray(x) for x in _kalman_problem_jit(nominal, params.noise))
-        s = float(np.sqrt(V[0, 0] * V[1, 1]))
-        margin = hamiltonian_margin(A.T, C.T, W / s, V / s)
+        with np.errstate(all="ignore"):
+            s = float(np.sqrt(V[0, 0] * V[1, 1]))
+            margin = _margin(A.T, C.T, W / s, V / s)
         if not margin > HAMILTONIAN_TOL:
             raise ValueError(
                 "KalmanNoise: the Kalman filter has no stabilising solution for this nominal car "
                 f"(margin {margin:.2g}): a mode on the imaginary axis is not excited by the process noise; "
-                "increase KalmanNoise.w_road or KalmanNoise.w_force"
+                "increase KalmanNoise.w_road or KalmanNoise.w_force" + _overflow(margin)
             )

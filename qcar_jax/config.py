@@ -27,6 +27,7 @@ Unknown, misspelt or missing keys raise ``ValueError`` naming the key.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,7 @@ import numpy as np
 from . import roads as roads_mod
 from .baselines import BASELINES, LQG, KalmanNoise, LQRWeights, Skyhook
 from .closed_loop import check_scheme
+from .gains import M_MAX
 from .model import Poles, QuarterCar
 
 __all__ = ["RunConfig", "load_config", "parse_config", "build_road", "PAPER_CONFIG"]
@@ -105,11 +107,18 @@ def _check_keys(table: dict[str, Any], where: str, required: set[str], optional:
         raise ValueError(f"{where}.{missing[0]}: missing key")
 
 
-def _number(table: dict[str, Any], key: str, where: str) -> float:
+def _number(table: dict[str, Any], key: str, where: str, allow_inf: bool = False) -> float:
+    """``table[key]`` as a float: a number, finite (``inf`` too if ``allow_inf``), never NaN."""
     v = table[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError(f"{where}.{key} = {v!r}: must be a number")
-    return float(v)
+    try:
+        x = float(v)
+    except OverflowError:  # an integer beyond the float range
+        x = math.inf if v > 0 else -math.inf
+    if math.isnan(x) or (math.isinf(x) and not (allow_inf and x > 0)):
+        raise ValueError(f"{where}.{key} = {v!r}: must be a finite number" + (" or inf" if allow_inf else ""))
+    return x
 
 
 def parse_cars(data: dict[str, Any]) -> tuple[QuarterCar, QuarterCar]:
@@ -158,8 +167,8 @@ def parse_extended(table: dict[str, Any], poles: Poles, m: int) -> Any:
     that gradient descent can separate them; switches ``lowpass`` /
     ``reference`` and every other field of :class:`~qcar_jax.extended.Extended`.
     """
+    _check_keys(table, "extended", set(), _EXTENDED_KEYS)
     ext = dict(table)
-    _check_keys(ext, "extended", set(), _EXTENDED_KEYS)
     spread = _number(ext, "spread", "extended") if "spread" in ext else SPREAD
     if not 0 <= spread < 0.5:
         raise ValueError(f"extended.spread = {spread:g}: allowed range is [0, 0.5)")
@@ -202,7 +211,7 @@ def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
     if not isinstance(road_t, dict) or "kind" not in road_t:
         raise ValueError("road.kind: missing key (one of " + ", ".join(_ROAD_KEYS) + ")")
     kind = road_t["kind"]
-    if kind not in _ROAD_KEYS:
+    if not isinstance(kind, str) or kind not in _ROAD_KEYS:
         raise ValueError(f"road.kind = {kind!r}: allowed one of " + ", ".join(_ROAD_KEYS))
     _check_keys(road_t, "road", *_ROAD_KEYS[kind])
 
@@ -225,8 +234,14 @@ def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
     save_dt = _number(sim, "save_dt", "simulation") if "save_dt" in sim else 1e-3
     dt = _number(sim, "dt", "simulation") if "dt" in sim else None
     m = sim.get("m", 4)
-    if isinstance(m, bool) or not isinstance(m, int) or m < 2:
-        raise ValueError(f"simulation.m = {m!r}: allowed: integer >= 2")
+    if isinstance(m, bool) or not isinstance(m, int) or not 2 <= m <= M_MAX:
+        raise ValueError(f"simulation.m = {m!r}: allowed: integer in [2, {M_MAX}]")
+    from .simulate import _steps
+
+    try:  # the rollout's grid, checked here so that errors name the config's keys
+        _steps(T, save_dt, dt)
+    except ValueError as e:
+        raise ValueError(f"simulation.{e}") from None
     cfg = RunConfig(
         car=car,
         nominal=nominal,

@@ -52,8 +52,8 @@ import numpy as np
 from .closed_loop import N_PLANT, check_scheme, plant_block, true_observer_state
 from .gains import controller_alpha, design_coefficients, n_disturbance_states, observer_gains
 from .integrators import ROAD_NODES, balance, etd_weights, phi_weights, step_matrix
-from .model import Poles, QuarterCar, _concrete, as_leaves, check_range, pytree_dataclass
-from .roads import on_grid
+from .model import Poles, QuarterCar, _concrete, as_leaves, check_numeric, check_range, pytree_dataclass
+from .roads import _check_key, on_grid
 
 __all__ = [
     "METHODS",
@@ -113,7 +113,7 @@ class Digital:
     key: Any = None  # PRNG key for the noise
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
+        if not isinstance(self.method, str) or self.method not in METHODS:
             raise ValueError(f"Digital.method = {self.method!r}; allowed: one of {', '.join(METHODS)}")
         if not isinstance(self.delay, (bool, np.bool_)):
             raise ValueError(f"Digital.delay = {self.delay!r}; allowed: True or False")
@@ -134,13 +134,16 @@ class Digital:
         check_range("Digital.noise_rms_zs", self.noise_rms_zs, low=0.0, low_inclusive=True, unit="m")
         check_range("Digital.noise_rms_zu", self.noise_rms_zu, low=0.0, low_inclusive=True, unit="m")
         check_range("Digital.quant_step", self.quant_step, low=0.0, low_inclusive=True, unit="m")
-        u = _concrete(self.umax)
-        if u is not None and (np.any(np.isnan(u)) or np.any(u <= 0)):
-            raise ValueError(f"Digital.umax = {float(np.ravel(u)[0]):g} is out of range; allowed range is (0, inf] N")
+        u = check_numeric("Digital.umax", self.umax)
+        if u is not None and (u.size == 0 or np.any(np.isnan(u)) or np.any(u <= 0)):
+            bad = "empty" if u.size == 0 else f"= {float(u.ravel()[np.argmax(~(u.ravel() > 0))]):g} is out of range"
+            raise ValueError(f"Digital.umax {bad}; allowed range is (0, inf] N")
         if self.actuator_hz is not None:
             check_range("Digital.actuator_hz", self.actuator_hz, low=0.0, unit="Hz")
         check_range("Digital.bias_zs", self.bias_zs, unit="m")
         check_range("Digital.bias_zu", self.bias_zu, unit="m")
+        if self.key is not None:
+            _check_key("Digital.key", self.key)
         if self.key is None:
             # (a traced noise level needs a key too: it may be positive)
             for name, c in noise_raw.items():
@@ -155,7 +158,13 @@ class Digital:
     def at_rate(cls, rate_hz: float, **kwargs: Any) -> Digital:
         """The same settings from a sample rate [Hz] (> 0) instead of a period."""
         check_range("controller_rate", rate_hz, low=0.0, unit="Hz")
-        return cls(Ts=1.0 / rate_hz, **kwargs)
+        with np.errstate(over="ignore", divide="ignore"):
+            Ts = 1.0 / rate_hz
+        if not np.all(np.isfinite(Ts)):
+            raise ValueError(
+                f"controller_rate = {rate_hz:g} Hz: its period 1 / rate overflows; allowed range is (0, inf] Hz"
+            )
+        return cls(Ts=Ts, **kwargs)
 
     def replace(self, **changes: Any) -> Digital:
         """A copy with some fields changed (validated like the constructor)."""
@@ -287,6 +296,8 @@ def _plant_matrices(car: QuarterCar, wa: Any) -> tuple[jax.Array, jax.Array, jax
 def grid(T: float, save_dt: float, Ts: float, dt: float | None) -> tuple[int, int, int, float]:
     """(n_save, samples per save, substeps per sample, substep) of a digital rollout; errors name the field."""
     check_range("Digital.Ts", Ts, low=0.0, unit="s")
+    if not (T / save_dt) * (save_dt / Ts) <= 2**31 - 1:
+        raise ValueError(f"Digital.Ts = {Ts:g} s: T / Ts = {T / Ts:.3g} samples; allowed at most 2**31 - 1")
     k = int(round(save_dt / Ts))
     if k < 1 or abs(k * Ts - save_dt) > 1e-9 * save_dt:
         raise ValueError(
@@ -297,6 +308,8 @@ def grid(T: float, save_dt: float, Ts: float, dt: float | None) -> tuple[int, in
         n_sub = max(1, int(math.ceil(Ts / 1e-3 - 1e-9)))  # plant substeps of at most 1 ms
     else:
         check_range("dt", dt, low=0.0, high=float(Ts), unit="s")
+        if not n_save * k * (Ts / dt) <= 2**31 - 1:
+            raise ValueError(f"dt = {dt:g} s: T / dt = {n_save * k * (Ts / dt):.3g} steps; allowed at most 2**31 - 1")
         n_sub = int(round(Ts / dt))
         if abs(n_sub * dt - Ts) > 1e-9 * Ts:
             raise ValueError(f"dt = {dt:g} s must divide Digital.Ts = {Ts:g} s")

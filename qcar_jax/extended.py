@@ -73,7 +73,17 @@ def design_coefficients_factors(wo: jax.Array, zo: jax.Array, po: jax.Array) -> 
 def _vector(name: str, v: Any, n: int | None) -> Any:
     if isinstance(v, jax.core.Tracer):
         return v
-    a = np.asarray(v, dtype=float) if not isinstance(v, jax.Array) else v
+    a = v
+    if not isinstance(v, jax.Array):
+        items = list(v) if isinstance(v, (list, tuple)) else [v]
+        try:
+            if any(isinstance(x, (str, bool, np.bool_, complex)) for x in items):
+                raise TypeError
+            a = np.asarray(v)
+            if a.dtype.kind not in "iuf":
+                raise TypeError
+        except (TypeError, ValueError):
+            raise ValueError(f"Extended.{name} = {str(v)[:40]}: must be a vector of real numbers") from None
     if a.ndim != 1 or (n is not None and a.shape[0] != n):
         want = f"({n},)" if n is not None else "(m,)"
         raise ValueError(f"Extended.{name}: shape {tuple(np.shape(a))}; allowed: a vector of shape {want}")
@@ -148,6 +158,8 @@ class Extended:
     @classmethod
     def from_poles(cls, poles: Poles, m: int = 4, **changes: Any) -> Extended:
         """The chapter's design ``poles`` (repeated roots) as an :class:`Extended`; ``changes`` set other fields."""
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+            raise ValueError(f"Extended.from_poles: m = {m!r}; allowed: integer >= 1 (observer factors)")
         wc, zc = jnp.asarray(poles.wc), jnp.asarray(poles.zc)
         wo, zo = jnp.asarray(poles.wo), jnp.asarray(poles.zo)
         base = dict(

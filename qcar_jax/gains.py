@@ -33,10 +33,15 @@ def controller_alpha(wc: jax.Array, zc: jax.Array) -> jax.Array:
     return jnp.stack([wc**4, 4 * zc * wc**3, (4 * zc**2 + 2) * wc**2, 4 * zc * wc])
 
 
+# Largest design exponent accepted: the observer has 2 m + 1 states and its gains come from a
+# polynomial of degree 2 m + 1 (the chapter: m = 4).
+M_MAX = 16
+
+
 def n_disturbance_states(m: int) -> int:
     """Number of extended (disturbance) states r = 2 m - 3 for design degree 2 m + 1."""
-    if not isinstance(m, int) or m < 2:
-        raise ValueError(f"m (design polynomial exponent) = {m!r}; allowed: integer >= 2")
+    if isinstance(m, bool) or not isinstance(m, int) or not 2 <= m <= M_MAX:
+        raise ValueError(f"m (design polynomial exponent) = {m!r}; allowed: integer in [2, {M_MAX}]")
     return 2 * m - 3
 
 

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["QuarterCar", "Poles", "check_range", "pytree_dataclass"]
+__all__ = ["QuarterCar", "Poles", "check_range", "check_numeric", "pytree_dataclass"]
 
 
 def pytree_dataclass(cls: type) -> type:
@@ -69,6 +69,30 @@ def _concrete(value: Any) -> np.ndarray | None:
     return None
 
 
+def check_numeric(name: str, value: Any) -> np.ndarray | None:
+    """``value`` as a float array, ``None`` if it is traced; ``ValueError`` naming ``name`` unless real numbers.
+
+    Accepted: Python ints and floats, NumPy / JAX scalars and arrays of integer or
+    floating dtype. Rejected: strings, ``None``, booleans, lists, complex numbers,
+    other objects (validation must not skip what it cannot read).
+    """
+    if isinstance(value, jax.core.Tracer):
+        return None
+    ok = isinstance(value, (int, float, np.integer, np.floating, np.ndarray, jax.Array)) and not isinstance(
+        value, (bool, np.bool_)
+    )
+    if ok and isinstance(value, (np.ndarray, jax.Array)):
+        dt = value.dtype
+        ok = jnp.issubdtype(dt, jnp.integer) or jnp.issubdtype(dt, jnp.floating)
+    if not ok:
+        text = repr(value)
+        text = text if len(text) <= 40 else text[:37] + "..."
+        raise ValueError(
+            f"{name} = {text}: must be a real number or an array of real numbers (got {type(value).__name__})"
+        )
+    return _concrete(value)
+
+
 def check_range(
     name: str,
     value: Any,
@@ -81,9 +105,10 @@ def check_range(
 ) -> None:
     """Raise ``ValueError`` naming ``name`` unless every element lies in the range.
 
-    Non-finite values are always rejected. Traced values are not checked.
+    Non-finite values and values that are not real numbers are always rejected.
+    Traced values are not checked.
     """
-    arr = _concrete(value)
+    arr = check_numeric(name, value)
     if arr is None:
         return
     lo = "[" if low_inclusive else "("
@@ -102,6 +127,8 @@ def check_range(
 def _as_leaf(value: Any) -> Any:
     """Python / NumPy numbers become float64 JAX arrays; anything else passes."""
     if isinstance(value, (int, float, np.number, np.ndarray)) and not isinstance(value, bool):
+        if np.asarray(value).dtype.kind not in "iuf":  # strings, complex, objects: left for check_range to reject
+            return value
         return jnp.asarray(value, dtype=jnp.float64)
     return value
 

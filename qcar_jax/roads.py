@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .model import _concrete, as_leaves, check_range, pytree_dataclass
+from .model import _concrete, as_leaves, check_numeric, check_range, pytree_dataclass
 
 __all__ = [
     "PaperRoad",
@@ -51,6 +51,7 @@ class PaperRoad:
 
     def __post_init__(self) -> None:
         as_leaves(self)
+        check_range("paper scale", self.scale, unit="")
 
     duration = float("inf")
     knots = (3.5, 5.0, 6.5, 8.5, 10.0, 11.5)
@@ -110,9 +111,9 @@ class SampledRoad:
 
     def __post_init__(self) -> None:
         as_leaves(self)
-        if self.interp not in INTERPOLATIONS:
+        if not isinstance(self.interp, str) or self.interp not in INTERPOLATIONS:
             raise ValueError(f"road interp = {self.interp!r}; allowed: one of {', '.join(INTERPOLATIONS)}")
-        t, z = _concrete(self.t), _concrete(self.zr)
+        t, z = check_numeric("road t", self.t), check_numeric("road zr", self.zr)
         if t is not None:
             if t.ndim < 1 or t.shape[-1] < 2:
                 raise ValueError("road t: need at least 2 samples (1-D array of times [s])")
@@ -130,6 +131,11 @@ class SampledRoad:
                 raise ValueError("road zr: heights must be finite")
             if t is not None and z.shape != t.shape:
                 raise ValueError(f"road zr: shape {z.shape} must equal the shape of t {t.shape}")
+            if t is not None:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    slopes = np.diff(z, axis=-1) / np.diff(t, axis=-1)
+                if not np.all(np.isfinite(slopes)):
+                    raise ValueError("road zr: the slope between two samples overflows (samples too close in t)")
         if self.interp == "bspline" and t is not None and self.spacing is None:
             raise ValueError('road interp = "bspline": needs uniformly spaced samples t')
 
@@ -224,6 +230,7 @@ class SineRoad:
         as_leaves(self)
         check_range("sine frequency", self.frequency, low=0.0, unit="Hz")
         check_range("sine amplitude", self.amplitude, unit="m")
+        check_range("sine phase", self.phase, unit="rad")
 
     duration = float("inf")
     knots = ()
@@ -280,8 +287,17 @@ def paper(scale: float = 1.0) -> PaperRoad:
 
 
 def from_samples(t: Any, zr: Any) -> SampledRoad:
-    """Piecewise-linear road through the samples (measured or generated)."""
-    return SampledRoad(t=t, zr=zr)
+    """Piecewise-linear road through the samples (measured or generated); lists are read as arrays."""
+    return SampledRoad(t=_list_array("road t", t), zr=_list_array("road zr", zr))
+
+
+def _list_array(name: str, v: Any) -> Any:
+    if not isinstance(v, (list, tuple)):
+        return v
+    try:
+        return np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: must be an array of numbers, got {type(v).__name__} {str(v)[:40]}") from None
 
 
 def sine(amplitude: float, frequency: float, phase: float = 0.0) -> SineRoad:
@@ -292,6 +308,17 @@ def sine(amplitude: float, frequency: float, phase: float = 0.0) -> SineRoad:
 def bump(height: float = 0.05, start: float = 1.0, length: float = 0.2) -> BumpRoad:
     """A half-cosine bump (negative ``height``: a pothole)."""
     return BumpRoad(height=height, start=start, length=length)
+
+
+def _check_key(name: str, key: Any) -> None:
+    """``ValueError`` unless ``key`` is a PRNG key (``jax.random.PRNGKey(seed)`` or ``jax.random.key(seed)``)."""
+    if isinstance(key, jax.core.Tracer):
+        return
+    dt = getattr(key, "dtype", None)
+    typed = dt is not None and jnp.issubdtype(dt, jax.dtypes.prng_key) and np.ndim(key) == 0
+    raw = dt is not None and not jnp.issubdtype(dt, jax.dtypes.prng_key) and dt == np.uint32 and np.shape(key) == (2,)
+    if not (isinstance(key, (jax.Array, np.ndarray)) and (typed or raw)):
+        raise ValueError(f"{name} = {str(key)[:40]}: must be a jax.random.PRNGKey(seed) or jax.random.key(seed)")
 
 
 def iso8608(
@@ -323,6 +350,13 @@ def iso8608(
     """
     if not isinstance(road_class, str) or road_class.upper() not in ISO8608_CLASSES:
         raise ValueError(f"road_class = {road_class!r}; allowed: one of A, B, C, D, E, F, G, H")
+    _check_key("iso8608 key", key)
+    for name, v in (("speed", speed), ("duration", duration), ("dt", dt), ("waviness", waviness)):
+        if check_numeric(f"iso8608 {name}", v) is None or np.ndim(v) != 0:
+            raise ValueError(f"iso8608 {name}: must be a concrete scalar, got shape {np.shape(v)}")
+    for name, v in (("n_min", n_min), ("n_max", n_max), ("fade_in", fade_in), ("gd_n0", gd_n0)):
+        if v is not None and (check_numeric(f"iso8608 {name}", v) is None or np.ndim(v) != 0):
+            raise ValueError(f"iso8608 {name}: must be a concrete scalar, got shape {np.shape(v)}")
     check_range("iso8608 speed", speed, low=0.0, unit="m/s")
     check_range("iso8608 duration", duration, low=0.0, unit="s")
     check_range("iso8608 dt", dt, low=0.0, unit="s")
@@ -332,6 +366,17 @@ def iso8608(
     check_range("iso8608 fade_in", fade_in, low=0.0, low_inclusive=True, unit="s")
     gd0 = ISO8608_CLASSES[road_class.upper()] if gd_n0 is None else gd_n0
     check_range("iso8608 gd_n0", gd0, low=0.0, unit="m^3")
+    if not duration / dt <= 2**31 - 2:
+        raise ValueError(
+            f"iso8608 dt = {dt:g} s: duration / dt = {duration / dt:.3g} samples; allowed at most 2**31 - 2"
+        )
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):  # the PSD at the band's ends
+        edges = float(gd0) * (np.array([float(n_min), float(n_max)]) / 0.1) ** (-float(waviness)) * float(n_max)
+    if not np.all(np.isfinite(edges)):
+        raise ValueError(
+            f"iso8608 waviness = {float(waviness):g}: the PSD Gd(n0) (n / n0)^-waviness overflows on "
+            f"[n_min, n_max] = [{float(n_min):g}, {float(n_max):g}] cycles/m (gd_n0 = {float(gd0):g} m^3)"
+        )
 
     n_samples = int(np.ceil(duration / dt - 1e-9)) + 1
     n_fft = int(2 ** np.ceil(np.log2(max(2 * n_samples, 16))))

@@ -67,7 +67,7 @@ class Distribution:
         if not isinstance(table, Mapping) or "dist" not in table:
             raise ValueError(f"{where}.dist: missing key (one of {', '.join(_DIST_PARAMS)})")
         kind = table["dist"]
-        if kind not in _DIST_PARAMS:
+        if not isinstance(kind, str) or kind not in _DIST_PARAMS:
             raise ValueError(f"{where}.dist = {kind!r}: allowed one of {', '.join(_DIST_PARAMS)}")
         names = _DIST_PARAMS[kind]
         for k in table:
@@ -136,7 +136,7 @@ class RoadOption:
         if not isinstance(table, Mapping) or "kind" not in table:
             raise ValueError(f"{where}.kind: missing key (one of {', '.join(cls._KEYS)})")
         kind = table["kind"]
-        if kind not in cls._KEYS:
+        if not isinstance(kind, str) or kind not in cls._KEYS:
             raise ValueError(f"{where}.kind = {kind!r}: allowed one of {', '.join(cls._KEYS)}")
         allowed = cls._KEYS[kind]
         for k in table:
@@ -215,7 +215,7 @@ class ScenarioSpec:
             d = Distribution.parse(f"{where}.perturb.{name}", t)
             lo, _ = d.support()
             positive_only = name in ("ms", "mu", "ks", "kt")
-            if (positive_only and lo <= 0) or lo < 0:
+            if (positive_only and lo <= 0 and d.kind != "lognormal") or lo < 0:  # a lognormal's support is (0, inf)
                 raise ValueError(
                     f"{where}.perturb.{name}: the distribution reaches {lo:g}; a {name} must stay "
                     + ("positive" if positive_only else "non-negative")

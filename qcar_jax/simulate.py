@@ -27,6 +27,9 @@ from .roads import on_grid
 
 __all__ = ["Trajectory", "simulate", "BOUNDS"]
 
+# Most integration steps of one rollout (sample indices are int32).
+MAX_STEPS = 2**31 - 1
+
 # A rollout is flagged (ok = False) and frozen once a state leaves these bounds.
 BOUNDS = {
     "suspension travel |zs - zu| [m]": 1.0,
@@ -80,12 +83,16 @@ class Trajectory:
 def _steps(T: float, save_dt: float, dt: float | None) -> tuple[int, int, float]:
     check_range("T", T, low=0.0, unit="s")
     check_range("save_dt", save_dt, low=0.0, high=float(T), unit="s")
+    if not T / save_dt <= MAX_STEPS:
+        raise ValueError(f"save_dt = {save_dt:g} s: T / save_dt = {T / save_dt:.3g} points; allowed at most 2**31 - 1")
     n_save = int(round(T / save_dt))
     if abs(n_save * save_dt - T) > 1e-9 * T:
         raise ValueError(f"T = {T:g} s must be a whole multiple of save_dt = {save_dt:g} s")
     if dt is None:
         dt = save_dt
     check_range("dt", dt, low=0.0, high=float(save_dt), unit="s")
+    if not n_save * (save_dt / dt) <= MAX_STEPS:
+        raise ValueError(f"dt = {dt:g} s: T / dt = {n_save * (save_dt / dt):.3g} steps; allowed at most 2**31 - 1")
     n_sub = int(round(save_dt / dt))
     if abs(n_sub * dt - save_dt) > 1e-9 * save_dt:
         raise ValueError(f"dt = {dt:g} s must divide save_dt = {save_dt:g} s")

@@ -43,11 +43,12 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .config import _check_keys, _number, parse_cars, parse_poles, read_toml
 from .costs import COST_NAMES, all_costs
+from .gains import M_MAX
 from .io import open_run_dir, write_json, write_text
 from .model import Poles, QuarterCar
 from .roads import ISO8608_CLASSES, SampledRoad, iso8608, paper
 from .scenarios import CAR_FIELDS, Distribution
-from .simulate import _simulate
+from .simulate import MAX_STEPS, _simulate
 from .stability import closed_loop_abscissa
 
 __all__ = ["SweepConfig", "parse_sweep_config", "load_sweep_config", "run_sweep", "load_results", "POLE_NAMES"]
@@ -109,11 +110,21 @@ class SweepConfig:
     raw: dict[str, Any]
 
 
-def _tuned_poles(base_dir: Path, path: str | None) -> dict[str, dict[str, float]]:
-    p = (base_dir / path) if path else None
-    if p is None or not p.is_file():
+def _tuned_poles(base_dir: Path, path: Any) -> dict[str, dict[str, float]]:
+    if path is None:
         return {}
-    return json.loads(p.read_text())
+    if not isinstance(path, str) or not path:
+        raise ValueError(f"designs.tuned_file = {path!r}: must be a path (string) to a tuned_poles.json")
+    p = base_dir / path
+    if not p.is_file():
+        raise ValueError(f"designs.tuned_file = {path!r}: no such file (relative to the config's folder {base_dir})")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"designs.tuned_file: {path!r} is not JSON ({e})") from None
+    if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
+        raise ValueError(f"designs.tuned_file: {path!r} must hold {{name: {{wc, zc, wo, zo, po}}}}")
+    return data
 
 
 def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> SweepConfig:
@@ -146,9 +157,11 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
     chunk = integer("chunk_size", 256, 1)
     T = number("T", 15.0, 0.0)
     dt = number("dt", 1e-3, 0.0)
-    if dt > T / 2 or abs(round(T / dt) * dt - T) > 1e-9 * T:
+    if dt > T / 2 or not T / dt <= MAX_STEPS or abs(round(T / dt) * dt - T) > 1e-9 * T:
         raise ValueError(f"sweep.dt = {dt:g}: T = {T:g} s must be a whole multiple of dt (and dt <= T / 2)")
     m = integer("m", 4, 2)
+    if m > M_MAX:
+        raise ValueError(f"sweep.m = {m!r}: allowed: integer in [2, {M_MAX}]")
     flat_mass = sw.get("flat_mass", "nominal")
     if flat_mass not in ("nominal", "true"):
         raise ValueError(f"sweep.flat_mass = {flat_mass!r}: allowed one of nominal, true")
@@ -179,7 +192,7 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
             d = Distribution.parse(f"sweep.perturb.{name}", t)
             lo, _ = d.support()
             positive = field in ("ms", "mu", "ks", "kt") or table_name == "poles"
-            if lo < 0 or (positive and lo <= 0):
+            if lo < 0 or (positive and lo <= 0 and d.kind != "lognormal"):  # a lognormal's support is (0, inf)
                 raise ValueError(
                     f"sweep.perturb.{name}: the distribution reaches {lo:g}; {name} must stay "
                     + ("positive" if positive else "non-negative")
@@ -193,7 +206,10 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
             raise ValueError("sweep.n: not used by kind = 'grid' (the grid's size is the product of its axes)")
         gt = sw.get("grid", {})
         if not isinstance(gt, dict) or not 1 <= len(gt) <= 2:
-            raise ValueError('sweep.grid: needs one or two axes, e.g. "car.ms" = {low = 150.0, high = 400.0, num = 26}')
+            given = f" (given: {', '.join(map(str, gt))})" if isinstance(gt, dict) and gt else ""
+            raise ValueError(
+                f'sweep.grid: needs one or two axes{given}, e.g. "car.ms" = {{low = 150.0, high = 400.0, num = 26}}'
+            )
         for axis, spec in gt.items():
             grid.append((axis, _grid_values(axis, spec)))
         n = int(np.prod([len(v) for _, v in grid]))
@@ -212,6 +228,8 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         raise ValueError(f"designs.schemes = {schemes!r}: a non-empty list of model, lumped")
     tuned = _tuned_poles(base_dir, des_t.get("tuned_file"))
     designs: list[Design] = []
+    if not isinstance(des_t.get("passive", True), bool):
+        raise ValueError(f"designs.passive = {des_t['passive']!r}: allowed true or false")
     if des_t.get("passive", True):
         designs.append(Design("passive", "passive", tuple(_paper_poles().items())))
     poles_t = des_t["poles"]
@@ -264,7 +282,8 @@ def _design_poles(where: str, spec: Any, scheme: str, tuned: dict) -> dict[str, 
             raise ValueError(
                 f"{where} = {spec!r}: no {key!r} entry in designs.tuned_file (run experiments/tune_poles.py)"
             )
-        return {k: float(tuned[key][k]) for k in POLE_NAMES}
+        p = parse_poles(tuned[key], f"{where} ({key!r} in designs.tuned_file)")
+        return {k: float(getattr(p, k)) for k in POLE_NAMES}
     if isinstance(spec, dict):
         p = parse_poles(spec, where)
         return {k: float(getattr(p, k)) for k in POLE_NAMES}
@@ -320,6 +339,8 @@ def _grid_values(axis: str, spec: Any) -> tuple[float, ...]:
             raise ValueError(f"{where}.num = {num!r}: allowed: integer >= 1")
         if not lo <= hi:
             raise ValueError(f"{where}.high = {hi:g}: must be >= low = {lo:g}")
+        if not isinstance(spec.get("log", False), bool):
+            raise ValueError(f"{where}.log = {spec['log']!r}: allowed true or false")
         if spec.get("log", False):
             if lo <= 0:
                 raise ValueError(f"{where}.low = {lo:g}: a log grid needs low > 0")
@@ -337,6 +358,8 @@ def _road_spec(where: str, t: Any) -> RoadSpec:
     if not isinstance(t, dict) or "kind" not in t:
         raise ValueError(f"{where}.kind: missing key (one of paper, iso8608)")
     kind = t["kind"]
+    if "name" in t and (not isinstance(t["name"], str) or not t["name"]):
+        raise ValueError(f"{where}.name = {t['name']!r}: must be a non-empty string")
     if kind == "paper":
         _check_keys(t, where, {"kind"}, {"name"})
         return RoadSpec(name=t.get("name", "paper road"), kind="paper")

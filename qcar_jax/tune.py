@@ -65,11 +65,13 @@ from .config import (
 )
 from .costs import COST_NAMES, CostLimits
 from .evaluate import batch_objective, passive_costs
+from .gains import M_MAX
 from .io import open_run_dir, write_json, write_text
 from .model import Poles, QuarterCar
 from .objective import PENALTIES, WEIGHTABLE, Objective
 from .params import default_bounds, design_to_json, flat_names, flat_values, from_flat, linear_names
 from .scenarios import Batch, ScenarioSpec, draw
+from .simulate import MAX_STEPS
 
 __all__ = ["TuneConfig", "parse_tune_config", "load_tune_config", "run_tune", "Params", "POLE_NAMES"]
 
@@ -210,9 +212,13 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
     if T <= 0:
         raise ValueError(f"tuning.T = {T:g}: allowed range is (0, inf) s")
     dt = _number(tun, "dt", "tuning") if "dt" in tun else 1e-3
-    if not 0 < dt <= T / 2 or abs(round(T / dt) * dt - T) > 1e-9 * T:
-        raise ValueError(f"tuning.dt = {dt:g}: allowed: 0 < dt <= T / 2 with T a whole multiple of dt")
+    if not 0 < dt <= T / 2 or not T / dt <= MAX_STEPS or abs(round(T / dt) * dt - T) > 1e-9 * T:
+        raise ValueError(
+            f"tuning.dt = {dt:g}: allowed: 0 < dt <= T / 2 with T a whole multiple of dt (at most 2**31 - 1 steps)"
+        )
     m = _int(tun, "m", "tuning", 2) if "m" in tun else 4
+    if m > M_MAX:
+        raise ValueError(f"tuning.m = {m!r}: allowed: integer in [2, {M_MAX}]")
     poles = _initial_params(data, scheme, m, nominal)
     names = flat_names(poles)
     free = tun.get("free", [n for n in names if not n.startswith("noise.")])
@@ -311,8 +317,8 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
     objective = Objective(weights=weights, limits=limits, **obj_kw)
 
     scenarios = ScenarioSpec.parse("scenarios", data["scenarios"], car)
+    _check_keys(data.get("validation", {}), "validation", set(), {"size", "seed", "roads", "perturb"})
     val_t = dict(data.get("validation", {}))
-    _check_keys(val_t, "validation", set(), {"size", "seed", "roads", "perturb"})
     v_size = _int(val_t, "size", "validation", 1) if "size" in val_t else 32
     v_seed = _int(val_t, "seed", "validation", 0) if "seed" in val_t else seed + 1_000_003
     v_spec = {k: val_t[k] for k in ("roads", "perturb") if k in val_t}
