@@ -235,7 +235,7 @@ def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
     dt = _number(sim, "dt", "simulation") if "dt" in sim else None
     m = sim.get("m", 4)
     if isinstance(m, bool) or not isinstance(m, int) or not 2 <= m <= M_MAX:
-        raise ValueError(f"simulation.m = {m!r}: allowed: integer in [2, {M_MAX}]")
+        raise ValueError(f"simulation.m = {m!r}: allowed: integer >= 2 (at most {M_MAX})")
     from .simulate import _steps
 
     try:  # the rollout's grid, checked here so that errors name the config's keys

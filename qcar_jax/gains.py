@@ -41,7 +41,7 @@ M_MAX = 16
 def n_disturbance_states(m: int) -> int:
     """Number of extended (disturbance) states r = 2 m - 3 for design degree 2 m + 1."""
     if isinstance(m, bool) or not isinstance(m, int) or not 2 <= m <= M_MAX:
-        raise ValueError(f"m (design polynomial exponent) = {m!r}; allowed: integer in [2, {M_MAX}]")
+        raise ValueError(f"m (design polynomial exponent) = {m!r}; allowed: integer >= 2 (at most {M_MAX})")
     return 2 * m - 3
 
 

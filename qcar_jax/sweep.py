@@ -161,7 +161,7 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         raise ValueError(f"sweep.dt = {dt:g}: T = {T:g} s must be a whole multiple of dt (and dt <= T / 2)")
     m = integer("m", 4, 2)
     if m > M_MAX:
-        raise ValueError(f"sweep.m = {m!r}: allowed: integer in [2, {M_MAX}]")
+        raise ValueError(f"sweep.m = {m!r}: allowed: integer >= 2 (at most {M_MAX})")
     flat_mass = sw.get("flat_mass", "nominal")
     if flat_mass not in ("nominal", "true"):
         raise ValueError(f"sweep.flat_mass = {flat_mass!r}: allowed one of nominal, true")

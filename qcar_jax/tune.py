@@ -218,7 +218,7 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         )
     m = _int(tun, "m", "tuning", 2) if "m" in tun else 4
     if m > M_MAX:
-        raise ValueError(f"tuning.m = {m!r}: allowed: integer in [2, {M_MAX}]")
+        raise ValueError(f"tuning.m = {m!r}: allowed: integer >= 2 (at most {M_MAX})")
     poles = _initial_params(data, scheme, m, nominal)
     names = flat_names(poles)
     free = tun.get("free", [n for n in names if not n.startswith("noise.")])

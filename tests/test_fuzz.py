@@ -884,3 +884,99 @@ def test_toml_writer_round_trips():
     for base in SIM_BASES + TUNE_BASES + SWEEP_BASES:
         text = to_toml(base)
         assert text is not None and tomllib.loads(text) == base
+
+
+# ---------------------------------------------------------------------------
+# What the fuzzer found, kept as fixed regression cases (each used to pass unchecked or raise
+# another exception type: TypeError, OverflowError, a hang, numpy's or JAX's own message).
+
+
+def _sim_with(table: str, **changes: Any) -> dict[str, Any]:
+    d = copy.deepcopy(SIM_BASES[0])
+    d[table] |= changes
+    return d
+
+
+def _tune_with(table: str, **changes: Any) -> dict[str, Any]:
+    d = copy.deepcopy(TUNE_BASES[0])
+    d[table] = changes if not isinstance(d.get(table), dict) else d[table] | changes
+    return d
+
+
+_KEY = jax.random.PRNGKey(0)
+FOUND = [
+    (lambda: q.QuarterCar.paper().replace(ms="1"), r"QuarterCar\.ms = '1': must be a real number"),
+    (lambda: q.QuarterCar.paper().replace(ks=None), r"QuarterCar\.ks = None: must be a real number"),
+    (lambda: q.QuarterCar.paper().replace(kt=[1.0, 2.0]), r"QuarterCar\.kt = \[1\.0, 2\.0\]: must be a real number"),
+    (lambda: q.QuarterCar.paper().replace(cs=True), r"QuarterCar\.cs = True: must be a real number"),
+    (lambda: q.Poles.paper().replace(wo=1 + 1j), r"Poles\.wo = \(1\+1j\): must be a real number"),
+    (lambda: Skyhook(np.array(["a"])), r"Skyhook\.c_sky = .*must be a real number"),
+    (lambda: Digital(Ts=None), r"Digital\.Ts = None: must be a real number"),
+    (lambda: Digital(Ts=1e-3, umax="x"), r"Digital\.umax = 'x'"),
+    (lambda: Digital(Ts=1e-3, method=np.array([])), r"Digital\.method"),
+    (lambda: Digital(Ts=1e-3, noise_rms_zs=1e-3, key=5), r"Digital\.key = 5"),
+    (lambda: Digital.at_rate(5e-324), r"controller_rate = 4\.94066e-324 Hz: its period"),
+    (lambda: roads.sine(0.01, 1.0, NAN), r"sine phase = nan"),
+    (lambda: roads.paper("x"), r"paper scale = 'x'"),
+    (lambda: roads.bump(None), r"bump height = None"),
+    (lambda: roads.from_samples(None, None), r"road t = None"),
+    (lambda: roads.from_samples([0.0, 5e-324], [0.0, 1.0]), r"road zr: the slope between two samples overflows"),
+    (lambda: roads.iso8608(_KEY, "C", 20.0, 1e300), r"iso8608 dt = 0\.001 s: duration / dt = 1e\+303 samples"),
+    (lambda: roads.iso8608(_KEY, "C", "20", 1.0), r"iso8608 speed = '20'"),
+    (lambda: roads.iso8608(0, "C", 20.0, 1.0), r"iso8608 key = 0"),
+    (lambda: roads.iso8608(_KEY, "C", 20.0, 1.0, waviness=1e300), r"iso8608 waviness = 1e\+300: the PSD"),
+    (lambda: Extended.from_poles(q.Poles.paper(), 4, wc="ab"), r"Extended\.wc = ab: must be a vector"),
+    (lambda: Extended.from_poles(q.Poles.paper(), 0), r"Extended\.from_poles: m = 0"),
+    (
+        lambda: q.simulate(q.QuarterCar.paper(), q.Poles.paper(), roads.paper(), scheme="model", T=1e300),
+        r"save_dt = 0\.001 s: T / save_dt = 1e\+303 points",
+    ),
+    (
+        lambda: q.baselines.check_baseline(
+            "lqg", LQG(LQRWeights.default(), KalmanNoise(1e300, 1e-11, 1e-11)), q.QuarterCar.paper()
+        ),
+        r"KalmanNoise: .*overflow",
+    ),
+    (lambda: config_mod.parse_config(_sim_with("simulation", T=NAN)), r"simulation\.T = nan: must be a finite"),
+    (lambda: config_mod.parse_config(_sim_with("simulation", save_dt=2)), r"simulation\.save_dt = 2 is out of range"),
+    (lambda: config_mod.parse_config(_sim_with("simulation", dt=5e-324)), r"simulation\.dt = 4\.94066e-324 s"),
+    (lambda: config_mod.parse_config(_sim_with("simulation", m=10**6)), r"simulation\.m = 1000000: allowed"),
+    (lambda: config_mod.parse_config(_sim_with("road", kind=[])), r"road\.kind = \[\]"),
+    (lambda: config_mod.parse_config(_sim_with("simulation") | {"extended": 1.0}), r"extended: must be a table"),
+    (lambda: tune.parse_tune_config(_tune_with("tuning", dt=1e-312)), r"tuning\.dt = 1e-312"),
+    (lambda: tune.parse_tune_config(_tune_with("validation") | {"validation": "x"}), r"validation: must be a table"),
+    (lambda: scenarios.RoadOption.parse("r", {"kind": ["paper"]}), r"r\.kind = \['paper'\]"),
+    (lambda: scenarios.Distribution.parse("p", {"dist": {}}), r"p\.dist = \{\}"),
+]
+
+
+@pytest.mark.parametrize("make,match", FOUND, ids=[f"found{i}" for i in range(len(FOUND))])
+def test_found_by_fuzzing(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_lognormal_perturbation_of_a_positive_field_is_accepted():
+    # the messages recommend lognormal for positive fields, but its support was reported as [0, inf)
+    spec = scenarios.ScenarioSpec.parse(
+        "scenarios",
+        {"roads": [{"kind": "paper"}], "perturb": {"kt": {"dist": "lognormal", "median": 1.8e5, "sigma": 0.1}}},
+        q.QuarterCar.paper(),
+    )
+    assert spec.perturb[0][0] == "kt"
+    d = copy.deepcopy(SWEEP_BASES[0])
+    cfg = sweep.parse_sweep_config(d, REPO / "configs")
+    assert ("poles.wo", "lognormal") in [(n, dist.kind) for n, dist in cfg.perturb]
+
+
+def test_sweep_road_names_and_tuned_file():
+    d = copy.deepcopy(SWEEP_BASES[0])
+    d["roads"][0]["name"] = {}
+    with pytest.raises(ValueError, match=r"roads\[0\]\.name = \{\}: must be a non-empty string"):
+        sweep.parse_sweep_config(d, REPO / "configs")
+    d = copy.deepcopy(SWEEP_BASES[1])
+    with pytest.raises(ValueError, match=r"designs\.tuned_file = 'tuned_poles\.json': no such file"):
+        sweep.parse_sweep_config(d, REPO)  # the config's folder holds no tuned_poles.json
+    d["designs"]["tuned_file"] = 5
+    with pytest.raises(ValueError, match=r"designs\.tuned_file = 5: must be a path"):
+        sweep.parse_sweep_config(d, REPO / "configs")
