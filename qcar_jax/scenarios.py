@@ -86,6 +86,19 @@ class Distribution:
                 raise ValueError(f"{where}.sigma = {p['sigma']:g}: allowed range is (0, inf)")
         if kind in ("uniform", "truncnormal") and not p["low"] < p["high"]:
             raise ValueError(f"{where}.high = {p['high']:g}: must exceed low = {p['low']:g}")
+        # Draws must stay finite (a normal draw is within 12 standard deviations in float64).
+        if kind == "uniform" and not math.isfinite(p["high"] - p["low"]):
+            raise ValueError(f"{where}.high = {p['high']:g}: high - low overflows")
+        if kind == "normal" and not (
+            math.isfinite(p["mean"] + 12 * p["std"]) and math.isfinite(p["mean"] - 12 * p["std"])
+        ):
+            raise ValueError(f"{where}.std = {p['std']:g}: the draws overflow (mean +- 12 std must be finite)")
+        if kind == "lognormal":
+            e = 12 * p["sigma"]
+            if e > 700 or not (math.isfinite(p["median"] * math.exp(e)) and p["median"] * math.exp(-e) > 0):
+                raise ValueError(
+                    f"{where}.sigma = {p['sigma']:g}: the draws overflow (median exp(+-12 sigma) must be finite, > 0)"
+                )
         return cls(kind, tuple(p.items()))
 
     def sample(self, key: jax.Array, n: int) -> np.ndarray:

@@ -947,6 +947,15 @@ FOUND = [
     (lambda: tune.parse_tune_config(_tune_with("validation") | {"validation": "x"}), r"validation: must be a table"),
     (lambda: scenarios.RoadOption.parse("r", {"kind": ["paper"]}), r"r\.kind = \['paper'\]"),
     (lambda: scenarios.Distribution.parse("p", {"dist": {}}), r"p\.dist = \{\}"),
+    (
+        lambda: scenarios.Distribution.parse("p", {"dist": "lognormal", "median": 300.0, "sigma": 100.0}),
+        r"p\.sigma = 100",
+    ),
+    (lambda: scenarios.Distribution.parse("p", {"dist": "normal", "mean": 0.0, "std": 1e308}), r"p\.std = 1e\+308"),
+    (
+        lambda: scenarios.Distribution.parse("p", {"dist": "uniform", "low": -1e308, "high": 1e308}),
+        r"p\.high = 1e\+308",
+    ),
 ]
 
 
