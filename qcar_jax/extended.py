@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .gains import M_MAX
 from .model import Poles, QuarterCar, as_leaves, check_range, pytree_dataclass
 
 __all__ = ["Extended", "controller_alpha_factors", "design_coefficients_factors", "check_extended", "N_REF"]
@@ -158,8 +159,10 @@ class Extended:
     @classmethod
     def from_poles(cls, poles: Poles, m: int = 4, **changes: Any) -> Extended:
         """The chapter's design ``poles`` (repeated roots) as an :class:`Extended`; ``changes`` set other fields."""
-        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
-            raise ValueError(f"Extended.from_poles: m = {m!r}; allowed: integer >= 1 (observer factors)")
+        if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= M_MAX:
+            raise ValueError(
+                f"Extended.from_poles: m = {m!r}; allowed: integer >= 1 (at most {M_MAX}, observer factors)"
+            )
         wc, zc = jnp.asarray(poles.wc), jnp.asarray(poles.zc)
         wo, zo = jnp.asarray(poles.wo), jnp.asarray(poles.zo)
         base = dict(

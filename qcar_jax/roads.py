@@ -122,6 +122,9 @@ class SampledRoad:
             dts = np.diff(t, axis=-1)
             if np.any(dts <= 0):
                 raise ValueError("road t: sample times must be strictly increasing")
+            with np.errstate(divide="ignore", over="ignore"):
+                if not np.all(np.isfinite(1.0 / dts)):
+                    raise ValueError(f"road t: samples {float(np.min(dts)):g} s apart; 1 / spacing overflows")
             if self.spacing is None and np.allclose(dts, dts.ravel()[0], rtol=1e-9, atol=0):
                 object.__setattr__(self, "spacing", float(dts.ravel()[0]))
             if self.start is None and np.all(t[..., 0] == t.ravel()[0]):

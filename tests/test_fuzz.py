@@ -920,13 +920,15 @@ FOUND = [
     (lambda: roads.paper("x"), r"paper scale = 'x'"),
     (lambda: roads.bump(None), r"bump height = None"),
     (lambda: roads.from_samples(None, None), r"road t = None"),
-    (lambda: roads.from_samples([0.0, 5e-324], [0.0, 1.0]), r"road zr: the slope between two samples overflows"),
+    (lambda: roads.from_samples([0.0, 1e-300], [0.0, 1e10]), r"road zr: the slope between two samples overflows"),
     (lambda: roads.iso8608(_KEY, "C", 20.0, 1e300), r"iso8608 dt = 0\.001 s: duration / dt = 1e\+303 samples"),
     (lambda: roads.iso8608(_KEY, "C", "20", 1.0), r"iso8608 speed = '20'"),
     (lambda: roads.iso8608(0, "C", 20.0, 1.0), r"iso8608 key = 0"),
     (lambda: roads.iso8608(_KEY, "C", 20.0, 1.0, waviness=1e300), r"iso8608 waviness = 1e\+300: the PSD"),
     (lambda: Extended.from_poles(q.Poles.paper(), 4, wc="ab"), r"Extended\.wc = ab: must be a vector"),
     (lambda: Extended.from_poles(q.Poles.paper(), 0), r"Extended\.from_poles: m = 0"),
+    (lambda: Extended.from_poles(q.Poles.paper(), 10**6), r"Extended\.from_poles: m = 1000000"),  # took minutes
+    (lambda: roads.from_samples([0.0, 5e-324], [0.0, 0.0]), r"road t: samples 4\.94066e-324 s apart"),  # NaN road
     (
         lambda: q.simulate(q.QuarterCar.paper(), q.Poles.paper(), roads.paper(), scheme="model", T=1e300),
         r"save_dt = 0\.001 s: T / save_dt = 1e\+303 points",
