@@ -756,7 +756,7 @@ def _analytic_roads(case):
     make, (kw, names) = case
     prefix = {roads.sine: "sine ", roads.bump: "bump ", roads.paper: "paper "}[make]
     road = expect_value_error_naming(lambda: make(**kw), {prefix + n for n in names})
-    if road is not None:
+    if road is not None and all(np.ndim(x) == 0 for x in jax.tree.leaves(road)):  # (array fields: a batch)
         _finite_tree(road.evaluate(np.linspace(0.0, 2.0, 11)), "road")
 
 
