@@ -67,7 +67,7 @@ class Distribution:
         if not isinstance(table, Mapping) or "dist" not in table:
             raise ValueError(f"{where}.dist: missing key (one of {', '.join(_DIST_PARAMS)})")
         kind = table["dist"]
-        if kind not in _DIST_PARAMS:
+        if not isinstance(kind, str) or kind not in _DIST_PARAMS:
             raise ValueError(f"{where}.dist = {kind!r}: allowed one of {', '.join(_DIST_PARAMS)}")
         names = _DIST_PARAMS[kind]
         for k in table:
@@ -86,6 +86,19 @@ class Distribution:
                 raise ValueError(f"{where}.sigma = {p['sigma']:g}: allowed range is (0, inf)")
         if kind in ("uniform", "truncnormal") and not p["low"] < p["high"]:
             raise ValueError(f"{where}.high = {p['high']:g}: must exceed low = {p['low']:g}")
+        # Draws must stay finite (a normal draw is within 12 standard deviations in float64).
+        if kind == "uniform" and not math.isfinite(p["high"] - p["low"]):
+            raise ValueError(f"{where}.high = {p['high']:g}: high - low overflows")
+        if kind == "normal" and not (
+            math.isfinite(p["mean"] + 12 * p["std"]) and math.isfinite(p["mean"] - 12 * p["std"])
+        ):
+            raise ValueError(f"{where}.std = {p['std']:g}: the draws overflow (mean +- 12 std must be finite)")
+        if kind == "lognormal":
+            e = 12 * p["sigma"]
+            if e > 700 or not (math.isfinite(p["median"] * math.exp(e)) and p["median"] * math.exp(-e) > 0):
+                raise ValueError(
+                    f"{where}.sigma = {p['sigma']:g}: the draws overflow (median exp(+-12 sigma) must be finite, > 0)"
+                )
         return cls(kind, tuple(p.items()))
 
     def sample(self, key: jax.Array, n: int) -> np.ndarray:
@@ -136,7 +149,7 @@ class RoadOption:
         if not isinstance(table, Mapping) or "kind" not in table:
             raise ValueError(f"{where}.kind: missing key (one of {', '.join(cls._KEYS)})")
         kind = table["kind"]
-        if kind not in cls._KEYS:
+        if not isinstance(kind, str) or kind not in cls._KEYS:
             raise ValueError(f"{where}.kind = {kind!r}: allowed one of {', '.join(cls._KEYS)}")
         allowed = cls._KEYS[kind]
         for k in table:
@@ -215,7 +228,7 @@ class ScenarioSpec:
             d = Distribution.parse(f"{where}.perturb.{name}", t)
             lo, _ = d.support()
             positive_only = name in ("ms", "mu", "ks", "kt")
-            if (positive_only and lo <= 0) or lo < 0:
+            if (positive_only and lo <= 0 and d.kind != "lognormal") or lo < 0:  # a lognormal's support is (0, inf)
                 raise ValueError(
                     f"{where}.perturb.{name}: the distribution reaches {lo:g}; a {name} must stay "
                     + ("positive" if positive_only else "non-negative")

@@ -21,12 +21,12 @@ from .controllers import check_params as _check_params
 from .controllers import from_scheme
 from .controllers.skyhook import semi_active_force
 from .digital import rollout_digital
-from .inputs import _steps, check_inputs
+from .inputs import MAX_STEPS, _steps, check_inputs
 from .model import QuarterCar
 from .rollout import BOUNDS, Trajectory, _checkpointed_scan, _output_fn, rollout
 
 __all__ = ["Trajectory", "simulate", "BOUNDS"]
-_REEXPORTS = (semi_active_force, _checkpointed_scan, _output_fn, _steps)
+_REEXPORTS = (semi_active_force, _checkpointed_scan, _output_fn, _steps, MAX_STEPS)
 _check_inputs = check_inputs  # the old private name
 
 
