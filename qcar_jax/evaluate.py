@@ -24,7 +24,7 @@ from .objective import Objective, scenario_objective
 from .roads import SampledRoad
 from .scenarios import Batch
 from .simulate import _simulate, check_params
-from .stability import closed_loop_abscissa
+from .stability import closed_loop_abscissa, closed_loop_smoothed_abscissa
 
 __all__ = ["passive_costs", "batch_objective", "batch_rollouts"]
 
@@ -82,8 +82,12 @@ def _objective(poles, nominal, cars, zr, passive, digital, *, scheme, objective,
     def one(car, z, pas, i):
         tr = _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m, digital=digital, index=i, interp=interp)
         alpha = _abscissa(car, nominal, poles, scheme, m, digital)
-        out = scenario_objective(tr, car, pas, alpha, objective)
+        sigma = None
+        if objective.stability_measure == "smoothed" and digital is None:
+            sigma = closed_loop_smoothed_abscissa(car, nominal, poles, scheme, m, eps=objective.stability_eps)
+        out = scenario_objective(tr, car, pas, alpha, objective, sigma)
         out["alpha"] = alpha
+        out["sigma"] = alpha if sigma is None else sigma
         return out
 
     return jax.vmap(one)(cars, zr, passive, jnp.arange(zr.shape[0]))

@@ -12,17 +12,36 @@ same plant on the same road::
       + p_lift_off h(softpeak(-ratio) - 1)
 
 (costs.soft_peak: a smooth max; h(e) = x^2 / (1 + x), x = max(0, e))
-      + p_stab     s(alpha)                        (alpha: spectral abscissa of
-                                                   the loop linearised at rest)
+      + p_stab     s(sigma)                        (sigma: stability measure of the
+                                                   loop linearised at rest)
       + divergence_penalty  if the rollout diverged
 
-with s(alpha) = x^2 / (1 + x), x = max(0, alpha / margin + 1): zero when the
-loop's slowest mode decays faster than ``margin`` [1/s], quadratic just
-past it and linear far past it (unstable designs reach alpha ~ 1e3-1e4,
-where a square would swamp every other term). A diverged rollout contributes
-only the constant divergence penalty (choose it above the worst objective of
-a stable design) and the stability term, whose gradient leads back to the
-stable region: never NaN.
+with s(sigma) = x^2 / (1 + x), x = max(0, sigma / margin + 1): zero when
+sigma <= -``margin`` [1/s], quadratic just past it and linear far past it
+(unstable designs reach sigma ~ 1e3-1e4, where a square would swamp every
+other term). A diverged rollout contributes only the constant divergence
+penalty (choose it above the worst objective of a stable design) and the
+stability term, whose gradient leads back to the stable region: never NaN.
+
+The measure sigma (``Objective.stability_measure``):
+
+- ``"smoothed"`` (default): the smoothed spectral abscissa
+  :func:`qcar_jax.stability.smoothed_abscissa` of the loop in Frobenius-balanced
+  observer-error coordinates, with ``stability_eps`` (default 1e-6 1/s): the s at
+  which integral ||exp((A - s I) t)||_F^2 dt = 1/eps. It is an upper bound of the
+  spectral abscissa alpha (alpha + eps/2 <= sigma), so sigma <= -margin implies
+  alpha <= -margin - eps/2: the penalty's margin means at least what it meant for
+  alpha. It is larger than alpha where the loop is far from normal: at the chapter's
+  design (fourfold roots, alpha = -7.07) sigma = -6.17; at the tuned designs of
+  ``configs/tuned_poles.json`` (simple slowest roots) within about 0.02 of alpha.
+  Unlike alpha it is smooth in the poles and well conditioned at repeated roots (a
+  1e-12 change of the poles changes it by ~1e-11, alpha by up to 0.5 through the
+  numerically split fourfold roots): derivative-free tuners cannot exploit it.
+- ``"abscissa"``: the spectral abscissa alpha itself (the behaviour before; its
+  computed value at repeated roots carries rounding noise).
+
+The digital (sampled-data) loop has no smoothed measure: its penalty uses
+log(rho) / Ts (``qcar_jax.digital.sampled_abscissa``) whatever the setting.
 """
 
 from __future__ import annotations
@@ -38,7 +57,7 @@ from .costs import COST_NAMES, CostLimits, all_costs, limit_penalties
 from .model import QuarterCar, check_range
 from .simulate import Trajectory
 
-__all__ = ["Objective", "WEIGHTABLE", "scenario_objective", "stability_penalty"]
+__all__ = ["Objective", "WEIGHTABLE", "STABILITY_MEASURES", "scenario_objective", "stability_penalty"]
 
 # Costs that may carry a weight, and what each is normalised by.
 WEIGHTABLE = {
@@ -54,6 +73,7 @@ WEIGHTABLE = {
     "rms_power": "power_scale",
 }
 PENALTIES = ("force", "rattle", "lift_off", "stability", "divergence")
+STABILITY_MEASURES = ("smoothed", "abscissa")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,8 +84,10 @@ class Objective:
       weights: ``{cost name: weight >= 0}`` over :data:`WEIGHTABLE`, not all zero.
       limits: start-up window, rattle space and force limit.
       penalty_force, penalty_rattle, penalty_lift_off: weights of the limit penalties.
-      stability_margin: required decay rate of the slowest linearised mode [1/s].
+      stability_margin: the penalty is zero when the stability measure is <= -margin [1/s].
       stability_weight: weight of the stability penalty.
+      stability_measure: ``"smoothed"`` (the smoothed spectral abscissa) or ``"abscissa"``.
+      stability_eps: eps of the smoothed spectral abscissa [1/s] (> 0; smaller: closer to alpha).
       divergence_penalty: added for a rollout that diverged.
       power_scale: normaliser of ``rms_power`` [W].
     """
@@ -79,6 +101,8 @@ class Objective:
     stability_weight: float = 1.0
     divergence_penalty: float = 100.0
     power_scale: float = 1000.0
+    stability_measure: str = "smoothed"
+    stability_eps: float = 1e-6
 
     def __post_init__(self) -> None:
         w = self.weights
@@ -96,6 +120,11 @@ class Objective:
             check_range(f"objective.{name}", getattr(self, name), low=0.0, low_inclusive=True)
         check_range("objective.stability_margin", self.stability_margin, low=0.0)
         check_range("objective.power_scale", self.power_scale, low=0.0, unit="W")
+        if self.stability_measure not in STABILITY_MEASURES:
+            raise ValueError(
+                f"objective.stability_measure: {self.stability_measure!r} (allowed: {', '.join(STABILITY_MEASURES)})"
+            )
+        check_range("objective.stability_eps", self.stability_eps, low=0.0, unit="1/s")
 
     @property
     def weight_dict(self) -> dict[str, float]:
@@ -103,7 +132,9 @@ class Objective:
 
 
 def stability_penalty(alpha: jax.Array, margin: float) -> jax.Array:
-    """x^2 / (1 + x), x = max(0, alpha / margin + 1): C^1, zero for alpha <= -margin."""
+    """x^2 / (1 + x), x = max(0, alpha / margin + 1): C^1, zero for alpha <= -margin.
+
+    ``alpha``: the stability measure, the smoothed or the plain spectral abscissa [1/s]."""
     x = jnp.maximum(alpha / margin + 1.0, 0.0)
     return x**2 / (1.0 + x)
 
@@ -114,6 +145,7 @@ def scenario_objective(
     passive: Mapping[str, jax.Array],
     alpha: jax.Array,
     objective: Objective,
+    sigma: jax.Array | None = None,
 ) -> dict[str, Any]:
     """Objective of one rollout (or a batch: arrays broadcast over leading axes).
 
@@ -121,8 +153,11 @@ def scenario_objective(
       traj: the rollout of the controlled car.
       car: the plant of that rollout.
       passive: :func:`~qcar_jax.costs.all_costs` of the passive car on the same road.
-      alpha: spectral abscissa of the linearised loop.
+      alpha: spectral abscissa of the linearised loop (reported; the penalty's measure if
+        ``sigma`` is None).
       objective: weights and penalties.
+      sigma: the stability measure the penalty uses (:func:`qcar_jax.stability.smoothed_abscissa`
+        of the loop when ``objective.stability_measure == "smoothed"``).
 
     Returns:
       ``{"total": J, "costs": {...}, "ratios": {...}, "penalties": {...}}``.
@@ -163,7 +198,8 @@ def scenario_objective(
         "force": objective.penalty_force * lp["force"],
         "rattle": objective.penalty_rattle * lp["rattle"],
         "lift_off": objective.penalty_lift_off * lp["lift_off"],
-        "stability": objective.stability_weight * stability_penalty(alpha, objective.stability_margin),
+        "stability": objective.stability_weight
+        * stability_penalty(alpha if sigma is None else sigma, objective.stability_margin),
         "divergence": objective.divergence_penalty * diverged,
     }
     for v in pens.values():

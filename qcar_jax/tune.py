@@ -105,6 +105,8 @@ _OBJ_KEYS = {
     "penalty_lift_off",
     "stability_margin",
     "stability_weight",
+    "stability_measure",
+    "stability_eps",
     "divergence_penalty",
     "power_scale",
 }
@@ -305,9 +307,13 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         raise ValueError(f"objective.t_start = {limits.t_start:g}: must be below tuning.T = {T:g} s")
     obj_kw = {
         k: _number(obj_t, k, "objective")
-        for k in _OBJ_KEYS - {"weights", "t_start", "rattle_space", "force_limit"}
+        for k in _OBJ_KEYS - {"weights", "t_start", "rattle_space", "force_limit", "stability_measure"}
         if k in obj_t
     }
+    if "stability_measure" in obj_t:
+        if not isinstance(obj_t["stability_measure"], str):
+            raise ValueError("objective.stability_measure: must be a string (smoothed or abscissa)")
+        obj_kw["stability_measure"] = obj_t["stability_measure"]
     objective = Objective(weights=weights, limits=limits, **obj_kw)
 
     scenarios = ScenarioSpec.parse("scenarios", data["scenarios"], car)
