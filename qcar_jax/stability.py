@@ -299,6 +299,7 @@ def _smoothed_root(A: jax.Array, eps: jax.Array):
     raises lo and the next point steps right by a growing step (x4); a Newton step leaving
     (lo, hi) is replaced by bisection; one more Newton step from the last point. The
     eigenvalues only choose the start: the result is the root, however inaccurate they are.
+    Returns (s, P(s), R(s)).
     """
     n = A.shape[0]
     target = jnp.log(eps)  # g = log(1 / trace P) = log eps at the root
@@ -329,10 +330,14 @@ def _smoothed_root(A: jax.Array, eps: jax.Array):
         return {"s": s_new, "lo": lo, "hi": hi, "d": d, "it": c["it"] + 1, "done": done}
 
     c0 = {"s": s0, "lo": lo0, "hi": hi0, "d": eps + 0.0 * s0, "it": 0, "done": jnp.asarray(False)}
-    s = jax.lax.while_loop(cond, body, c0)["s"]
-    valid, g, dg, P, R = _evaluate(A, s)
-    s = jnp.where(valid, newton(s, valid, g, dg), jnp.nan)  # never valid: no root found (nan)
-    return s, P, R
+    c = jax.lax.while_loop(cond, body, c0)
+    valid, g, dg, P, R = _evaluate(A, c["s"])
+    # Fallback where the last point is not valid (no convergence: the root lies within rounding
+    # of alpha, e.g. eps ~ 1e-15 |alpha|): the bracket's upper end, the smoothed abscissa of a
+    # larger eps' = 1 / trace P(hi) (still an upper bound of alpha, smooth; never nan).
+    v_hi, g_hi, dg_hi, P_hi, R_hi = _evaluate(A, c["hi"])
+    s = jnp.where(valid, newton(c["s"], valid, g, dg), c["hi"])
+    return s, jnp.where(valid, P, P_hi), jnp.where(valid, R, R_hi)
 
 
 @jax.custom_jvp
@@ -372,9 +377,12 @@ def smoothed_abscissa(A: jax.Array, eps: float | jax.Array = SMOOTH_EPS) -> jax.
     - it is smooth (analytic) in A wherever it is finite, repeated eigenvalues included, and
       well conditioned there: its gradient, d s / dA = P R / tr(P R) (R the dual Gramian,
       (A - s) R + R (A - s)^T + I = 0), is bounded; the abscissa's, u v^T / (u^T v), is not;
-    - it depends on the coordinates (unlike alpha): apply it to a well-scaled matrix
-      (:func:`frobenius_balance`, :func:`smooth_loop_matrix`); it is invariant under
-      orthogonal similarity and shifts exactly with A + c I.
+    - it depends on the coordinates (unlike alpha): apply it to a well-scaled matrix whose
+      scaling is itself smooth in the parameters (:func:`frobenius_balanced`,
+      :func:`smooth_loop_matrix`); it is invariant under orthogonal similarity and shifts
+      exactly with A + c I;
+    - if the root lies within rounding of alpha (eps below ~1e-14 |alpha|) the iteration
+      cannot converge and the value is that of a larger eps (still >= alpha), never nan.
 
     Derivatives (forward and reverse, in A and eps) come from the implicit function
     theorem at the root, not from the iteration. ``eps`` [1/s] > 0.
@@ -453,8 +461,11 @@ def frobenius_balance(A: jax.Array) -> jax.Array:
     :func:`~qcar_jax.integrators.balance` (piecewise constant), x is a smooth function of A
     (where the off-diagonal pattern is fixed; entries enter squared): derivatives by the
     implicit function theorem. For an irreducible A the balanced matrix ``D^-1 A D`` is, up
-    to the regulariser, the same for A and for any E^-1 A E, E positive diagonal, so a
-    measure of it does not depend on the units or scaling of the states.
+    to the regulariser, the same for A and for any E^-1 A E, E positive diagonal (tested on
+    dense matrices). Caveat: on the chapter's loop the optimum is flat in some directions
+    (couplings far below the 1e4-sized entries barely change the norm), the regulariser
+    decides there, and the smoothed abscissa of the balanced loop moved by 0.01-0.05 rad/s
+    when the input was rescaled at random by e^(+-5): the measure is smooth, not invariant.
     """
     return _balance_solve(A)
 
