@@ -15,6 +15,17 @@ roots) the abscissa is not differentiable; the derivative returned there is
 that of one branch and is replaced by 0 if not finite, so a penalty that is
 inactive there (the usual case) contributes exactly nothing.
 
+:func:`smoothed_abscissa` (a pure function of a matrix) is the stability measure the
+tuning objective penalises (:mod:`qcar_jax.objective`): the smoothed spectral abscissa
+of Vanbiervliet, Vandereycken, Michiels, Vandewalle & Diehl (2009), an upper bound of the
+abscissa that tends to it as eps -> 0 and is smooth and well conditioned at repeated
+roots. :func:`closed_loop_smoothed_abscissa` applies it to :func:`smooth_loop_matrix`:
+the loop in error coordinates assembled without the cancellation of the observer gains
+(:func:`error_loop_matrix`: the paper design's abscissa -7.0711, the design's own,
+where :func:`loop_matrix` gives -6.65) and balanced by a scaling smooth in the matrix
+(:func:`frobenius_balance`). :func:`spectral_abscissa` / :func:`closed_loop_abscissa`
+stay as they were, for reports.
+
 Baselines (:mod:`qcar_jax.baselines`): the same functions take their
 parameter pytree in place of the poles. Skyhook, LQR and LQG are linear
 laws, linearised exactly (LQG's loop includes the Kalman filter). The
@@ -51,6 +62,7 @@ __all__ = [
     "smoothed_abscissa",
     "frobenius_balance",
     "frobenius_balanced",
+    "error_loop_matrix",
     "smooth_loop_matrix",
     "closed_loop_smoothed_abscissa",
 ]

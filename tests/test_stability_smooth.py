@@ -131,7 +131,7 @@ def test_never_nan_when_the_root_is_within_rounding_of_alpha():
     alpha = np.max(np.linalg.eigvals(B).real)
     for eps in (1e-6, 1e-10):
         s = float(st.closed_loop_smoothed_abscissa(plant, CAR, POLES, "model", eps=eps))
-        g = jax.grad(lambda p: st.closed_loop_smoothed_abscissa(plant, CAR, p, "model", eps=eps))(POLES)
+        g = jax.grad(lambda p, e=eps: st.closed_loop_smoothed_abscissa(plant, CAR, p, "model", eps=e))(POLES)
         # alpha and the root are both computed to ~1e-8 relative here (measured: s - alpha = -6.7e-4)
         assert np.isfinite(s) and s >= alpha * (1 - 1e-7), (eps, s, alpha)
         assert s - alpha <= 1e-6 * alpha
@@ -151,7 +151,7 @@ def test_gradient_matches_central_differences_in_the_matrix_and_eps():
         fde = (float(smoothed(jnp.asarray(A), eps + he)) - float(smoothed(jnp.asarray(A), eps - he))) / (2 * he)
         assert abs(float(ge) - fde) <= 1e-6 * abs(fde), (eps, float(ge), fde)
         # forward mode agrees with reverse mode
-        _, jv = jax.jvp(lambda M: st.smoothed_abscissa(M, eps), (jnp.asarray(A),), (jnp.asarray(E),))
+        _, jv = jax.jvp(lambda M, e=eps: st.smoothed_abscissa(M, e), (jnp.asarray(A),), (jnp.asarray(E),))
         assert abs(float(jv) - float(jnp.sum(gA * E))) <= 1e-12 * max(1.0, abs(fd))
 
 
@@ -242,9 +242,8 @@ def test_frobenius_balance_converges_and_is_smooth_on_the_loop():
     E = np.random.default_rng(10).normal(size=A0.shape) * A0
     _, jv = jax.jvp(st.frobenius_balanced, (jnp.asarray(A0),), (jnp.asarray(E),))
     h = 1e-6
-    fd = (
-        np.asarray(st.frobenius_balanced(jnp.asarray(A0 + h * E))) - np.asarray(st.frobenius_balanced(jnp.asarray(A0 - h * E)))
-    ) / (2 * h)
+    plus = np.asarray(st.frobenius_balanced(jnp.asarray(A0 + h * E)))
+    fd = (plus - np.asarray(st.frobenius_balanced(jnp.asarray(A0 - h * E)))) / (2 * h)
     assert np.abs(np.asarray(jv) - fd).max() <= 1e-5 * np.abs(fd).max()
 
 
