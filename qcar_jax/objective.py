@@ -25,7 +25,9 @@ stability term, whose gradient leads back to the stable region: never NaN.
 
 The measure sigma (``Objective.stability_measure``):
 
-- ``"smoothed"`` (default): the smoothed spectral abscissa
+- ``"smoothed"`` (opt-in for now: with it, the shrunk robust-tuning test of tests/test_tune.py,
+  50 steps from the paper's poles, ended at poles still unstable at some masses, max alpha +1.1):
+  the smoothed spectral abscissa
   :func:`qcar_jax.stability.smoothed_abscissa` of the loop in Frobenius-balanced
   observer-error coordinates, with ``stability_eps`` (default 1e-6 1/s): the s at
   which integral ||exp((A - s I) t)||_F^2 dt = 1/eps. It is an upper bound of the
@@ -37,8 +39,8 @@ The measure sigma (``Objective.stability_measure``):
   Unlike alpha it is smooth in the poles and well conditioned at repeated roots (a
   1e-12 change of the poles changes it by ~1e-11, alpha by up to 0.5 through the
   numerically split fourfold roots): derivative-free tuners cannot exploit it.
-- ``"abscissa"``: the spectral abscissa alpha itself (the behaviour before; its
-  computed value at repeated roots carries rounding noise).
+- ``"abscissa"`` (default): the spectral abscissa alpha itself (the behaviour before; its
+  computed value at repeated roots carries rounding noise that derivative-free methods exploit).
 
 The digital (sampled-data) loop has no smoothed measure: its penalty uses
 log(rho) / Ts (``qcar_jax.digital.sampled_abscissa``) whatever the setting.
@@ -101,7 +103,7 @@ class Objective:
     stability_weight: float = 1.0
     divergence_penalty: float = 100.0
     power_scale: float = 1000.0
-    stability_measure: str = "smoothed"
+    stability_measure: str = "abscissa"  # "smoothed": opt-in until the robust-tuning test passes with it
     stability_eps: float = 1e-6
 
     def __post_init__(self) -> None:

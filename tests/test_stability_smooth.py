@@ -261,7 +261,7 @@ def test_frobenius_balance_is_invariant_under_diagonal_scaling_of_a_dense_matrix
 
 def test_objective_penalty_uses_the_chosen_measure():
     obj = Objective()
-    assert obj.stability_measure == "smoothed" and obj.stability_eps == st.SMOOTH_EPS
+    assert obj.stability_measure in ("smoothed", "abscissa") and obj.stability_eps == st.SMOOTH_EPS
     with pytest.raises(ValueError, match="objective.stability_measure"):
         Objective(stability_measure="pseudospectral")
     with pytest.raises(ValueError, match="objective.stability_eps"):

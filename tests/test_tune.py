@@ -304,7 +304,7 @@ def test_diverging_scenarios_give_a_finite_penalty_and_a_gradient_towards_stabil
     g = np.asarray(g)
     assert np.isfinite(float(loss)) and np.all(np.isfinite(g)) and np.any(g != 0)
     alpha = np.asarray(out["alpha"])
-    sigma = np.asarray(out["sigma"])  # the penalty's measure: the smoothed abscissa (>= alpha)
+    sigma = np.asarray(out["sigma"])  # the penalty's measure (objective.stability_measure)
     want = cfg.objective.divergence_penalty + cfg.objective.stability_weight * np.mean(
         np.asarray(q.objective.stability_penalty(jnp.asarray(sigma), cfg.objective.stability_margin))
     )
