@@ -112,12 +112,16 @@ def test_gradient_matches_finite_differences(name):
         return jnp.sqrt(jnp.mean(tr.zs_ddot**2))
 
     g = float(jax.grad(cost)(0.0))
-    h = 1e-5 * max(abs(float(flat0[0])), 1.0)
+    h = 1e-4 * max(abs(float(flat0[0])), 1.0)
     fd = (float(cost(h)) - float(cost(-h))) / (2 * h)
+    fd2 = (float(cost(2 * h)) - float(cost(-2 * h))) / (4 * h)
+    # the difference's own error, estimated by doubling the step (rounding dominates where the
+    # derivative is ~1e-7 of the cost, as for FixedOrder's slowest mode rate)
+    fd_err = abs(fd - fd2)
     assert np.isfinite(g)
     # the semi-active clip switches: AD differentiates between switches, the difference across them
     tol = 2e-2 if name == "skyhook_semi" else 1e-5
-    assert abs(g - fd) <= tol * abs(fd) + 1e-12, (g, fd)
+    assert abs(g - fd) <= tol * abs(fd) + 3 * fd_err + 1e-12, (g, fd, fd2)
     assert abs(fd) > 0
 
 
