@@ -206,10 +206,16 @@ def at_tyre_ratio(
     def point(qt: float) -> dict[str, float]:
         return _point(car, qt, r_force, q_travel, w_road, band, passive)
 
-    lo, hi = math.log(1e-3), math.log(1e5)  # tyre ratio decreases with q_tyre
+    return _bisect_q_tyre(point, tyre_ratio, iters, "at_tyre_ratio")
+
+
+def _bisect_q_tyre(point: Any, tyre_ratio: float, iters: int, who: str) -> dict[str, float]:
+    """The ``point(q_tyre)`` (q_tyre in 1e-3..1e5, bisection on its log) whose ``tyre_ratio`` meets
+    ``tyre_ratio`` with the least weight on the tyre (the ratio falls as q_tyre grows)."""
+    lo, hi = math.log(1e-3), math.log(1e5)
     best = point(math.exp(hi))  # the point at hi always meets the ratio
     if best["tyre_ratio"] > tyre_ratio:
-        raise ValueError(f"at_tyre_ratio: tyre_ratio = {tyre_ratio:g} is below what any q_tyre reaches")
+        raise ValueError(f"{who}: tyre_ratio = {tyre_ratio:g} is below what any q_tyre reaches")
     first = point(math.exp(lo))
     if first["tyre_ratio"] <= tyre_ratio:
         return first
@@ -457,21 +463,7 @@ def sensor_bound(
                 row[f"{k}_ratio"] = r[k] / passive[k]
             return row
 
-        lo, hi = math.log(1e-3), math.log(1e5)
-        best = point(math.exp(hi))
-        if best["tyre_ratio"] > tyre_ratio:
-            raise ValueError(f"sensor_bound: tyre_ratio = {tyre_ratio:g} is below what any q_tyre reaches")
-        first = point(math.exp(lo))
-        if first["tyre_ratio"] <= tyre_ratio:
-            return first
-        for _ in range(iters):
-            mid = 0.5 * (lo + hi)
-            pt = point(math.exp(mid))
-            if pt["tyre_ratio"] > tyre_ratio:
-                lo = mid
-            else:
-                hi, best = mid, pt
-        return best
+        return _bisect_q_tyre(point, tyre_ratio, iters, "sensor_bound")
 
     free = at_tyre(0.0)
     if travel_rms_max is None or free["travel"] <= travel_rms_max:
