@@ -86,7 +86,7 @@ def test_one_process_four_devices_two_processes_and_a_killed_process_agree_bit_f
     # Without --resume the directory is refused by both processes (exit 2, nothing touched).
     refused = job(config, killed, 2, logs=tmp_path / "r")
     assert K.wait(refused) == [2, 2], logs_of(tmp_path, "r", 2)
-    assert "not empty" in (tmp_path / "r.0.log").read_text()
+    assert "holds an earlier `qcar-jax sweep` run" in (tmp_path / "r.0.log").read_text()
     assert len(list((killed / "chunks").glob("chunk_*.npz"))) == n_kept
 
     # Resumed by 2 processes of 2 host devices each (4 devices: another chunk-to-device map).

@@ -168,8 +168,11 @@ def test_bad_use_names_the_problem():
         q.simulate(CAR, ex, q.roads.paper(), scheme="lqr", T=1.0)
     from qcar_jax.digital import Digital
 
-    with pytest.raises(ValueError, match=r"digital: the extended structure"):
-        q.simulate(CAR, ex, q.roads.paper(), scheme="model", T=1.0, digital=Digital(Ts=1e-3))
+    # the digital loop takes the extended structure since the controller interface (it used to refuse it)
+    tr = q.simulate(CAR, ex, q.roads.paper(), scheme="model", T=0.2, digital=Digital(Ts=1e-4))
+    assert np.all(np.isfinite(np.asarray(tr.zs))) and tr.zs.shape == (201,)
+    with pytest.raises(ValueError, match=r"Digital.Ts"):
+        q.simulate(CAR, ex, q.roads.paper(), scheme="model", T=0.2, digital=Digital(Ts=3e-4))
 
 
 def test_m3_extended_runs_and_is_stable():

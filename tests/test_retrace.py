@@ -18,7 +18,7 @@ import pytest
 
 import qcar_jax as q
 from qcar_jax import evaluate
-from qcar_jax.simulate import _simulate
+from qcar_jax.simulate import _simulate_controller as _simulate  # the jitted rollout simulate() calls
 from qcar_jax.tune import Tuner, parse_tune_config
 
 ROOT = Path(__file__).resolve().parents[1]
