@@ -68,19 +68,26 @@ def iso_road_intensity(road_class: str = "C", speed: float = 20.0) -> float:
     return float(KalmanNoise.iso8608(road_class, speed).w_road)
 
 
-def road_band_filter(f_lo: float, f_hi: float, order: int = 8):
-    """(A, B, C, D) of the road-velocity shaping filter: Butterworth high-pass (2nd order) at ``f_lo``
-    times Butterworth low-pass (``order``, even) at ``f_hi`` [Hz]; unit gain in the band."""
+def _road_sections(f_lo: float, f_hi: float, order: int, hp_num: tuple[float, float, float]):
+    """The road filter's second-order sections: a 2nd-order Butterworth section at ``f_lo`` with
+    numerator ``hp_num`` (s^2: high-pass of the velocity; s: its integral, the height), then a
+    Butterworth low-pass of ``order`` (even) at ``f_hi`` [Hz]."""
     check_range("band f_lo", f_lo, low=0.0, unit="Hz")
     check_range("band f_hi", f_hi, low=float(f_lo), unit="Hz")
     if order % 2 or order < 2:
         raise ValueError(f"band order = {order!r}; allowed: an even integer >= 2")
     wl, wh = 2 * math.pi * f_lo, 2 * math.pi * f_hi
-    sections = [((1.0, 0.0, 0.0), (1.0, math.sqrt(2.0) * wl, wl**2))]
+    sections = [(hp_num, (1.0, math.sqrt(2.0) * wl, wl**2))]
     for k in range(1, order // 2 + 1):
         zeta = math.sin(math.pi * (2 * k - 1) / (2 * order))
         sections.append(((0.0, 0.0, wh**2), (1.0, 2 * zeta * wh, wh**2)))
     return cascade_sections(sections)
+
+
+def road_band_filter(f_lo: float, f_hi: float, order: int = 8):
+    """(A, B, C, D) of the road-velocity shaping filter: Butterworth high-pass (2nd order) at ``f_lo``
+    times Butterworth low-pass (``order``, even) at ``f_hi`` [Hz]; unit gain in the band."""
+    return _road_sections(f_lo, f_hi, order, (1.0, 0.0, 0.0))
 
 
 def augmented_plant(car: QuarterCar, band: tuple[float, float] | None = None) -> dict[str, np.ndarray]:
@@ -246,16 +253,7 @@ def road_height_filter(f_lo: float, f_hi: float, order: int = 8):
     """(A, B, C, D) of the road *height* shaping filter whose derivative is :func:`road_band_filter`'s
     output: zr = s^-1 HP2(s) LP(s) w = s / (s^2 + sqrt(2) w_lo s + w_lo^2) LP(s) w (D = 0; the
     road velocity is C A x, since C B = 0)."""
-    check_range("band f_lo", f_lo, low=0.0, unit="Hz")
-    check_range("band f_hi", f_hi, low=float(f_lo), unit="Hz")
-    if order % 2 or order < 2:
-        raise ValueError(f"band order = {order!r}; allowed: an even integer >= 2")
-    wl, wh = 2 * math.pi * f_lo, 2 * math.pi * f_hi
-    sections = [((0.0, 1.0, 0.0), (1.0, math.sqrt(2.0) * wl, wl**2))]
-    for k in range(1, order // 2 + 1):
-        zeta = math.sin(math.pi * (2 * k - 1) / (2 * order))
-        sections.append(((0.0, 0.0, wh**2), (1.0, 2 * zeta * wh, wh**2)))
-    return cascade_sections(sections)
+    return _road_sections(f_lo, f_hi, order, (0.0, 1.0, 0.0))
 
 
 def sensor_plant(
