@@ -41,6 +41,14 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "qcar_jax.cli", *args]
 
 
+def paused(cmd: list[str]) -> list[str]:
+    """``cmd`` (``python -m ...`` or ``python -c ...``) run through ``paused_run.py``, which
+    pauses after every atomic file replacement so that a kill shortly after a progress file
+    lands before the run can finish (timing only; what is written is unchanged)."""
+    assert cmd[0] == sys.executable and cmd[1] in ("-m", "-c"), cmd
+    return [sys.executable, str(ROOT / "tests" / "paused_run.py"), *cmd[1:]]
+
+
 def run(cmd: list[str], devices: int = 1, timeout: float = TIMEOUT) -> subprocess.CompletedProcess:
     """Run to completion (or fail the test with its output after ``timeout``)."""
     try:
@@ -132,7 +140,8 @@ def count_files(folder: Path, pattern: str) -> Callable[[], int]:
 def kill_plan(seed: int, n: int, max_events: int = 2, max_delay: float = 0.3, startup: float = 0.0):
     """``n`` seeded kill points ``(events, delay)``: kill ``delay`` s after the run has written
     ``events`` more progress files (chunks, checkpoints); ``events = 0`` (only if ``startup`` > 0)
-    kills ``delay`` in [0, startup) s after the start, during imports, compilation or set-up."""
+    kills ``delay`` in [0, startup) s after the start, during imports, compilation or set-up.
+    Keep ``max_delay`` below ``paused_run.PAUSE`` so the kill lands in a paused run."""
     rng = np.random.default_rng(seed)
     plan = []
     for _ in range(n):

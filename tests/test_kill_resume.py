@@ -72,11 +72,12 @@ def sweep_cmd(config, out, resume: bool) -> list[str]:
 def kill_and_resume(cmd, out, plan, progress) -> list[bool]:
     """Run ``cmd(resume)`` killing it at each point of ``plan``, then run it to the end with
     ``--resume``. ``progress(out)`` makes a counter of progress files. Returns, per point,
-    whether the kill landed (False: the run had already completed)."""
+    whether the kill landed (False: the run had already completed). The killed runs pause after
+    each file they write (``K.paused``), so every kill lands before the run can finish."""
     landed = []
     for i, (events, delay) in enumerate(plan):
         counter = progress(out)
-        p = K.start(cmd(i > 0), log=out.parent / f"{out.name}.kill{i}.log")
+        p = K.start(K.paused(cmd(i > 0)), log=out.parent / f"{out.name}.kill{i}.log")
         landed.append(K.kill_when([p], lambda c=counter, e=events: c() >= e, delay))
         if not landed[-1]:
             break
