@@ -53,7 +53,7 @@ from .controllers.base import Realisation
 from .inputs import check_inputs as _check_inputs
 from .inputs import check_scheme
 from .integrators import ROAD_NODES, balance, etd_weights, phi_weights, step_matrix
-from .loop import N_PLANT, plant_block, signal_matrix
+from .loop import N_PLANT, SAMPLED_SIGNALS, plant_block, signal_matrix
 from .model import Poles, QuarterCar, check_range
 from .roads import on_grid
 from .rollout import PlantState, Trajectory, _checkpointed_scan, plant_nl, plant_substep
@@ -300,12 +300,42 @@ class DigitalState(NamedTuple):
 
 
 def _channels(measures: tuple[str, ...], digital: Digital, nz: jax.Array):
-    """Per measured channel: bias, noise and whether it is quantised (the position sensors zs, zu only)."""
+    """Per measured channel: bias, noise and whether it is quantised (the position channels).
+
+    ``nz``: one standard draw scaled to each sensor's RMS, ordered as :data:`NOISE_FIELDS`
+    (zs, zu, travel, acc)."""
     zero = jnp.zeros(())
     bias = jnp.stack([digital.bias_zs if s == "zs" else digital.bias_zu if s == "zu" else zero for s in measures])
-    noise = jnp.stack([nz[0] if s == "zs" else nz[1] if s == "zu" else zero for s in measures])
-    quant = np.array([s in ("zs", "zu") for s in measures])
+    col = {"zs": 0, "zu": 1, "travel": 2, "zs_ddot": 3}
+    noise = jnp.stack([nz[col[s]] if s in col else zero for s in measures])
+    quant = np.array([s in ("zs", "zu", "travel") for s in measures])
     return bias, noise, quant
+
+
+def _check_measures(measures: tuple[str, ...], lag: bool) -> None:
+    for name in measures:
+        if name not in SAMPLED_SIGNALS:
+            raise ValueError(f"measures: {name!r}; allowed: one of {', '.join(SAMPLED_SIGNALS)}")
+    if "zs_ddot" in measures and not lag:
+        raise ValueError(
+            "Digital.actuator_hz: a controller that measures 'zs_ddot' (a body accelerometer) needs the "
+            "actuator model (actuator_hz > 0): the acceleration reads the applied force, a state of it"
+        )
+
+
+def measurement_rows(car: QuarterCar, measures: tuple[str, ...], npl: int) -> jax.Array:
+    """``(p, npl)``: the measured signals linearised at rest in the digital plant's first ``npl``
+    states [zs, zs', zu, zu', (f)]; the accelerometer row is zs'' = (f - ks d - cs d') / ms.
+    (The road height, measured only by idealised families, is not a state: it does not enter.)"""
+    rows = []
+    for name in measures:
+        if name == "zs_ddot":
+            A6, _, _ = _plant_matrices(car, 0.0)
+            rows.append(A6[1, :npl])
+        else:
+            M, _ = signal_matrix((name,))
+            rows.append(jnp.zeros(npl).at[:N_PLANT].set(M[0]))
+    return jnp.stack(rows) if rows else jnp.zeros((0, npl))
 
 
 @partial(jax.jit, static_argnames=("n_save", "k", "n_sub", "h", "diagnostics"))
@@ -338,14 +368,21 @@ def rollout_digital(car, nominal, ctrl, road, digital, *, n_save, k, n_sub, h, d
     zr_save = on_grid(road, k * Ts, n_save + 1)
     zr_save = jnp.stack([v[:, 0] for v in zr_save], axis=1)  # (n_save + 1, 3)
 
-    # Measurement noise, one pair (zs, zu) per sample (the samples at t = 0 .. T).
+    # Measurement noise per sample (the samples at t = 0 .. T): zs, zu from the key (the stream
+    # of earlier versions), the deflection sensor and the accelerometer from fold_in(key, 1).
+    _check_measures(measures, lag)
     if digital.key is None:
-        noise = jnp.zeros((n_samples + 1, 2))
+        noise = jnp.zeros((n_samples + 1, 4))
     else:
         rms = jnp.stack([digital.noise_rms_zs, digital.noise_rms_zu])
         noise = jax.random.normal(digital.key, (n_samples + 1, 2)) * rms[None, :]
-    noise = noise.reshape(-1, 2)
-    noise0, noise_rest = noise[0], noise[1:].reshape(n_save, k, 2)
+        if any(s in measures for s in ("travel", "zs_ddot")):
+            rms2 = jnp.stack([digital.noise_rms_travel, digital.noise_rms_acc])
+            noise2 = jax.random.normal(jax.random.fold_in(digital.key, 1), (n_samples + 1, 2)) * rms2[None, :]
+        else:
+            noise2 = jnp.zeros((n_samples + 1, 2))
+        noise = jnp.concatenate([noise, noise2], axis=1)
+    noise0, noise_rest = noise[0], noise[1:].reshape(n_save, k, 4)
     q = digital.quant_step
     umax = digital.umax
     c_y = jnp.stack([nominal.ms, nominal.mu])
@@ -359,7 +396,9 @@ def rollout_digital(car, nominal, ctrl, road, digital, *, n_save, k, n_sub, h, d
         return plant_nl(car.kns, car.cns, dd, dv)
 
     def measure(P, zr, nz):
-        source = {"zs": P[0], "zs_dot": P[1], "zu": P[2], "zu_dot": P[3], "zr": zr}
+        source = {"zs": P[0], "zs_dot": P[1], "zu": P[2], "zu_dot": P[3], "zr": zr, "travel": P[0] - P[2]}
+        if "zs_ddot" in measures:  # the accelerometer: zs'' with the applied force f and the nonlinearity
+            source["zs_ddot"] = A_p[1] @ P + bn_p[1] * plant_nl(car.kns, car.cns, P[0] - P[2], P[1] - P[3])
         bias, noise_k, quant = _channels(measures, digital, nz)
         raw = jnp.stack([source[s] for s in measures]) + bias + noise_k
         qs = jnp.where(q > 0, q, 1.0)
@@ -543,8 +582,8 @@ def sampled_loop_delta(
     dPx = (Apb @ phi) * dpl[:, None] / dpl[None, :]
     dPc = (phi @ (Bp / dpl)) * dpl
     # Controller in its balanced coordinates; v = Cx @ x.
-    M, _ = signal_matrix(ctrl.measures)
-    Cx = dob.Cy @ jnp.zeros((M.shape[0], npl)).at[:, :N_PLANT].set(M)
+    _check_measures(ctrl.measures, lag)
+    Cx = dob.Cy @ measurement_rows(car, ctrl.measures, npl)
     F_C = dob.F @ dob.C
     if digital.delay:
         # Extra state: the command applied next sample. c_k = state; c_next = F z_hat + Dd v.
@@ -652,8 +691,8 @@ def continuous_abscissa(
     n = real.A.shape[0]
     A6, _, _ = _plant_matrices(car, 2 * jnp.pi * actuator_hz)
     Ap, Bp = A6[:5, :5], A6[:5, 5]
-    M, _ = signal_matrix(ctrl.measures)
-    Cx = real.Cy @ jnp.zeros((M.shape[0], 5)).at[:, :N_PLANT].set(M)
+    _check_measures(ctrl.measures, True)
+    Cx = real.Cy @ measurement_rows(car, ctrl.measures, 5)
     Dx = real.D @ Cx  # c = C x_c + Dx x
     N = 5 + n
     A = jnp.zeros((N, N))

@@ -58,6 +58,8 @@ __all__ = [
     "sensor_design",
     "passive_sensor_rms",
     "sensor_bound",
+    "sensor_controller",
+    "SENSOR_MEASURES",
 ]
 
 
@@ -479,3 +481,61 @@ def sensor_bound(
         else:
             hi, best = mid, pt
     return best
+
+
+# h2bound's sensor names -> the signals a digital controller reads (qcar_jax.loop.SAMPLED_SIGNALS)
+SENSOR_MEASURES = {"zs": "zs", "zu": "zu", "acc": "zs_ddot", "travel": "travel"}
+
+
+def sensor_controller(
+    car: QuarterCar,
+    sensors: Any,
+    q_tyre: float,
+    r_force: float,
+    *,
+    band: tuple[float, float],
+    Ts: float = 1e-3,
+    actuator_hz: float | None = 20.0,
+    w_road: float | None = None,
+    q_travel: float = 0.0,
+    noise_scale: float = 1.0,
+    label: str = "",
+):
+    """The LQG controller of :func:`sensor_design` as a :class:`~qcar_jax.controllers.StateSpace`.
+
+    Its state is the Kalman filter's estimate of the design model's state (the car, the Wk
+    filter, the road height filter and, with ``actuator_hz``, the applied force), fed the force
+    it commands (``Bu``); u = -K x_hat. ``sensors`` must be a sensor set (not full information).
+    ``noise_scale`` multiplies the noise RMS the filter assumes (> 1 makes it trust the model
+    more and the sensors less; 1: the sensors' true RMS, the optimum for the design car).
+    Designed for ``car`` (the nominal one); the matrices stay fixed whatever car it drives.
+    """
+    from .controllers import StateSpace
+
+    chans = _sensors(sensors)
+    if chans is None:
+        raise ValueError("sensors = None (full information): sensor_controller needs a sensor set")
+    check_range("noise_scale", noise_scale, low=0.0)
+    scaled = tuple((name, rms * float(noise_scale)) for name, rms in chans)
+    d = sensor_design(
+        car, scaled, q_tyre, r_force, band=band, Ts=Ts, actuator_hz=actuator_hz, w_road=w_road, q_travel=q_travel
+    )
+    p = d["plant"]
+    A, B, K, L = p["A"], p["B"], d["K"], d["L"]
+    rms = np.array([r for _, r in scaled])
+    Cm = np.stack([p["rows"][name][0] for name, _ in scaled])  # physical measurement rows
+    By = L / rms[None, :]
+    n = A.shape[0]
+    S = np.zeros((n, 4))
+    # x_hat estimates [zs - zu, zs', zu - zr, zu', ...]: the linear part in [zs, zs', zu, zu']
+    S[0, 0], S[0, 2], S[1, 1], S[2, 2], S[3, 3] = 1.0, -1.0, 1.0, 1.0, 1.0
+    return StateSpace(
+        A=A - By @ Cm,
+        Bu=B,
+        By=By,
+        C=-K,
+        D=np.zeros(len(scaled)),
+        S=S,
+        measures=tuple(SENSOR_MEASURES[name] for name, _ in scaled),
+        label=label,
+    )

@@ -28,11 +28,15 @@ import jax.numpy as jnp
 
 from .model import QuarterCar
 
-__all__ = ["N_PLANT", "SIGNALS", "ClosedLoop", "plant_block", "assemble_loop", "assemble", "signal_matrix"]
+__all__ = ["N_PLANT", "SIGNALS", "SAMPLED_SIGNALS", "ClosedLoop", "plant_block", "assemble_loop", "assemble", "signal_matrix"]
 
 N_PLANT = 4
-# The signals a controller may measure: rows of [zs, zs', zu, zu'] and the road height zr.
-SIGNALS = ("zs", "zs_dot", "zu", "zu_dot", "zr")
+# The signals a controller may measure: rows of [zs, zs', zu, zu'], the road height zr and the
+# suspension travel zs - zu (a deflection sensor).
+SIGNALS = ("zs", "zs_dot", "zu", "zu_dot", "zr", "travel")
+# A digital controller with an actuator model may also read a body accelerometer: zs'' depends on
+# the applied force, a state of the actuator (in a continuous loop without one it is algebraic).
+SAMPLED_SIGNALS = SIGNALS + ("zs_ddot",)
 
 
 @jax.tree_util.register_dataclass
@@ -108,12 +112,25 @@ def assemble_loop(car: QuarterCar, A, b_nl, b_road, F, a_nom, b_nom, c_y, S, F_r
 
 def signal_matrix(measures: tuple[str, ...]) -> tuple[jax.Array, jax.Array]:
     """``(M, m_road)``: the measured vector y_m = M @ [zs, zs', zu, zu'] + m_road * zr."""
+    table = {
+        "zs": [1.0, 0.0, 0.0, 0.0, 0.0],
+        "zs_dot": [0.0, 1.0, 0.0, 0.0, 0.0],
+        "zu": [0.0, 0.0, 1.0, 0.0, 0.0],
+        "zu_dot": [0.0, 0.0, 0.0, 1.0, 0.0],
+        "zr": [0.0, 0.0, 0.0, 0.0, 1.0],
+        "travel": [1.0, 0.0, -1.0, 0.0, 0.0],
+    }
     rows = []
     for name in measures:
-        if name not in SIGNALS:
-            raise ValueError(f"measures: {name!r}; allowed: one of {', '.join(SIGNALS)}")
-        rows.append(SIGNALS.index(name))
-    full = jnp.eye(len(SIGNALS))[jnp.array(rows, dtype=int)] if rows else jnp.zeros((0, len(SIGNALS)))
+        if name == "zs_ddot":
+            raise ValueError(
+                "measures: 'zs_ddot' (a body accelerometer) is read only by a digital controller with an "
+                "actuator model (simulate(..., digital=Digital(actuator_hz=...))): it depends on the applied force"
+            )
+        if name not in table:
+            raise ValueError(f"measures: {name!r}; allowed: one of {', '.join(SAMPLED_SIGNALS)}")
+        rows.append(table[name])
+    full = jnp.array(rows) if rows else jnp.zeros((0, len(table) - 1))
     return full[:, :N_PLANT], full[:, N_PLANT]
 
 

@@ -14,6 +14,8 @@ from .roads import _check_key
 __all__ = ["METHODS", "Digital", "grid", "replace_unchecked"]
 
 METHODS = ("zoh", "euler", "tustin")
+# the noise of each sensor channel (zs, zu: the chapter's; travel, acc: a deflection sensor and an accelerometer)
+NOISE_FIELDS = ("noise_rms_zs", "noise_rms_zu", "noise_rms_travel", "noise_rms_acc")
 
 
 @pytree_dataclass
@@ -26,8 +28,11 @@ class Digital:
       Ts: sample period [s], > 0. ``simulate`` needs it concrete (it sets the grid).
       noise_rms_zs, noise_rms_zu: RMS of white measurement noise on zs, zu [m], >= 0
         (independent Gaussian samples, one per controller sample; needs ``key``).
-      quant_step: ADC quantisation step of zs and zu [m], >= 0 (0: off);
-        measured = step * round(value / step).
+      noise_rms_travel: RMS noise of a suspension-deflection sensor (zs - zu) [m], >= 0.
+      noise_rms_acc: RMS noise of a body accelerometer (zs'') [m/s^2], >= 0.
+        (Each applies only to a controller that measures that signal.)
+      quant_step: ADC quantisation step of the position channels zs, zu and travel [m], >= 0
+        (0: off); measured = step * round(value / step).
       umax: actuator force limit [N], > 0 (inf: off); the command is clipped.
       actuator_hz: bandwidth of a first-order actuator [Hz], > 0 (``None`` or inf: off,
         the force equals the held command).
@@ -44,6 +49,8 @@ class Digital:
     delay: bool = dataclasses.field(default=False, metadata=dict(static=True))
     noise_rms_zs: Any = 0.0  # [m]
     noise_rms_zu: Any = 0.0  # [m]
+    noise_rms_travel: Any = 0.0  # [m]
+    noise_rms_acc: Any = 0.0  # [m/s^2]
     quant_step: Any = 0.0  # [m], 0: off
     umax: Any = math.inf  # [N], inf: off
     actuator_hz: Any = None  # [Hz], None: off
@@ -61,7 +68,7 @@ class Digital:
         if a is not None and a.ndim == 0 and a == np.inf:
             object.__setattr__(self, "actuator_hz", None)
         key = self.key
-        noise_raw = {name: _concrete(getattr(self, name)) for name in ("noise_rms_zs", "noise_rms_zu")}
+        noise_raw = {name: _concrete(getattr(self, name)) for name in NOISE_FIELDS}
         Ts = self.Ts
         as_leaves(self)
         object.__setattr__(self, "key", key)
@@ -72,6 +79,8 @@ class Digital:
         check_range("Digital.Ts", self.Ts, low=0.0, unit="s")
         check_range("Digital.noise_rms_zs", self.noise_rms_zs, low=0.0, low_inclusive=True, unit="m")
         check_range("Digital.noise_rms_zu", self.noise_rms_zu, low=0.0, low_inclusive=True, unit="m")
+        check_range("Digital.noise_rms_travel", self.noise_rms_travel, low=0.0, low_inclusive=True, unit="m")
+        check_range("Digital.noise_rms_acc", self.noise_rms_acc, low=0.0, low_inclusive=True, unit="m/s^2")
         check_range("Digital.quant_step", self.quant_step, low=0.0, low_inclusive=True, unit="m")
         u = check_numeric("Digital.umax", self.umax)
         if u is not None and (u.size == 0 or np.any(np.isnan(u)) or np.any(u <= 0)):
@@ -87,7 +96,8 @@ class Digital:
             # (a traced noise level needs a key too: it may be positive)
             for name, c in noise_raw.items():
                 if c is None or np.any(c > 0):
-                    v = "traced" if c is None else f"{float(np.max(c)):g} m"
+                    unit = "m/s^2" if name == "noise_rms_acc" else "m"
+                    v = "traced" if c is None else f"{float(np.max(c)):g} {unit}"
                     raise ValueError(
                         f"Digital.key: measurement noise (Digital.{name} = {v}) needs a seed: "
                         "pass key=jax.random.PRNGKey(seed)"
@@ -154,6 +164,8 @@ def _unchecked_digital(Ts, method, delay, actuator_hz) -> Digital:
         delay=delay,
         noise_rms_zs=0.0,
         noise_rms_zu=0.0,
+        noise_rms_travel=0.0,
+        noise_rms_acc=0.0,
         quant_step=0.0,
         umax=math.inf,
         actuator_hz=actuator_hz,

@@ -434,6 +434,8 @@ _DIGITAL_KEYS = {
     "delay",
     "noise_rms_zs",
     "noise_rms_zu",
+    "noise_rms_travel",
+    "noise_rms_acc",
     "quant_step",
     "umax",
     "actuator_hz",

@@ -13,6 +13,7 @@ scheme              class                    parameters
 "lqg"               :class:`LQG`             :class:`~qcar_jax.LQG`
 (object form only)  :class:`EstimatedSkyhook` Skyhook + KalmanNoise
 "fixed_order"       :class:`FixedOrder`      its own fields (modal form)
+"state_space"       :class:`StateSpace`      its own matrices (any LTI controller)
 =================== ======================== ==========================================
 
 :func:`from_scheme` maps today's ``(scheme, params)`` pairs to a controller object;
@@ -33,6 +34,7 @@ from .lqg import LQG
 from .lqr import LQR
 from .passive import Passive
 from .skyhook import EstimatedSkyhook, IdealSkyhook, SemiActiveSkyhook
+from .state_space import StateSpace
 
 __all__ = [
     "AbstractController",
@@ -47,6 +49,7 @@ __all__ = [
     "LQR",
     "LQG",
     "FixedOrder",
+    "StateSpace",
     "FAMILIES",
     "from_scheme",
 ]
@@ -61,7 +64,9 @@ FAMILIES = {
     "lqr": LQR,
     "lqg": LQG,
     "fixed_order": FixedOrder,  # its own object is the parameter pytree
+    "state_space": StateSpace,  # likewise
 }
+OWN_PARAMS = ("fixed_order", "state_space")  # families whose object is their parameter pytree
 CHAPTER_SCHEMES = ("model", "lumped", "passive")
 SCHEMES = tuple(FAMILIES)
 
@@ -78,8 +83,10 @@ def from_scheme(scheme: str, params: Any, m: int = 4) -> AbstractController:
         if scheme not in ("model", "lumped"):
             raise ValueError(f"scheme = {scheme!r} with qcar_jax.extended.Extended; allowed: model, lumped")
         return ChapterExtended(params, scheme)
-    if scheme == "fixed_order":
-        raise ValueError(f"scheme 'fixed_order' takes a qcar_jax.controllers.FixedOrder, got {type(params).__name__}")
+    if scheme in OWN_PARAMS:
+        raise ValueError(
+            f"scheme {scheme!r} takes a qcar_jax.controllers.{FAMILIES[scheme].__name__}, got {type(params).__name__}"
+        )
     if scheme in CHAPTER_SCHEMES:
         return FAMILIES[scheme](params, m)
     return FAMILIES[scheme](params)
@@ -104,8 +111,10 @@ def check_params(scheme: str, params: Any, nominal: Any, m: int = 4) -> None:
             raise ValueError(f"scheme = {scheme!r}, but the controller {type(params).__name__} is {params.scheme!r}")
         params.check(nominal)
         return
-    if scheme == "fixed_order":
-        raise ValueError(f"scheme 'fixed_order' takes a qcar_jax.controllers.FixedOrder, got {type(params).__name__}")
+    if scheme in OWN_PARAMS:
+        raise ValueError(
+            f"scheme {scheme!r} takes a qcar_jax.controllers.{FAMILIES[scheme].__name__}, got {type(params).__name__}"
+        )
     if scheme in baselines:
         if isinstance(params, Poles):
             raise ValueError(
