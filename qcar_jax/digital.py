@@ -211,6 +211,18 @@ def discrete_controller(real: Realisation, Ts: Any, method: str) -> DiscreteCont
     )
 
 
+def sampled_controller_of(ctrl: AbstractController, nominal: QuarterCar, Ts: Any, method: str):
+    """``(DiscreteController, S)`` of any family: its own discrete form if it has one (a
+    discrete-time design, e.g. :class:`~qcar_jax.controllers.DiscreteStateSpace`), else its
+    continuous realisation discretised by ``method``."""
+    own = getattr(ctrl, "discrete", None)
+    if own is not None:
+        dob = own(Ts)
+        return dob, ctrl.S
+    real = ctrl.realisation(nominal)
+    return discrete_controller(real, Ts, method), real.S
+
+
 def discrete_observer(obs: ObserverMatrices, Ts: Any, method: str) -> DiscreteObserver:
     """Discretise the observer of :func:`observer_matrices` with sample period ``Ts`` [s]."""
     real = Realisation(A=obs.Acl, Bu=obs.bu, By=obs.K[:, None], C=obs.F, D=jnp.zeros(1), Cy=obs.c_y[None, :], S=None)
@@ -349,9 +361,8 @@ def rollout_digital(car, nominal, ctrl, road, digital, *, n_save, k, n_sub, h, d
     """
     Ts = n_sub * h
     n_samples = n_save * k
-    real = ctrl.realisation(nominal)
-    dob = discrete_controller(real, Ts, digital.method)
-    n = real.A.shape[0]
+    dob, real_S = sampled_controller_of(ctrl, nominal, Ts, digital.method)
+    n = dob.Ad.shape[0]
     measures = ctrl.measures
     a_nom, b_nom = nominal.flat_coefficients()
 
@@ -564,9 +575,8 @@ def sampled_loop_delta(
     """
     ctrl = _controller(poles, scheme, m)
     Ts = digital.Ts
-    real = ctrl.realisation(nominal)
-    dob = discrete_controller(real, Ts, digital.method)
-    n = real.A.shape[0]
+    dob, real_S = sampled_controller_of(ctrl, nominal, Ts, digital.method)
+    n = dob.Ad.shape[0]
     lag = digital.has_lag
     wa = 2 * jnp.pi * digital.actuator_hz if lag else 0.0
     A6, _, _ = _plant_matrices(car, wa)
@@ -606,7 +616,7 @@ def sampled_loop_delta(
         D = D.at[npl:, :npl].set(dob.dBy @ Cx + jnp.outer(dob.dBu, kx))
         D = D.at[npl:, npl:].set(dob.dAd + jnp.outer(dob.dBu, kw))
     # Error coordinates (w - S x, S the true controller state in balanced units), then balance.
-    S = real.S / dob.d[:, None]
+    S = real_S / dob.d[:, None]
     T = jnp.eye(N).at[npl : npl + n, :N_PLANT].set(-S)
     Ti = jnp.eye(N).at[npl : npl + n, :N_PLANT].set(S)
     Dy = T @ D @ Ti

@@ -59,6 +59,7 @@ __all__ = [
     "passive_sensor_rms",
     "sensor_bound",
     "sensor_controller",
+    "sampled_controller",
     "SENSOR_MEASURES",
 ]
 
@@ -537,5 +538,187 @@ def sensor_controller(
         D=np.zeros(len(scaled)),
         S=S,
         measures=tuple(SENSOR_MEASURES[name] for name, _ in scaled),
+        label=label,
+    )
+
+
+def _dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, N: np.ndarray | None = None) -> np.ndarray:
+    """The stabilising X of X = A'XA - (A'XB + N)(R + B'XB)^-1 (B'XA + N') + Q (structure-preserving
+    doubling, quadratically convergent; the cross term removed first)."""
+    Ri = np.linalg.inv(R)
+    if N is not None:
+        A = A - B @ Ri @ N.T
+        Q = Q - N @ Ri @ N.T
+    G = B @ Ri @ B.T
+    H = 0.5 * (Q + Q.T)
+    n = A.shape[0]
+    eye = np.eye(n)
+    for _ in range(100):
+        W = np.linalg.solve((eye + G @ H).T, np.eye(n)).T  # (I + G H)^-1
+        A1 = A @ W @ A
+        G1 = G + A @ W @ G @ A.T
+        H1 = H + A.T @ H @ W @ A
+        done = np.linalg.norm(H1 - H, 1) <= 1e-13 * max(np.linalg.norm(H1, 1), 1e-300)
+        A, G, H = A1, 0.5 * (G1 + G1.T), 0.5 * (H1 + H1.T)
+        if done:
+            return H
+    raise ValueError("sampled_controller: the discrete Riccati equation did not converge (a weight is degenerate)")
+
+
+def _van_loan_cost(A: np.ndarray, B: np.ndarray, Wc: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Phi, Gamma, M)``: the ZOH step of x' = A x + B u and M = the integral over one period of
+    e^{F't} Wc e^{Ft}, F = [[A, B], [0, 0]] (the exact sampled-data cost of a held u)."""
+    from .costs import _expm
+
+    n, m = B.shape
+    F = np.zeros((n + m, n + m))
+    F[:n, :n], F[:n, n:] = A, B
+    k = n + m
+    H = np.zeros((2 * k, 2 * k))
+    H[:k, :k], H[:k, k:], H[k:, k:] = -F.T, Wc, F
+    E = _expm(H * Ts)
+    eF = E[k:, k:]
+    M = eF.T @ E[:k, k:]
+    return eF[:n, :n], eF[:n, n:], 0.5 * (M + M.T)
+
+
+def _van_loan_noise(A: np.ndarray, Wn: np.ndarray, Ts: float) -> np.ndarray:
+    """The integral over one period of e^{At} Wn e^{A't} (a white input's covariance per step)."""
+    from .costs import _expm
+
+    n = A.shape[0]
+    H = np.zeros((2 * n, 2 * n))
+    H[:n, :n], H[:n, n:], H[n:, n:] = -A, Wn, A.T
+    E = _expm(H * Ts)
+    Q = E[n:, n:].T @ E[:n, n:]
+    return 0.5 * (Q + Q.T)
+
+
+def sampled_controller(
+    car: QuarterCar,
+    sensors: Any,
+    q_tyre: float,
+    r_force: float,
+    *,
+    band: tuple[float, float],
+    Ts: float = 1e-3,
+    delay: bool = False,
+    actuator_hz: float | None = 20.0,
+    w_road: float | None = None,
+    q_travel: float = 0.0,
+    quant_step: float = 0.0,
+    noise_scale: float = 1.0,
+    label: str = "",
+):
+    """The sampled-data LQG of :func:`sensor_design`'s problem as a
+    :class:`~qcar_jax.controllers.DiscreteStateSpace` at period ``Ts``.
+
+    The design model (car, Wk filter, road height filter, actuator) is discretised exactly for a
+    command held over each period (ZOH); the cost is the exact integral of the continuous cost over
+    each period (Van Loan), the road's white velocity becomes its per-step covariance, and each
+    sensor channel is a white sequence of variance rms^2 (+ quant_step^2 / 12 for the position
+    channels, the ADC's rounding). Discrete LQR and a current-estimate Kalman filter (the sample y_k
+    corrects the estimate before u_k is formed). With ``delay`` the command computed at t_k is
+    applied at t_{k+1}: the design model carries the command in flight as a state (the controller
+    stores its last command), so the loop is optimal for the delayed implementation too.
+    ``noise_scale`` multiplies the sensor noise RMS the filter assumes (> 1: trust the sensors less,
+    a robustness margin for a body mass the model does not know).
+    The continuous-time design of :func:`sensor_controller` ignores the sampling: from an
+    accelerometer its loop is fast enough that its 1-kHz version is unstable.
+    """
+    from .controllers import DiscreteStateSpace
+
+    chans = _sensors(sensors)
+    if chans is None:
+        raise ValueError("sensors = None (full information): sampled_controller needs a sensor set")
+    check_range("Ts", Ts, low=0.0, unit="s")
+    check_range("q_tyre", q_tyre, low=0.0)
+    check_range("r_force", r_force, low=0.0)
+    check_range("q_travel", q_travel, low=0.0, low_inclusive=True)
+    check_range("quant_step", quant_step, low=0.0, low_inclusive=True, unit="m")
+    p = sensor_plant(car, band, actuator_hz)
+    w = iso_road_intensity() if w_road is None else float(w_road)
+    check_range("w_road", w, low=0.0)
+    s, _ = _scaled(p, w)
+    Si = 1.0 / s
+    A = (Si[:, None] * p["A"]) * s[None, :]
+    B = Si * p["B"]
+    E = Si * p["E"]
+    rows = {k: (c * s, d) for k, (c, d) in p["rows"].items()}
+    n = A.shape[0]
+    (ca, da), (ct, _), (cr, _) = rows["aw"], rows["tyre"], rows["travel"]
+    cr = cr / TRAVEL_REF
+    # continuous cost |z|^2 on [x; u]: aw (with its feed-through), tyre, travel, force
+    Z = [np.r_[ca, da], np.sqrt(q_tyre) * np.r_[ct, 0.0], np.sqrt(q_travel) * np.r_[cr, 0.0]]
+    Z.append(np.r_[np.zeros(n), math.sqrt(r_force) / FORCE_REF])
+    Zm = np.stack(Z)
+    Phi, Gam, M = _van_loan_cost(A, B[:, None], Zm.T @ Zm, Ts)
+    Qd, Nd, Rd = M[:n, :n], M[:n, n:], M[n:, n:]
+    Wd = _van_loan_noise(A, w * np.outer(E, E), Ts)
+    rms = np.array([r for _, r in chans])
+    if np.any(rms <= 0):
+        raise ValueError("sensors: noise rms must be > 0")
+    pos = np.array([name in ("zs", "zu", "travel") for name, _ in chans])
+    check_range("noise_scale", noise_scale, low=0.0)
+    var = (rms * float(noise_scale)) ** 2 + np.where(pos, quant_step**2 / 12.0, 0.0)
+    Cm = np.stack([rows[name][0] for name, _ in chans])  # scaled state -> physical signal
+    if any(rows[name][1] != 0.0 for name, _ in chans):
+        raise AssertionError("sensor rows with a feed-through of u")
+    V = np.diag(var)
+    # Kalman filter (a priori covariance P, current-estimate gain Mk)
+    P = _dare(Phi.T, Cm.T, Wd, V)
+    Mk = P @ Cm.T @ np.linalg.inv(Cm @ P @ Cm.T + V)
+    IMC = np.eye(n) - Mk @ Cm
+    if not delay:
+        X = _dare(Phi, Gam, Qd, Rd, Nd)
+        K = np.linalg.solve(Rd + Gam.T @ X @ Gam, Gam.T @ X @ Phi + Nd.T)[0]  # u = -K x
+        Ad = Phi @ IMC  # the applied command enters through Bu
+        Bu = Gam[:, 0]
+        By = Phi @ Mk
+        Cc = -K @ IMC
+        Dc = -K @ Mk
+        T_w = s  # w = x_hat (scaled) -> physical
+        Sx = np.zeros((n, 4))
+    else:
+        # augmented x_a = [x; c] (c: the command applied now), u_k = the next one
+        na = n + 1
+        Pa = np.zeros((na, na))
+        Pa[:n, :n], Pa[:n, n] = Phi, Gam[:, 0]
+        Ga = np.zeros((na, 1))
+        Ga[n, 0] = 1.0
+        Qa = np.zeros((na, na))
+        Qa[:n, :n], Qa[:n, n], Qa[n, :n], Qa[n, n] = Qd, Nd[:, 0], Nd[:, 0], Rd[0, 0]
+        Ra = Rd * 1e-9  # the new command costs only through the stage it is applied in
+        X = _dare(Pa, Ga, Qa, Ra)
+        Ka = np.linalg.solve(Ra + Ga.T @ X @ Ga, Ga.T @ X @ Pa)[0]  # u_k = -Ka [x_k; c_k]
+        Kx, Kc = Ka[:n], Ka[n]
+        # controller state w = [x_hat_{k|k-1}; u_{k-1}] (u_{k-1} = the c applied now, unsaturated)
+        Cc = np.r_[-Kx @ IMC, -Kc]
+        Dc = -Kx @ Mk
+        Ad = np.zeros((na, na))
+        Ad[:n, :n] = Phi @ IMC
+        Ad[n, :] = Cc
+        Bu = np.r_[Gam[:, 0], 0.0]
+        By = np.zeros((na, len(chans)))
+        By[:n] = Phi @ Mk
+        By[n] = Dc
+        T_w = np.r_[s, 1.0]
+        Sx = np.zeros((na, 4))
+    # to physical units: w_phys = T_w * w; the measurements are already physical
+    Ad = (T_w[:, None] * Ad) / T_w[None, :]
+    Bu = T_w * Bu
+    By = T_w[:, None] * By
+    Cc = Cc / T_w
+    S = Sx
+    S[0, 0], S[0, 2], S[1, 1], S[2, 2], S[3, 3] = 1.0, -1.0, 1.0, 1.0, 1.0
+    return DiscreteStateSpace(
+        Ad=Ad,
+        Bu=Bu,
+        By=By,
+        C=Cc,
+        D=Dc,
+        S=S,
+        Ts=float(Ts),
+        measures=tuple(SENSOR_MEASURES[name] for name, _ in chans),
         label=label,
     )

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from .baselines import BASELINES, LQG, KalmanNoise, LQRWeights, Skyhook
 from .controllers.fixed_order import FixedOrder
-from .controllers.state_space import StateSpace
+from .controllers.state_space import DiscreteStateSpace, StateSpace
 from .extended import KAPPA_MAX, LAM_MAX, Extended
 from .model import Poles
 
@@ -54,6 +54,8 @@ def structure_of(params: Any) -> str:
         return "fixed_order"
     if isinstance(params, StateSpace):
         return "state_space"
+    if isinstance(params, DiscreteStateSpace):
+        return "discrete_state_space"
     if isinstance(params, (Skyhook, LQRWeights, LQG)):
         return "baseline"
     raise ValueError(f"controller parameters: unknown type {type(params).__name__}")
@@ -110,8 +112,8 @@ def default_bounds(name: str) -> tuple[float, float] | None:
 
 def design_to_json(scheme: str, params: Any) -> dict[str, Any]:
     """A JSON-able description: scheme, structure, switches, values."""
-    if isinstance(params, StateSpace):  # matrices, not a flat list of tunable scalars
-        return {"scheme": scheme, "structure": "state_space", "values": {}, "matrices": params.to_json()}
+    if isinstance(params, StateSpace | DiscreteStateSpace):  # matrices, not a flat list of tunable scalars
+        return {"scheme": scheme, "structure": structure_of(params), "values": {}, "matrices": params.to_json()}
     d: dict[str, Any] = {"scheme": scheme, "structure": structure_of(params), "values": flat_values(params)}
     if isinstance(params, Extended):
         d.update(m=params.m, lowpass=params.lowpass, reference=params.reference)
@@ -145,6 +147,8 @@ def design_from_json(d: dict[str, Any], where: str = "design") -> tuple[str, Any
             return scheme, Extended(**vec, **v, lowpass=bool(d.get("lowpass")), reference=bool(d.get("reference")))
         if structure == "state_space":
             return scheme, StateSpace.from_json(d.get("matrices", {}), f"{where}.matrices")
+        if structure == "discrete_state_space":
+            return scheme, DiscreteStateSpace.from_json(d.get("matrices", {}), f"{where}.matrices")
         if structure == "fixed_order":
             fo = FixedOrder.zeros(int(d.get("n_real", 0)), int(d.get("n_pair", 0)))
             return scheme, fo.with_flat(v).replace()

@@ -173,3 +173,99 @@ def test_sampled_radius_matches_an_independent_scipy_discretisation(measures):
         ours = float(sampled_spectral_radius(car, CAR, ss, None, dig))
         ref = _scipy_radius(car, ss, 2e-3, 2 * np.pi * 20.0)
         assert abs(ours - ref) <= 1e-9 * ref, (ms, ours, ref)
+
+
+# ---- the discrete-time family and the sampled-data LQG
+
+
+def _zoh_copy(ss, Ts):
+    """A DiscreteStateSpace equal to ``ss`` discretised by the digital loop's own ZOH."""
+    from qcar_jax.controllers import DiscreteStateSpace
+    from qcar_jax.digital import discrete_controller
+
+    dc = discrete_controller(ss.realisation(CAR), Ts, "zoh")
+    d = np.asarray(dc.d)
+    Ad = d[:, None] * np.asarray(dc.Ad) / d[None, :]
+    return DiscreteStateSpace(
+        Ad=Ad, Bu=d * np.asarray(dc.Bu), By=d[:, None] * np.asarray(dc.By), C=np.asarray(dc.F) / d,
+        D=np.asarray(dc.Dd), S=ss.S, Ts=Ts, measures=ss.measures,
+    )
+
+
+def test_a_discrete_copy_of_a_zoh_controller_drives_the_car_identically():
+    ss = _copy(LQGFamily(_lqg()))
+    dss = _zoh_copy(ss, 1e-3)
+    dig = Digital(Ts=1e-3, noise_rms_zs=1e-4, noise_rms_zu=1e-4, actuator_hz=20.0, umax=3000.0, key=jax.random.PRNGKey(2))
+    a = qj.simulate(CAR, dss, ROAD, T=T, digital=dig)
+    b = qj.simulate(CAR, ss, ROAD, T=T, digital=dig)
+    assert bool(a.stable[()])
+    _close(a, b, 1e-9)
+    for delay in (False, True):
+        d2 = Digital(Ts=1e-3, actuator_hz=20.0, delay=delay)
+        r1 = float(sampled_spectral_radius(CAR.replace(ms=300.0), CAR, dss, None, d2))
+        r2 = float(sampled_spectral_radius(CAR.replace(ms=300.0), CAR, ss, None, d2))
+        assert abs(r1 - r2) <= 1e-9 * r2
+    scheme, back = design_from_json(design_to_json(dss.scheme, dss))
+    assert back.Ts == dss.Ts and np.array_equal(np.asarray(back.Ad), np.asarray(dss.Ad))
+
+
+def test_a_discrete_controller_refuses_another_period_and_the_continuous_loop():
+    dss = _zoh_copy(_copy(LQGFamily(_lqg())), 1e-3)
+    with pytest.raises(ValueError, match="designed for Ts = 0.001"):
+        qj.simulate(CAR, dss, ROAD, T=T, digital=Digital(Ts=5e-4))
+    with pytest.raises(ValueError, match="only in the digital loop"):
+        qj.simulate(CAR, dss, ROAD, T=T)
+
+
+def test_dare_matches_scipy_with_a_cross_term():
+    from qcar_jax.h2bound import _dare
+
+    rng = np.random.default_rng(0)
+    n, m = 6, 2
+    A = rng.normal(size=(n, n)) * 0.6
+    B = rng.normal(size=(n, m))
+    Cq = rng.normal(size=(n + m, n + m))
+    W = Cq @ Cq.T + 0.1 * np.eye(n + m)
+    Q, N, R = W[:n, :n], W[:n, n:], W[n:, n:]
+    X = _dare(A, B, Q, R, N)
+    ref = sla.solve_discrete_are(A, B, Q, R, s=N)
+    np.testing.assert_allclose(X, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+
+
+def test_van_loan_cost_and_noise_match_quadrature():
+    from qcar_jax.h2bound import _van_loan_cost, _van_loan_noise
+
+    rng = np.random.default_rng(1)
+    n = 4
+    A = rng.normal(size=(n, n)) - 2 * np.eye(n)
+    B = rng.normal(size=(n, 1))
+    Wc = np.diag(rng.uniform(0.5, 2.0, n + 1))
+    Ts = 0.05
+    Phi, Gam, M = _van_loan_cost(A, B, Wc, Ts)
+    F = np.zeros((n + 1, n + 1))
+    F[:n, :n], F[:n, n:] = A, B
+    ts = np.linspace(0, Ts, 2001)
+    vals = np.array([sla.expm(F * t).T @ Wc @ sla.expm(F * t) for t in ts])
+    ref = np.trapezoid(vals, ts, axis=0) if hasattr(np, "trapezoid") else np.trapz(vals, ts, axis=0)
+    np.testing.assert_allclose(M, ref, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(Phi, sla.expm(A * Ts), rtol=1e-12, atol=1e-14)
+    En = rng.normal(size=(n, 1))
+    Qn = _van_loan_noise(A, En @ En.T, Ts)
+    valsn = np.array([sla.expm(A * t) @ En @ En.T @ sla.expm(A * t).T for t in ts])
+    refn = np.trapezoid(valsn, ts, axis=0) if hasattr(np, "trapezoid") else np.trapz(valsn, ts, axis=0)
+    np.testing.assert_allclose(Qn, refn, rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize("delay", [False, True])
+def test_the_sampled_lqg_is_stable_at_1khz_where_the_continuous_design_is_not(delay):
+    from qcar_jax import h2bound as hb
+
+    band = (0.22, 56.6)
+    w = hb.iso_road_intensity("C", 20.0)
+    kw = dict(band=band, w_road=w, Ts=1e-3)
+    cont = hb.sensor_controller(CAR, "S2", 20.0, 0.1, **kw)
+    samp = hb.sampled_controller(CAR, "S2", 20.0, 0.1, delay=delay, **kw)
+    dig = Digital(Ts=1e-3, actuator_hz=20.0, delay=delay)
+    assert float(sampled_spectral_radius(CAR, CAR, cont, None, dig)) > 1.5
+    assert float(sampled_spectral_radius(CAR, CAR, samp, None, dig)) < 1.0
+    assert samp.measures == ("zs_ddot", "travel") and samp.order(CAR) == cont.order(CAR) + int(delay)

@@ -14,6 +14,7 @@ scheme              class                    parameters
 (object form only)  :class:`EstimatedSkyhook` Skyhook + KalmanNoise
 "fixed_order"       :class:`FixedOrder`      its own fields (modal form)
 "state_space"       :class:`StateSpace`      its own matrices (any LTI controller)
+"discrete_state_space" :class:`DiscreteStateSpace` its own matrices at a fixed Ts (digital only)
 =================== ======================== ==========================================
 
 :func:`from_scheme` maps today's ``(scheme, params)`` pairs to a controller object;
@@ -34,7 +35,7 @@ from .lqg import LQG
 from .lqr import LQR
 from .passive import Passive
 from .skyhook import EstimatedSkyhook, IdealSkyhook, SemiActiveSkyhook
-from .state_space import StateSpace
+from .state_space import DiscreteStateSpace, StateSpace
 
 __all__ = [
     "AbstractController",
@@ -50,6 +51,7 @@ __all__ = [
     "LQG",
     "FixedOrder",
     "StateSpace",
+    "DiscreteStateSpace",
     "FAMILIES",
     "from_scheme",
 ]
@@ -65,8 +67,9 @@ FAMILIES = {
     "lqg": LQG,
     "fixed_order": FixedOrder,  # its own object is the parameter pytree
     "state_space": StateSpace,  # likewise
+    "discrete_state_space": DiscreteStateSpace,  # likewise
 }
-OWN_PARAMS = ("fixed_order", "state_space")  # families whose object is their parameter pytree
+OWN_PARAMS = ("fixed_order", "state_space", "discrete_state_space")  # families whose object is their parameter pytree
 CHAPTER_SCHEMES = ("model", "lumped", "passive")
 SCHEMES = tuple(FAMILIES)
 

@@ -30,7 +30,7 @@ from ..loop import N_PLANT, SAMPLED_SIGNALS
 from ..model import QuarterCar, pytree_dataclass
 from .base import AbstractController, Realisation
 
-__all__ = ["StateSpace"]
+__all__ = ["StateSpace", "DiscreteStateSpace"]
 
 
 def _matrix(name: str, v: Any, shape: tuple[int, ...]) -> Any:
@@ -123,4 +123,99 @@ class StateSpace(AbstractController):
 
     def replace(self, **changes: Any) -> StateSpace:
         """A copy with some fields changed (validated like the constructor)."""
+        return dataclasses.replace(self, **changes)
+
+
+@pytree_dataclass
+class DiscreteStateSpace(AbstractController):
+    """A discrete-time LTI controller at a fixed sample period (runs only in the digital loop):
+
+    w_{k+1} = Ad w_k + Bu c_k + By y_k,   u_k = C w_k + D y_k,
+
+    y_k the sampled ``measures``, c_k the command applied over [t_k, t_{k+1}) (saturated; with
+    ``Digital(delay=True)`` the one computed at t_{k-1}). ``Ts`` [s] must equal the
+    ``Digital.Ts`` it runs with. Made by :func:`qcar_jax.h2bound.sampled_controller` (the
+    sampled-data LQG: discrete Kalman filter and LQR of the ZOH-discretised design model).
+    ``S`` as for :class:`StateSpace` (error coordinates only).
+    """
+
+    Ad: Any
+    Bu: Any
+    By: Any
+    C: Any
+    D: Any
+    S: Any = None
+    Ts: float = dataclasses.field(default=1e-3, metadata=dict(static=True))
+    measures: tuple[str, ...] = dataclasses.field(default=("zs", "zu"), metadata=dict(static=True))
+    label: str = dataclasses.field(default="", metadata=dict(static=True))
+    scheme: ClassVar[str] = "discrete_state_space"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.Ts, int | float) or isinstance(self.Ts, bool) or not (0 < self.Ts < np.inf):
+            raise ValueError(f"DiscreteStateSpace.Ts = {self.Ts!r}; allowed range (0, inf) s")
+        object.__setattr__(self, "Ts", float(self.Ts))
+        try:
+            proxy = StateSpace(
+                A=self.Ad, Bu=self.Bu, By=self.By, C=self.C, D=self.D, S=self.S, measures=self.measures, label=self.label
+            )
+        except ValueError as e:
+            raise ValueError(str(e).replace("StateSpace.A", "StateSpace.Ad").replace("StateSpace.", "DiscreteStateSpace.")) from None
+        for name, src in (("Ad", "A"), ("Bu", "Bu"), ("By", "By"), ("C", "C"), ("D", "D"), ("S", "S")):
+            object.__setattr__(self, name, getattr(proxy, src))
+        object.__setattr__(self, "measures", proxy.measures)
+
+    def realisation(self, nominal: QuarterCar) -> Realisation:
+        raise ValueError(
+            "DiscreteStateSpace: a discrete-time controller runs only in the digital loop "
+            f"(simulate(..., digital=Digital(Ts={self.Ts:g}, ...)))"
+        )
+
+    def loop(self, car: QuarterCar, nominal: QuarterCar):
+        self.realisation(nominal)
+
+    def order(self, nominal: QuarterCar) -> int:
+        return int(np.shape(self.Ad)[0])
+
+    def discrete(self, Ts: Any):
+        """The :class:`~qcar_jax.digital.DiscreteController` the digital loop runs (``Ts`` checked)."""
+        from ..digital import DiscreteController
+
+        if not isinstance(Ts, jax.core.Tracer) and abs(float(Ts) - self.Ts) > 1e-12 * self.Ts:
+            raise ValueError(f"Digital.Ts = {float(Ts):g} s: this DiscreteStateSpace was designed for Ts = {self.Ts:g} s")
+        n, p = self.By.shape
+        eye = jnp.eye(n)
+        return DiscreteController(
+            Ad=self.Ad,
+            Bu=self.Bu,
+            By=self.By,
+            C=eye,
+            Du=jnp.zeros(n),
+            Dy=jnp.zeros((n, p)),
+            F=self.C,
+            Dd=self.D,
+            Cy=jnp.eye(p),
+            d=jnp.ones(n),
+            dAd=(self.Ad - eye) / self.Ts,
+            dBu=self.Bu / self.Ts,
+            dBy=self.By / self.Ts,
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        d = {k: np.asarray(getattr(self, k)).tolist() for k in ("Ad", "Bu", "By", "C", "D", "S")}
+        return {"Ts": self.Ts, "measures": list(self.measures), "label": self.label, **d}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any], where: str = "discrete_state_space") -> DiscreteStateSpace:
+        missing = [k for k in ("Ad", "Bu", "By", "C", "D", "Ts", "measures") if k not in d]
+        if missing:
+            raise ValueError(f"{where}: missing {', '.join(missing)}")
+        try:
+            return cls(
+                Ad=d["Ad"], Bu=d["Bu"], By=d["By"], C=d["C"], D=d["D"], S=d.get("S"), Ts=d["Ts"],
+                measures=tuple(d["measures"]), label=str(d.get("label", "")),
+            )
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: {e}") from None
+
+    def replace(self, **changes: Any) -> DiscreteStateSpace:
         return dataclasses.replace(self, **changes)
