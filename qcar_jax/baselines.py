@@ -252,7 +252,7 @@ def _plant_relative(car: QuarterCar) -> tuple[jax.Array, jax.Array]:
 
 
 def lqr_problem(nominal: QuarterCar, weights: LQRWeights) -> tuple[jax.Array, ...]:
-    """``(A, B, Q, R, N)`` of the quarter-car LQR in x = [zs - zu, zs', zu - zr, zu'] [m, m/s].
+    """``(A, B, Q, R, N)`` of the quarter-car LQR in x = [zs - zu, zs', zu - zr, zu'] (m, m/s).
 
     Cost J = int x'Q x + 2 x'N u + u'R u dt (see the module docstring);
     the matrices are linear in the weights.
