@@ -105,6 +105,13 @@ def _cli_lines():
     return out
 
 
+def _argv(command):
+    # Placeholders of the multi-host recipe (docs/multihost.md): N processes, this one's index I.
+    command = re.sub(r"--num-processes N\b", "--num-processes 2", command)
+    command = re.sub(r"--process-id (I|\$i)\b", "--process-id 0", command)
+    return shlex.split(command)[1:]
+
+
 def _overrides(argv):
     from qcar_jax.cli import _overrides
 
@@ -116,10 +123,7 @@ def test_cli_examples(command, tmp_path, monkeypatch):
     from qcar_jax.cli import build_parser, main
 
     monkeypatch.chdir(ROOT)
-    # Placeholders of the multi-host recipe (docs/multihost.md): N processes, this one's index I.
-    command = re.sub(r"--num-processes N\b", "--num-processes 2", command)
-    command = re.sub(r"--process-id (I|\$i)\b", "--process-id 0", command)
-    argv = shlex.split(command)[1:]
+    argv = _argv(command)
     args = build_parser().parse_args(argv)  # exits (fails the test) on an unknown option
     verb = argv[0]
     config = getattr(args, "config", None)
@@ -158,3 +162,55 @@ def test_cli_examples(command, tmp_path, monkeypatch):
         new += ["--config", str(cfg)]
     assert main(new) == 0
     assert (out / "summary.md").is_file() and (out / "provenance.json").is_file()
+
+
+# What a tune / sweep example runs as in the end-to-end test: its own command plus these.
+SMALL = {
+    "tune": [
+        "tuning.steps=2",
+        "tuning.batch_size=2",
+        "tuning.T=1.0",
+        "tuning.validate_every=1",
+        "tuning.checkpoint_every=1",
+    ],
+    "sweep": ["sweep.n=4", "sweep.chunk_size=2", "sweep.T=1.0"],
+}
+
+
+@pytest.mark.slow
+def test_tune_and_sweep_examples_run_small(tmp_path, monkeypatch):
+    """By hand (pytest -m slow, minutes): every tune / sweep line of the docs, in page order (so a
+    --resume follows its run), with SMALL's --set overrides appended and each --out moved into
+    tmp_path; a --distributed line runs without --distributed (one process)."""
+    from qcar_jax.cli import main
+
+    monkeypatch.chdir(ROOT)
+    outs: dict[str, Path] = {}
+    ran = 0
+    for param in _cli_lines():
+        argv = _argv(param.values[0])
+        if argv[0] not in SMALL:
+            continue
+        if "--distributed" in argv:  # one process here: drop the multi-host options and their values
+            kept, drop_next = [], False
+            for a in argv:
+                if drop_next:
+                    drop_next = False
+                elif a in ("--coordinator", "--num-processes", "--process-id"):
+                    drop_next = True
+                elif a != "--distributed":
+                    kept.append(a)
+            argv = kept
+        k = argv.index("--out") + 1
+        resume = "--resume" in argv
+        out = outs.setdefault(argv[k], tmp_path / f"run{len(outs)}")
+        if not resume and out.exists():  # the same --out written again by a later example
+            out = outs[argv[k]] = tmp_path / f"run{len(outs)}b"
+        argv[k] = str(out)
+        for item in SMALL[argv[0]]:
+            argv += ["--set", item]
+        argv.append("--quiet")
+        assert main(argv) == 0, (param.id, argv)
+        assert (out / "summary.md").is_file()
+        ran += 1
+    assert ran >= 4
