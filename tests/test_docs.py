@@ -65,6 +65,14 @@ def test_mkdocs_build_strict(tmp_path):
     assert (tmp_path / "site" / "api" / "interop" / "index.html").exists()
 
 
+def test_readme_is_short_and_its_links_resolve():
+    text = (ROOT / "README.md").read_text()
+    assert len(text) <= 10_000, len(text)
+    links = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text)
+    missing = [link for link in links if "://" not in link and not (ROOT / link).exists()]
+    assert links and not missing, missing
+
+
 def test_every_page_is_in_the_nav():
     nav = (ROOT / "mkdocs.yml").read_text()
     missing = [p.name for p in (ROOT / "docs").glob("*.md") if f": {p.name}" not in nav]

@@ -232,3 +232,20 @@ def test_bad_input_names_the_field():
         interop.to_control(CAR, POLES, scheme="model", nominal=3.0)
     with pytest.raises(ValueError, match="digital"):
         interop.to_control(CAR, POLES, scheme="model", digital=1e-3)
+
+
+def test_semi_active_skyhook_linearises_to_the_passive_car():
+    """Its clipped force is not differentiable at rest and is left out (as in qcar_jax.stability):
+    the poles are the passive plant's, the force output is zero."""
+    sys = interop.to_control(CAR, q.Skyhook(c_sky=3000.0), scheme="skyhook_semi")
+    ms, mu, ks, cs, kt = (float(x) for x in (CAR.ms, CAR.mu, CAR.ks, CAR.cs, CAR.kt))
+    Ap = np.array(
+        [
+            [0, 1, 0, 0],
+            [-ks / ms, -cs / ms, ks / ms, cs / ms],
+            [0, 0, 0, 1],
+            [ks / mu, cs / mu, -(ks + kt) / mu, -cs / mu],
+        ]
+    )
+    assert _matched_relative(sys.poles(), scipy.linalg.eigvals(Ap)) <= 1e-12
+    assert np.all(sys.C[3] == 0.0) and sys.D[3, 0] == 0.0
