@@ -25,7 +25,7 @@ the chapter's schemes with ``Poles`` it is assembled without the cancellation of
 observer gains that :func:`qcar_jax.stability.loop_matrix` (and so
 ``closed_loop_eigenvalues``) goes through. Measured against the exact-rational loop of
 ``tests/reference.py``: frequency responses within 3e-8 relative (loop_matrix: 1e-3 at
-0.5 Hz, paper poles), simple eigenvalues within 1e-9 (loop_matrix: 2e-3 to 6e-3). For every
+0.5 Hz, paper poles), simple eigenvalues within 1e-9 (loop_matrix: 4e-4 to 6e-3). For every
 other family the two matrices are the same, and the poles are ``closed_loop_eigenvalues``.
 
 With ``digital=Digital(...)`` the result is the sampled-data loop as a discrete-time
