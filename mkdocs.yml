@@ -49,6 +49,8 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - docs/griffe_rst.py:RstRoles
             show_root_heading: false
             show_root_toc_entry: false
             show_source: false
