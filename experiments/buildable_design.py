@@ -1,0 +1,653 @@
+"""A design you could build: every family under one digital spec -> docs/buildable_design.md.
+
+    python experiments/buildable_design.py [--config configs/buildable.toml] [--out runs/buildable]
+        [--mc-n N] [--only select,stability,stress,heldout,montecarlo,report]
+
+The spec (configs/buildable.toml): a controller sampled at 1 kHz (ZOH or Tustin), a first-order
+20 Hz actuator, 3 kN saturation, a 10 um ADC step, noisy sensors (S1: zs, zu with 0.1 mm RMS; S2:
+a body accelerometer 0.02 m/s^2 and a deflection sensor 0.1 mm), with and without a one-sample
+computation delay; one controller per design for the Table 1 car (216.75 kg), the plant's body
+mass anywhere in 150-400 kg. For each design:
+
+(a) the linearised sampled loop's spectral radius over the mass grid, and 60-s rollouts on ISO D
+    at 30 m/s at 150 and 400 kg (bounded, and how often the command hits the saturation: a loop
+    held bounded only by the saturation is a limit cycle, not a working design);
+(b) held-out roads (fresh ISO 8608 B, C, D at 10, 20, 30 m/s, smooth joins) at 180, 216.75, 260
+    and 320 kg: Wk comfort and RMS tyre load as ratios to the passive car on the same road and
+    mass, and the peak travel;
+(c) a Monte Carlo of the body mass, ms ~ U(150, 400) on ISO C at 20 m/s (each sample its own
+    road and noise): how many diverged, p50 / p95 of the comfort and tyre ratios.
+
+The LQG designs are the H2-optimal controllers of each sensor set (qcar_jax.h2bound.
+sensor_controller) at the force weight that keeps the sampled loop stable over the mass range;
+the bound they are compared with is sensor_bound for the same sensors. Results are cached per
+step in the output directory (rerun to resume); the report is written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import tomllib
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+import qcar_jax as q
+from qcar_jax import costs, roads
+from qcar_jax import h2bound as hb
+from qcar_jax.controllers import ChapterExtended, DiscreteStateSpace, EstimatedSkyhook, StateSpace, from_scheme
+from qcar_jax.digital import Digital, rollout_digital, sampled_spectral_radius
+from qcar_jax.evaluate import _road
+from qcar_jax.extended import Extended
+from qcar_jax.io import provenance, write_json, write_text
+from qcar_jax.params import design_from_json, design_to_json
+from qcar_jax.sampling import grid, replace_unchecked
+
+REPO = Path(__file__).resolve().parents[1]
+NOMINAL = q.QuarterCar.paper()
+SENSOR_NOISE = {"zs": "noise_rms_zs", "zu": "noise_rms_zu", "travel": "noise_rms_travel", "acc": "noise_rms_acc"}
+SAT_LIMIT = 0.01  # a rollout clipped more often than this is a saturation-held limit cycle
+STEPS = ("select", "stability", "stress", "heldout", "montecarlo", "report")
+
+
+# ---------------------------------------------------------------------------------------- config
+
+
+def load_config(path: Path) -> dict:
+    try:
+        c = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise SystemExit(f"--config {path}: {e}") from None
+    for table in ("spec", "sensors", "lqg", "evaluation", "stress", "montecarlo"):
+        if table not in c:
+            raise SystemExit(f"--config {path}: missing table [{table}]")
+    for name, chans in c["sensors"].items():
+        for sig, rms in chans.items():
+            if sig not in SENSOR_NOISE:
+                raise SystemExit(f"sensors.{name}.{sig}: unknown signal; allowed: {', '.join(SENSOR_NOISE)}")
+            if not (isinstance(rms, int | float) and rms > 0):
+                raise SystemExit(f"sensors.{name}.{sig} = {rms!r}: allowed range (0, inf)")
+    lo, hi = c["spec"]["mass_range"]
+    if not 0 < lo < hi:
+        raise SystemExit(f"spec.mass_range = {[lo, hi]}: allowed 0 < low < high [kg]")
+    return c
+
+
+def sensor_tuple(c: dict, name: str) -> tuple[tuple[str, float], ...]:
+    return tuple((sig, float(rms)) for sig, rms in c["sensors"][name].items())
+
+
+def digital_for(c: dict, sensors: str | None, method: str, delay: bool, key=None) -> Digital:
+    s = c["spec"]
+    kw = dict(Ts=s["Ts"], method=method, delay=delay, actuator_hz=s["actuator_hz"], umax=s["umax"])
+    kw["quant_step"] = s["quant_step"]
+    if sensors is not None:
+        for sig, rms in c["sensors"][sensors].items():
+            kw[SENSOR_NOISE[sig]] = float(rms)
+        kw["key"] = jax.random.PRNGKey(s["seed"]) if key is None else key
+    return Digital(**kw)
+
+
+def band(speed: float) -> tuple[float, float]:
+    return (0.011 * speed, 2.83 * speed)  # the iso8608 generator's spatial band times the speed [Hz]
+
+
+# ---------------------------------------------------------------------------------------- cache
+
+
+class Cache:
+    """One JSON file per step in the output directory (atomic writes; rerun to resume)."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        out.mkdir(parents=True, exist_ok=True)
+
+    def get(self, step: str) -> dict:
+        p = self.out / f"{step}.json"
+        return json.loads(p.read_text()) if p.is_file() else {}
+
+    def put(self, step: str, data: dict) -> None:
+        write_json(self.out / f"{step}.json", data)
+
+
+# ---------------------------------------------------------------------------------------- designs
+
+
+@jax.jit
+def _radii(ctrl, digital, masses):
+    return jax.vmap(lambda ms: sampled_spectral_radius(NOMINAL.replace(ms=ms), NOMINAL, ctrl, None, digital))(masses)
+
+
+def mass_grid(c: dict) -> np.ndarray:
+    lo, hi = c["spec"]["mass_range"]
+    return np.arange(lo, hi + 1e-9, c["spec"]["mass_step"])
+
+
+def radii(c: dict, ctrl, method: str, delay: bool) -> np.ndarray:
+    dig = digital_for(c, None, method, delay)
+    if isinstance(ctrl, StateSpace | DiscreteStateSpace):
+        ctrl = ctrl.replace(label="")  # one compiled program per structure
+    return np.asarray(_radii(ctrl, dig, jnp.asarray(mass_grid(c))))
+
+
+def bounds_step(c: dict, cache: Cache) -> dict:
+    """Per sensor set and force weight: the continuous-time bound and the sampled radius of its LQG."""
+    done = cache.get("bounds")
+    B = c["bound"]
+    bd = band(B["speed"])
+    w = hb.iso_road_intensity(B["road_class"], B["speed"])
+    for sname in c["sensors"]:
+        sens = sensor_tuple(c, sname)
+        for rf in B["r_force"]:
+            key = f"{sname}|{rf:g}"
+            if key in done:
+                continue
+            t0 = time.perf_counter()
+            try:
+                b = hb.sensor_bound(
+                    NOMINAL, sens, band=bd, w_road=w, tyre_ratio=1.0, travel_rms_max=B["travel_rms_max"],
+                    r_force=rf, Ts=c["spec"]["Ts"], actuator_hz=c["spec"]["actuator_hz"], iters=B["iters"],
+                )
+            except ValueError as e:  # a weight with no feasible point
+                done[key] = {"sensors": sname, "r_force": rf, "error": str(e)}
+                cache.put("bounds", done)
+                continue
+            ctrl = hb.sensor_controller(
+                NOMINAL, sens, b["q_tyre"], rf, band=bd, Ts=c["spec"]["Ts"], actuator_hz=c["spec"]["actuator_hz"],
+                w_road=w, q_travel=b["q_travel"],
+            )
+            row = {"sensors": sname, "r_force": rf, "bound": b}
+            for delay in (False, True):
+                row[f"radius|{delay}"] = float(np.max(radii(c, ctrl, "zoh", delay)))
+            row["wall_s"] = time.perf_counter() - t0
+            done[key] = row
+            cache.put("bounds", done)
+            print(
+                f"  bound {sname} r_force {rf:g}: Wk {b['aw_ratio']:.3f} x passive (command {b['u_cmd']:.0f} N RMS); "
+                f"its continuous LQG at {c['spec']['Ts'] * 1e3:g} ms: max radius {row['radius|False']:.4g}, "
+                f"with delay {row['radius|True']:.4g}",
+                flush=True,
+            )
+    return done
+
+
+def _bound_row(bounds: dict, sname: str, rf: float) -> dict | None:
+    row = bounds.get(f"{sname}|{rf:g}")
+    return None if row is None or "error" in row else row["bound"]
+
+
+def lqg_candidate(c: dict, bounds: dict, sname: str, rf: float, ns: float, qs: float, delay: bool):
+    b = _bound_row(bounds, sname, rf)
+    if b is None:
+        return None
+    B = c["bound"]
+    return hb.sampled_controller(
+        NOMINAL,
+        sensor_tuple(c, sname),
+        b["q_tyre"] * qs,
+        rf,
+        band=band(B["speed"]),
+        Ts=c["spec"]["Ts"],
+        delay=delay,
+        actuator_hz=c["spec"]["actuator_hz"],
+        w_road=hb.iso_road_intensity(B["road_class"], B["speed"]),
+        q_travel=b["q_travel"],
+        quant_step=c["spec"]["quant_step"],
+        noise_scale=ns,
+        label=f"h2bound.sampled_controller({sname}, delay={delay}, r_force={rf:g}, noise_scale={ns:g}, "
+        f"q_tyre={b['q_tyre'] * qs:.4g}, q_travel={b['q_travel']:.4g}) for {NOMINAL.ms:g} kg",
+    )
+
+
+def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
+    """Every candidate sampled LQG: its radius over the mass grid and, if stable everywhere, its
+    costs on the design road at design_masses (ratios to passive)."""
+    done = cache.get("select")
+    L = c["lqg"]
+    dr = L["design_road"]
+    zr1 = _iso_batch([jax.random.PRNGKey(c["spec"]["seed"] + 100)], dr["road_class"], dr["speed"], dr["T"])
+    masses = np.array(L["design_masses"], dtype=float)
+    zr = np.repeat(zr1, len(masses), axis=0)
+    keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 101), len(masses))
+    if "passive" not in done:
+        done["passive"] = {k: v.tolist() for k, v in rollout_costs(c, None, None, "zoh", False, masses, zr, keys, 1.0, passive=True).items()}
+        cache.put("select", done)
+    pas = done["passive"]
+    grid_ = [(s_, rf, ns, qs, d) for s_ in c["sensors"] for d in (False, True) for rf in L["r_force"] for ns in L["noise_scale"] for qs in L["q_tyre_scale"]]
+    for sname, rf, ns, qs, delay in tqdm(grid_, desc="LQG candidates", disable=None):
+        key = f"{sname}|{delay}|{rf:g}|{ns:g}|{qs:g}"
+        if key in done:
+            continue
+        ctrl = lqg_candidate(c, bounds, sname, rf, ns, qs, delay)
+        if ctrl is None:
+            continue
+        r = radii(c, ctrl, "zoh", delay)
+        row = {"sensors": sname, "delay": delay, "r_force": rf, "noise_scale": ns, "q_tyre_scale": qs, "max_radius": float(r.max())}
+        if r.max() < 1.0:
+            res = rollout_costs(c, ctrl, sname, "zoh", delay, masses, zr, keys, 1.0)
+            row["stable"] = bool(np.all(res["stable"]))
+            row["wk"] = float(np.max(res["wk_rms_acc"] / np.asarray(pas["wk_rms_acc"])))
+            row["tyre"] = float(np.max(res["rms_tyre"] / np.asarray(pas["rms_tyre"])))
+            row["travel"] = float(np.max(res["peak_travel"]))
+            row["saturated"] = float(np.max(res["saturated"]))
+        done[key] = row
+        cache.put("select", done)
+    return done
+
+
+def chosen_lqg(c: dict, select: dict, sname: str, delay: bool) -> dict | None:
+    """The candidate with the lowest worst-case Wk ratio among those stable over the mass grid and
+    within the tyre and travel limits on the design road."""
+    L = c["lqg"]
+    best = None
+    for key, row in select.items():
+        if key == "passive" or row["sensors"] != sname or row["delay"] != delay or "wk" not in row:
+            continue
+        if row["stable"] and row["tyre"] <= L["tyre_max"] and row["travel"] <= L["travel_max"]:
+            if best is None or row["wk"] < best["wk"]:
+                best = row
+    return best
+
+
+def designs(c: dict, bounds: dict, select: dict) -> dict[str, dict]:
+    """name -> {controller, sensors, method, note}."""
+    out: dict[str, dict] = {}
+    for sname in c["sensors"]:
+        for delay in (False, True):
+            ch = chosen_lqg(c, select, sname, delay)
+            if ch is None:
+                continue
+            ctrl = lqg_candidate(c, bounds, sname, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay)
+            out[f"LQG {sname}" + (" (delay)" if delay else "")] = dict(
+                ctrl=ctrl, sensors=sname, method="zoh", delays=(delay,), note=ctrl.label
+            )
+    s1 = "S1" if "S1" in c["sensors"] else None
+    paper = q.Poles.paper()
+    out["chapter (7)+(14)"] = dict(ctrl=from_scheme("model", paper), sensors=s1, method="zoh", note="the chapter's poles")
+    out["chapter (20)+(23)"] = dict(ctrl=from_scheme("lumped", paper), sensors=s1, method="zoh", note="the chapter's poles")
+    tuned = json.loads((REPO / "configs" / "tuned_poles.json").read_text())
+    for key, label in (("model_robust", "tuned robust (7)+(14)"), ("lumped_robust", "tuned robust (20)+(23)")):
+        if key in tuned:
+            scheme, poles = "model" if key.startswith("model") else "lumped", tuned[key]
+            p = q.Poles(**{k: poles[k] for k in ("wc", "zc", "wo", "zo", "po")})
+            out[label] = dict(ctrl=from_scheme(scheme, p), sensors=s1, method="zoh", note="configs/tuned_poles.json")
+    ext = Extended(
+        wc=[9.0, 40.0], zc=[0.8, 1.5], wo=[300.0, 350.0, 400.0, 450.0], zo=[1.5, 1.7, 1.9, 2.1], po=40.0,
+        kappa=0.108, lowpass=True, w_xi=31.0, reference=True, lam_s=1.44, w_lo=1.76, lam_u=0.979, w_hi=500.0,
+    )  # configs/compare.toml's extended starting point
+    out["Extended (compare.toml)"] = dict(ctrl=ChapterExtended(ext, "model"), sensors=s1, method="zoh", note="noise-free tuned start")
+    L = c["bound"]
+    rms = dict(c["sensors"].get("S1", {"zs": 1e-4, "zu": 1e-4}))
+    noise = q.KalmanNoise(
+        w_road=hb.iso_road_intensity(L["road_class"], L["speed"]),
+        v_zs=rms.get("zs", 1e-4) ** 2 * c["spec"]["Ts"],
+        v_zu=rms.get("zu", 1e-4) ** 2 * c["spec"]["Ts"],
+    )
+    sky = EstimatedSkyhook(q.Skyhook(c_sky=2000.0, c_ground=0.0), noise)
+    out["skyhook (Kalman estimates)"] = dict(ctrl=sky, sensors=s1, method="zoh", note="c_sky = 2000 N s/m")
+    return out
+
+
+# ---------------------------------------------------------------------------------------- rollouts
+
+
+def _iso_batch(keys, road_class: str, speed: float, T: float) -> np.ndarray:
+    return np.stack([np.asarray(roads.iso8608(k, road_class, speed, T + 1e-3).zr)[: int(round(T / 1e-3)) + 1] for k in keys])
+
+
+def _one_costs(ctrl, dig, ms, z, key, *, n_save, k, n_sub, h, t_start, passive):
+    car = NOMINAL.replace(ms=ms)
+    road = _road(z, 1e-3)
+    if passive:
+        from qcar_jax.simulate import _simulate
+
+        tr = _simulate(car, NOMINAL, q.Poles.paper(), road, scheme="passive", n_save=z.shape[0] - 1, n_sub=1, h=1e-3, m=4)
+        out = costs.all_costs(tr, car, t_start)
+        out["saturated"] = jnp.zeros(())
+    else:
+        d = replace_unchecked(dig, key=key) if dig.key is not None else dig
+        tr, smp = rollout_digital(car, NOMINAL, ctrl, road, d, n_save=n_save, k=k, n_sub=n_sub, h=h, diagnostics=True)
+        out = costs.all_costs(tr, car, t_start)
+        out["saturated"] = jnp.mean(jnp.abs(smp.command) >= dig.umax)
+    out["stable"] = tr.stable
+    return out
+
+
+@partial(jax.jit, static_argnames=("n_save", "k", "n_sub", "h", "t_start", "passive"))
+def _batch_costs(ctrl, dig, masses, zr, keys, **kw):
+    return jax.vmap(lambda ms, z, key: _one_costs(ctrl, dig, ms, z, key, **kw))(masses, zr, keys)
+
+
+def rollout_costs(c: dict, ctrl, sensors, method, delay, masses, zr, keys, t_start: float, passive: bool = False):
+    """Costs (and the fraction of samples whose command is clipped) of rollouts in a batch; the
+    passive car's for ``passive``. ``masses`` (b,), ``zr`` (b, n) road samples every 1 ms.
+    (Controllers of one structure share one compiled program: their label is dropped.)"""
+    s = c["spec"]
+    T = (zr.shape[1] - 1) * 1e-3
+    n_save, k, n_sub, h = grid(T, 1e-3, float(s["Ts"]), None)
+    dig = digital_for(c, sensors, method, delay)
+    if isinstance(ctrl, StateSpace | DiscreteStateSpace):
+        ctrl = ctrl.replace(label="")
+    r = _batch_costs(
+        ctrl, dig, jnp.asarray(masses), jnp.asarray(zr), keys,
+        n_save=n_save, k=k, n_sub=n_sub, h=h, t_start=float(t_start), passive=passive,
+    )
+    return {k2: np.asarray(v) for k2, v in r.items()}
+
+
+def stability_step(c, cache, des):
+    done = cache.get("stability")
+    for name, d in tqdm(des.items(), desc="stability", disable=None):
+        for delay in d.get("delays", (False, True)):
+            key = f"{name}|{delay}"
+            if key in done:
+                continue
+            r = radii(c, d["ctrl"], d["method"], delay)
+            ms = mass_grid(c)
+            ok = r < 1.0
+            done[key] = {
+                "max_radius": float(np.max(r)),
+                "stable_all": bool(ok.all()),
+                "stable_range": [float(ms[ok].min()), float(ms[ok].max())] if ok.any() else None,
+                "radius_at_nominal": float(r[np.argmin(np.abs(ms - NOMINAL.ms))]),
+            }
+            cache.put("stability", done)
+    return done
+
+
+def stress_step(c, cache, des):
+    done = cache.get("stress")
+    st = c["stress"]
+    key0 = jax.random.PRNGKey(c["spec"]["seed"] + 1)
+    zr = _iso_batch([jax.random.fold_in(key0, 0)], st["road_class"], st["speed"], st["T"])
+    masses = np.array(st["masses"], dtype=float)
+    zrb = np.repeat(zr, len(masses), axis=0)
+    keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 2), len(masses))
+    for name, d in tqdm(des.items(), desc="stress (ISO D)", disable=None):
+        for delay in d.get("delays", (False, True)):
+            key = f"{name}|{delay}"
+            if key in done:
+                continue
+            r = rollout_costs(c, d["ctrl"], d["sensors"], d["method"], delay, masses, zrb, keys, 1.0)
+            done[key] = {f"{m:g}": {"stable": bool(r["stable"][i]), "saturated": float(r["saturated"][i])} for i, m in enumerate(masses)}
+            cache.put("stress", done)
+    return done
+
+
+def heldout_step(c, cache, des):
+    done = cache.get("heldout")
+    ev = c["evaluation"]
+    key0 = jax.random.PRNGKey(c["spec"]["seed"] + 3)
+    cases = [(cl, sp, ms) for cl in ev["classes"] for sp in ev["speeds"] for ms in ev["masses"]]
+    roads_z = {}
+    i = 0
+    for cl in ev["classes"]:
+        for sp in ev["speeds"]:
+            roads_z[(cl, sp)] = _iso_batch([jax.random.fold_in(key0, i)], cl, sp, ev["T"])[0]
+            i += 1
+    masses = np.array([m for _, _, m in cases], dtype=float)
+    zr = np.stack([roads_z[(cl, sp)] for cl, sp, _ in cases])
+    keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 4), len(cases))
+    labels = [f"{cl}|{sp:g}|{ms:g}" for cl, sp, ms in cases]
+    if "passive" not in done:
+        done["passive"] = _pack(rollout_costs(c, None, None, "zoh", False, masses, zr, keys, ev["t_start"], passive=True), labels)
+        cache.put("heldout", done)
+    for name, d in tqdm(des.items(), desc="held-out roads", disable=None):
+        for delay in d.get("delays", (False, True)):
+            key = f"{name}|{delay}"
+            if key in done:
+                continue
+            r = rollout_costs(c, d["ctrl"], d["sensors"], d["method"], delay, masses, zr, keys, ev["t_start"])
+            done[key] = _pack(r, labels)
+            cache.put("heldout", done)
+    return done
+
+
+def _pack(r: dict, labels: list[str]) -> dict:
+    return {lab: {k: (bool(v[i]) if k == "stable" else float(v[i])) for k, v in r.items()} for i, lab in enumerate(labels)}
+
+
+def montecarlo_step(c, cache, des, n: int):
+    mc = c["montecarlo"]
+    done = cache.get("montecarlo")
+    lo, hi = c["spec"]["mass_range"]
+    rng = np.random.default_rng(c["spec"]["seed"] + 5)
+    masses = rng.uniform(lo, hi, n)
+    key0 = jax.random.PRNGKey(c["spec"]["seed"] + 6)
+    chunk = int(mc["chunk"])
+    names = ["passive"] + [nm for nm in des if nm.startswith("LQG")]
+    for name in names:
+        for delay in ((False,) if name == "passive" else des[name].get("delays", (False, True))):
+            key = f"{name}|{delay}"
+            # masses and roads of sample i do not depend on n (a prefix of one seeded stream), so a
+            # run with a larger n reuses the chunks already done
+            rec = done.get(key, {"chunk": chunk, "chunks": {}})
+            if rec.get("chunk") != chunk:
+                rec = {"chunk": chunk, "chunks": {}}
+            todo = [i for i in range(0, n, chunk) if str(i) not in rec["chunks"]]
+            for i0 in tqdm(todo, desc=f"Monte Carlo {key}", disable=None):
+                idx = np.arange(i0, min(i0 + chunk, n))
+                zr = _iso_batch([jax.random.fold_in(key0, int(i)) for i in idx], mc["road_class"], mc["speed"], mc["T"])
+                keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(c["spec"]["seed"] + 7), int(i)) for i in idx])
+                if name == "passive":
+                    r = rollout_costs(c, None, None, "zoh", False, masses[idx], zr, keys, 1.0, passive=True)
+                else:
+                    d = des[name]
+                    r = rollout_costs(c, d["ctrl"], d["sensors"], d["method"], delay, masses[idx], zr, keys, 1.0)
+                rec["chunks"][str(i0)] = {k2: np.asarray(v).tolist() for k2, v in r.items() if k2 in ("wk_rms_acc", "rms_tyre", "stable", "saturated", "peak_travel")}
+                done[key] = rec
+                cache.put("montecarlo", done)
+    return done, masses
+
+
+# ---------------------------------------------------------------------------------------- report
+
+
+def _mc_arrays(rec: dict, n: int) -> dict[str, np.ndarray]:
+    keys = sorted((k for k in rec["chunks"] if int(k) < n), key=int)
+    return {k: np.concatenate([np.asarray(rec["chunks"][i][k], dtype=float) for i in keys]) for k in rec["chunks"][keys[0]]}
+
+
+def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_json: Path, n_mc: int) -> None:
+    ev = c["evaluation"]
+    B = c["bound"]
+    L = [
+        "# A design you could build: 1 kHz, noisy sensors, 150-400 kg",
+        "",
+        "Produced by `python experiments/buildable_design.py` from `configs/buildable.toml` (provenance at the end).",
+        f"Spec: controller sampled every {c['spec']['Ts'] * 1e3:g} ms, first-order {c['spec']['actuator_hz']:g} Hz actuator,",
+        f"{c['spec']['umax'] / 1e3:g} kN saturation, {c['spec']['quant_step'] * 1e6:g} um ADC step on position channels;",
+        "sensor sets " + "; ".join(f"{n}: " + ", ".join(f"{s} {r:g}" for s, r in ch.items()) for n, ch in c["sensors"].items())
+        + " (RMS white noise, m or m/s^2). One controller per design for the 216.75-kg car; the plant's body",
+        f"mass {c['spec']['mass_range'][0]:g}-{c['spec']['mass_range'][1]:g} kg, unknown to the controller (no load estimate is used).",
+        "",
+        "## The bound, and what ignoring the sampling costs",
+        "",
+        "`h2bound.sensor_bound`: the lowest Wk comfort (x passive) of any controller with these sensors, in continuous",
+        f"time, the mass known, RMS tyre load = passive and RMS travel <= {B['travel_rms_max'] * 1e3:g} mm on ISO {B['road_class']} at {B['speed']:g} m/s. A cheap force",
+        "(small r_force) lowers it by commanding several kN RMS that the 20 Hz actuator filters; the H2-optimal",
+        f"continuous controller at that point (`h2bound.sensor_controller`), run at {c['spec']['Ts'] * 1e3:g} ms (ZOH), has this largest",
+        "sampled-loop spectral radius over the mass grid (>= 1: unstable at some mass):",
+        "",
+        "| sensors | r_force | bound Wk x passive | RMS command [N] | radius | radius, delay |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in sorted(bounds.values(), key=lambda r: (r["sensors"], r["r_force"])):
+        if "error" in row:
+            L.append(f"| {row['sensors']} | {row['r_force']:g} | infeasible: {row['error']} | | | |")
+            continue
+        b = row["bound"]
+        L.append(
+            f"| {row['sensors']} | {row['r_force']:g} | {b['aw_ratio']:.3f} | {b['u_cmd']:.0f} | "
+            f"{row['radius|False']:.8f} | {row['radius|True']:.8f} |"
+        )
+    Lq = c["lqg"]
+    L += [
+        "",
+        "## The sampled-data LQG designs",
+        "",
+        "`h2bound.sampled_controller`: discrete LQR + Kalman filter of the design model discretised at Ts (exact",
+        "ZOH cost and noise), delay-aware where the command is applied one sample late. Chosen on a design road",
+        f"(ISO {Lq['design_road']['road_class']} at {Lq['design_road']['speed']:g} m/s, not a held-out one) at {', '.join(f'{m:g}' for m in Lq['design_masses'])} kg: the lowest",
+        f"worst-case Wk ratio among candidates stable over the whole mass grid with tyre <= {Lq['tyre_max']:g} and peak travel",
+        f"<= {Lq['travel_max']:g} m. `noise_scale` > 1 makes the filter trust the sensors less (robustness to the unknown mass).",
+        "",
+        "| sensors | delay | r_force | noise_scale | q_tyre x | max radius | worst Wk | worst tyre | peak travel | chosen |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    chosen = {(sn, d): chosen_lqg(c, select, sn, d) for sn in c["sensors"] for d in (False, True)}
+    for key, row in sorted((k, r) for k, r in select.items() if k != "passive"):
+        mark = "**yes**" if chosen.get((row["sensors"], row["delay"])) is row else ""
+        perf = (f"{row['wk']:.3f} | {row['tyre']:.3f} | {row['travel']:.3f}" if "wk" in row else "- | - | -")
+        L.append(
+            f"| {row['sensors']} | {'yes' if row['delay'] else 'no'} | {row['r_force']:g} | {row['noise_scale']:g} | "
+            f"{row['q_tyre_scale']:g} | {row['max_radius']:.8f} | {perf} | {mark} |"
+        )
+    L += ["", "## (a) Stability over the mass range", "",
+          f"Largest spectral radius of the linearised sampled loop over {c['spec']['mass_range'][0]:g}-{c['spec']['mass_range'][1]:g} kg (step {c['spec']['mass_step']:g} kg),",
+          f"and {c['stress']['T']:g}-s rollouts on ISO {c['stress']['road_class']} at {c['stress']['speed']:g} m/s at {' and '.join(f'{m:g}' for m in c['stress']['masses'])} kg with the fraction of samples whose",
+          "command is clipped at the saturation (a bounded rollout with the command pinned at the limit is a",
+          "limit cycle, not a working loop).", "",
+          "| design | sensors | delay | max radius | stable over the range | ISO D rollouts (saturated fraction) |",
+          "|---|---|---|---|---|---|"]
+
+    def sfmt(st):
+        return " / ".join(
+            ("diverged" if not v["stable"] else "limit cycle" if v["saturated"] > SAT_LIMIT else "bounded")
+            + f" ({v['saturated']:.2f})"
+            for v in st.values()
+        )
+
+    for name, d in des.items():
+        for delay in d.get("delays", (False, True)):
+            a_ = stab[f"{name}|{delay}"]
+            L.append(
+                f"| {name} | {d['sensors'] or '-'} | {'yes' if delay else 'no'} | {a_['max_radius']:.8f} | "
+                f"{'yes' if a_['stable_all'] else _rng(a_)} | {sfmt(stress.get(f'{name}|{delay}', {}))} |"
+            )
+    L += ["", "## (b) Held-out roads", "",
+          f"Fresh ISO 8608 {', '.join(ev['classes'])} at {', '.join(f'{s:g}' for s in ev['speeds'])} m/s ({ev['T']:g} s, costs from {ev['t_start']:g} s),",
+          "ratios to the passive car on the same road and mass. Worst case over the nine roads per mass;",
+          f"targets: tyre <= 1.0, peak travel <= {ev['peak_travel_max']:g} m, Wk <= 0.92 (S1) / 0.86 (S2).", "",
+          f"A rollout whose command is clipped more than {SAT_LIMIT:.0%} of the time is marked (clipped: that fraction): bounded by",
+          "the saturation, not a working loop. Last column: diverged / clipped rollouts of the 36.", "",
+          "| design | delay | " + " | ".join(f"{m:g} kg Wk / tyre / travel" for m in ev["masses"]) + " | diverged / clipped |",
+          "|---|---|" + "---|" * len(ev["masses"]) + "---|"]
+    pas = held["passive"]
+    summary = {}
+    for name, d in des.items():
+        for delay in d.get("delays", (False, True)):
+            h = held[f"{name}|{delay}"]
+            cells, div, pinned = [], 0, 0
+            for m in ev["masses"]:
+                labs = [lab for lab in h if lab.endswith(f"|{m:g}")]
+                good = [lab for lab in labs if h[lab]["stable"]]
+                div += len(labs) - len(good)
+                if not good:
+                    cells.append("diverged")
+                    continue
+                wk = max(h[lab]["wk_rms_acc"] / pas[lab]["wk_rms_acc"] for lab in good)
+                ty = max(h[lab]["rms_tyre"] / pas[lab]["rms_tyre"] for lab in good)
+                tr = max(h[lab]["peak_travel"] for lab in good)
+                sat = max(h[lab]["saturated"] for lab in good)
+                pinned += sum(h[lab]["saturated"] > SAT_LIMIT for lab in good)
+                cells.append(f"{wk:.3f} / {ty:.3f} / {tr:.3f}" + (f" (clipped {sat:.2f})" if sat > SAT_LIMIT else ""))
+                summary.setdefault(f"{name}|{delay}", {})[f"{m:g}"] = {
+                    "wk": wk, "tyre": ty, "travel": tr, "clipped": sat, "diverged": len(labs) - len(good)
+                }
+            L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {div} / {pinned} |")
+    L += ["", "## (c) Monte Carlo of the body mass", ""]
+    if mc:
+        L += [f"ms ~ U({c['spec']['mass_range'][0]:g}, {c['spec']['mass_range'][1]:g}) kg, ISO {c['montecarlo']['road_class']} at {c['montecarlo']['speed']:g} m/s, {c['montecarlo']['T']:g} s, each sample its own road and noise.", "",
+              "| design | delay | n | diverged | Wk p50 / p95 | tyre p50 / p95 | saturated (mean) |", "|---|---|---|---|---|---|---|"]
+        p = _mc_arrays(mc["passive|False"], n_mc) if "passive|False" in mc else None
+        for key, rec in mc.items():
+            if key.startswith("passive") or p is None:
+                continue
+            a = _mc_arrays(rec, n_mc)
+            n = len(a["stable"])
+            ok = a["stable"] > 0.5
+            wk = a["wk_rms_acc"][ok] / p["wk_rms_acc"][:n][ok]
+            ty = a["rms_tyre"][ok] / p["rms_tyre"][:n][ok]
+            name, delay = key.rsplit("|", 1)
+            L.append(
+                f"| {name} | {'yes' if delay == 'True' else 'no'} | {n} | {int((~ok).sum())} | {np.median(wk):.3f} / {np.quantile(wk, 0.95):.3f} | "
+                f"{np.median(ty):.3f} / {np.quantile(ty, 0.95):.3f} | {np.mean(a['saturated']):.4f} |"
+            )
+    L += ["", "## Provenance", "", "```json", json.dumps(provenance(c, c["spec"]["seed"]), indent=1, default=str), "```", ""]
+    write_text(out_md, "\n".join(L))
+    best = {}
+    for sname in c["sensors"]:
+        for delay in (False, True):
+            nm = f"LQG {sname}" + (" (delay)" if delay else "")
+            if nm not in des:
+                continue
+            d = des[nm]
+            dig = {"Ts": c["spec"]["Ts"], "method": d["method"], "delay": delay, "actuator_hz": c["spec"]["actuator_hz"],
+                   "umax": c["spec"]["umax"], "quant_step": c["spec"]["quant_step"], "seed": c["spec"]["seed"]}
+            for sig, rms in c["sensors"][sname].items():
+                dig[SENSOR_NOISE[sig]] = float(rms)
+            best[sname + ("_delay" if delay else "")] = {
+                "design": design_to_json(d["ctrl"].scheme, d["ctrl"]),
+                "digital": dig,
+                "heldout_worst": summary.get(f"{nm}|{delay}"),
+                "note": d["note"],
+            }
+    write_json(out_json, best)
+
+
+def _rng(a):
+    return "no" if a["stable_range"] is None else f"{a['stable_range'][0]:g}-{a['stable_range'][1]:g} kg"
+
+
+def load_design(entry: dict):
+    """``(controller, Digital)`` from one entry of configs/buildable_design.json."""
+    _, ctrl = design_from_json(entry["design"])
+    kw = dict(entry["digital"])
+    seed = kw.pop("seed", None)
+    if seed is not None:
+        kw["key"] = jax.random.PRNGKey(seed)
+    return ctrl, Digital(**kw)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default=str(REPO / "configs" / "buildable.toml"))
+    ap.add_argument("--out", default=str(REPO / "runs" / "buildable"), help="cache directory (resumable)")
+    ap.add_argument("--mc-n", type=int, default=None, help="Monte Carlo samples (default: the config's)")
+    ap.add_argument("--only", default=",".join(STEPS), help=f"steps to run ({','.join(STEPS)})")
+    ap.add_argument("--report", default=str(REPO / "docs" / "buildable_design.md"))
+    ap.add_argument("--designs-json", default=str(REPO / "configs" / "buildable_design.json"))
+    args = ap.parse_args(argv)
+    c = load_config(Path(args.config))
+    steps = args.only.split(",")
+    for s in steps:
+        if s not in STEPS:
+            raise SystemExit(f"--only {s}: unknown step; allowed: {', '.join(STEPS)}")
+    cache = Cache(Path(args.out))
+    print("the bound per sensor set and force weight (continuous time), its LQG sampled", flush=True)
+    bounds = bounds_step(c, cache) if "select" in steps else cache.get("bounds")
+    print("the sampled-data LQG candidates (radius over the mass grid, the design road)", flush=True)
+    select = select_step(c, cache, bounds) if "select" in steps else cache.get("select")
+    des = designs(c, bounds, select)
+    stab = stability_step(c, cache, des) if "stability" in steps else cache.get("stability")
+    stress = stress_step(c, cache, des) if "stress" in steps else cache.get("stress")
+    held = heldout_step(c, cache, des) if "heldout" in steps else cache.get("heldout")
+    n = int(args.mc_n if args.mc_n is not None else c["montecarlo"]["n"])
+    mc = montecarlo_step(c, cache, des, n)[0] if "montecarlo" in steps else cache.get("montecarlo")
+    if "report" in steps:
+        report(c, des, bounds, select, stab, stress, held, mc, Path(args.report), Path(args.designs_json), n)
+        print(f"wrote {args.report} and {args.designs_json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
