@@ -54,6 +54,7 @@ from qcar_jax.sampling import grid, replace_unchecked
 REPO = Path(__file__).resolve().parents[1]
 NOMINAL = q.QuarterCar.paper()
 SENSOR_NOISE = {"zs": "noise_rms_zs", "zu": "noise_rms_zu", "travel": "noise_rms_travel", "acc": "noise_rms_acc"}
+SELECT_META = ("passive", "design_masses", "design_road")
 SAT_LIMIT = 0.01  # a rollout clipped more often than this is a saturation-held limit cycle
 STEPS = ("select", "stability", "stress", "heldout", "montecarlo", "report")
 
@@ -213,6 +214,8 @@ def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
     done = cache.get("select")
     L = c["lqg"]
     dr = L["design_road"]
+    if done and (done.get("design_masses") != [float(m) for m in L["design_masses"]] or done.get("design_road") != dr):
+        done = {}  # another design setting: start afresh
     zr1 = _iso_batch([jax.random.PRNGKey(c["spec"]["seed"] + 100)], dr["road_class"], dr["speed"], dr["T"])
     masses = np.array(L["design_masses"], dtype=float)
     zr = np.repeat(zr1, len(masses), axis=0)
@@ -221,7 +224,17 @@ def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
         done["passive"] = {k: v.tolist() for k, v in rollout_costs(c, None, None, "zoh", False, masses, zr, keys, 1.0, passive=True).items()}
         cache.put("select", done)
     pas = done["passive"]
-    grid_ = [(s_, rf, ns, qs, d) for s_ in c["sensors"] for d in (False, True) for rf in L["r_force"] for ns in L["noise_scale"] for qs in L["q_tyre_scale"]]
+    done.setdefault("design_masses", [float(m) for m in masses])
+    done.setdefault("design_road", dr)
+    def scales(s_):
+        ns_ = L["noise_scale"]
+        return ns_[s_] if isinstance(ns_, dict) else ns_
+
+    grid_ = [
+        (s_, rf, ns, qs, d)
+        for s_ in c["sensors"] for d in (False, True) for rf in L["r_force"] for ns in scales(s_) for qs in L["q_tyre_scale"]
+    ]
+
     for sname, rf, ns, qs, delay in tqdm(grid_, desc="LQG candidates", disable=None):
         key = f"{sname}|{delay}|{rf:g}|{ns:g}|{qs:g}"
         if key in done:
@@ -249,7 +262,7 @@ def chosen_lqg(c: dict, select: dict, sname: str, delay: bool) -> dict | None:
     L = c["lqg"]
     best = None
     for key, row in select.items():
-        if key == "passive" or row["sensors"] != sname or row["delay"] != delay or "wk" not in row:
+        if key in SELECT_META or row["sensors"] != sname or row["delay"] != delay or "wk" not in row:
             continue
         if row["stable"] and row["tyre"] <= L["tyre_max"] and row["travel"] <= L["travel_max"]:
             if best is None or row["wk"] < best["wk"]:
@@ -504,7 +517,7 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     chosen = {(sn, d): chosen_lqg(c, select, sn, d) for sn in c["sensors"] for d in (False, True)}
-    for key, row in sorted((k, r) for k, r in select.items() if k != "passive"):
+    for key, row in sorted((k, r) for k, r in select.items() if k not in SELECT_META):
         mark = "**yes**" if chosen.get((row["sensors"], row["delay"])) is row else ""
         perf = (f"{row['wk']:.3f} | {row['tyre']:.3f} | {row['travel']:.3f}" if "wk" in row else "- | - | -")
         L.append(

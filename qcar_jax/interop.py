@@ -20,13 +20,12 @@ left out, as in :mod:`qcar_jax.stability`.
 Coordinates: balanced observer-error coordinates (an exact similarity of
 ``ClosedLoop.A``; in plain coordinates the chapter's observer gains reach 2e22 and
 python-control's poles and frequency responses would lose their digits). The state
-matrix is :func:`qcar_jax.stability.error_loop_matrix` balanced by powers of two: for
-the chapter's schemes with ``Poles`` it is assembled without the cancellation of the
-observer gains that :func:`qcar_jax.stability.loop_matrix` (and so
-``closed_loop_eigenvalues``) goes through. Measured against the exact-rational loop of
-``tests/reference.py``: frequency responses within 3e-8 relative (loop_matrix: 1e-3 at
-0.5 Hz, paper poles), simple eigenvalues within 1e-9 (loop_matrix: 4e-4 to 6e-3). For every
-other family the two matrices are the same, and the poles are ``closed_loop_eigenvalues``.
+matrix is :func:`qcar_jax.stability.error_loop_matrix` balanced by powers of two (as
+:func:`qcar_jax.stability.loop_matrix`, so the poles are ``closed_loop_eigenvalues``): for
+the chapter's schemes with ``Poles`` it is assembled without cancelling the observer gains.
+Measured against the exact-rational loop of ``tests/reference.py``: frequency responses
+within 3e-8 relative (the cancelling assembly: 1e-3 at 0.5 Hz, paper poles), simple
+eigenvalues within 1e-9 (the cancelling assembly: 4e-4 to 6e-3).
 
 With ``digital=Digital(...)`` the result is the sampled-data loop as a discrete-time
 system with ``dt = Ts``: state at the sample instants t_k (plant, actuator force with a

@@ -36,6 +36,8 @@ __all__ = [
     "default_bounds",
     "design_to_json",
     "design_from_json",
+    "digital_from_json",
+    "load_design_file",
 ]
 
 STRUCTURES = ("poles", "extended", "baseline", "fixed_order")
@@ -163,3 +165,41 @@ def design_from_json(d: dict[str, Any], where: str = "design") -> tuple[str, Any
     except (TypeError, KeyError) as e:
         raise ValueError(f"{where}.values: {e} (structure {structure!r}, scheme {scheme!r})") from None
     raise ValueError(f"{where}.structure = {structure!r}: allowed one of {', '.join(STRUCTURES)}")
+
+
+def digital_from_json(d: dict[str, Any], where: str = "digital") -> Any:
+    """A :class:`~qcar_jax.digital.Digital` from its keyword arguments, with ``"seed"`` for the
+    noise key (the form of ``configs/buildable_design.json``)."""
+    import jax as _jax
+
+    from .sampling import Digital
+
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: must be a table of Digital's keyword arguments")
+    kw = dict(d)
+    seed = kw.pop("seed", None)
+    if seed is not None:
+        if not isinstance(seed, int) or isinstance(seed, bool):
+            raise ValueError(f"{where}.seed = {seed!r}: allowed an integer")
+        kw["key"] = _jax.random.PRNGKey(seed)
+    try:
+        return Digital(**kw)
+    except TypeError as e:
+        raise ValueError(f"{where}: {e}") from None
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
+
+
+def load_design_file(path: Any, name: str) -> tuple[Any, Any]:
+    """``(controller, Digital)`` of entry ``name`` of a design file such as
+    ``configs/buildable_design.json`` (``{name: {"design": ..., "digital": ...}}``):
+    ``simulate(car, controller, road, T=..., digital=digital)`` runs it as built."""
+    import json
+    from pathlib import Path
+
+    data = json.loads(Path(path).read_text())
+    if name not in data:
+        raise ValueError(f"{path}: no design {name!r}; allowed: {', '.join(data)}")
+    entry = data[name]
+    _, ctrl = design_from_json(entry.get("design"), f"{name}.design")
+    return ctrl, digital_from_json(entry.get("digital"), f"{name}.digital")

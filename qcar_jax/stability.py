@@ -69,10 +69,13 @@ __all__ = [
 
 
 def loop_matrix(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme: str, m: int = 4) -> jax.Array:
-    """The linearised loop matrix in balanced observer-error coordinates (same eigenvalues as ``A``)."""
-    cl = closed_loop(car, nominal, poles, scheme, m)
-    Tm, Ti = cl.error_coordinates()
-    A_y = Tm @ cl.A @ Ti
+    """The linearised loop matrix in balanced observer-error coordinates (same eigenvalues as ``A``).
+
+    Built from :func:`error_loop_matrix`: for the chapter's schemes with :class:`~qcar_jax.Poles`
+    the observer injection is added after the change of coordinates, so no ~1e24 term cancels
+    (forming ``Tm A Ti`` of the assembled loop moved simple eigenvalues by 4e-4 to 6e-3, and
+    the paper design's abscissa read -6.65 for the design's -7.071)."""
+    A_y = error_loop_matrix(car, nominal, poles, scheme, m)
     d = jnp.exp2(balance(A_y))
     return A_y * d[None, :] / d[:, None]
 

@@ -117,6 +117,8 @@ def _close(ours, ref, rtol):
             "model",
         ),
         (FO, None),
+        (POLES, "model"),  # the chapter's: the same matrix since loop_matrix is built from error_loop_matrix
+        (POLES, "lumped"),
     ],
 )
 def test_poles_are_closed_loop_eigenvalues(params, scheme):

@@ -196,7 +196,8 @@ def test_smooth_at_the_chapters_repeated_roots_unlike_the_abscissa():
     """Along a random direction of the poles through the paper design (fourfold controller and
     observer roots), perturbations of 1e-12 .. 1e-6 change the measure by O(perturbation), as its
     derivative predicts (to a rounding floor of 2e-9 = 3e-10 relative, from the matrix assembly);
-    the spectral abscissa (the existing function) jumps by ~0.1-0.5."""
+    the spectral abscissa jumps by far more than the perturbation (it jumped by ~0.1-0.5 while
+    loop_matrix cancelled the observer injection)."""
     rng = np.random.default_rng(0)
     u = rng.normal(size=5)
     u /= np.linalg.norm(u)
@@ -210,7 +211,10 @@ def test_smooth_at_the_chapters_repeated_roots_unlike_the_abscissa():
         assert abs(ds - d0 * t) <= 2e-9 + 1e-3 * abs(d0) * t, (t, ds, d0 * t)
         assert abs(float(df(t)) - d0) <= 1e-6 * abs(d0) + 1e-4 * abs(d0) * t / 1e-6, t
         jumps.append(abs(float(fa(t)) - a0))
-    assert max(jumps) >= 1e-2 > 1e-6  # the abscissa's rounding, for contrast
+    # For contrast, the spectral abscissa: still not smooth at a fourfold root (rounding splits
+    # it; a 1e-12 change moves it by up to ~1e-5, far more than 1e-12), but since loop_matrix is
+    # built without the cancellation of the observer gains no longer by 0.1-0.5 (measured 7e-6).
+    assert 1e-4 > max(jumps) > 1e-9
 
 
 def test_error_loop_matrix_places_the_fourfold_root_accurately():
