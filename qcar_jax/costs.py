@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +33,7 @@ import numpy as np
 
 from .integrators import balance
 from .model import QuarterCar, check_range
-from .simulate import Trajectory
+from .simulate import Trajectory, check_checkpoint
 
 __all__ = [
     "GRAVITY",
@@ -57,6 +58,8 @@ __all__ = [
     "all_costs",
     "limit_penalties",
     "soft_peak",
+    "CostReducer",
+    "rollout_costs",
 ]
 
 GRAVITY = 9.80665  # [m/s^2]
@@ -358,3 +361,206 @@ def limit_penalties(traj: Trajectory, car: QuarterCar, limits: CostLimits) -> di
         "rattle": pen(jnp.abs(traj.zs - traj.zu) / limits.rattle_space),
         "lift_off": pen(-r),
     }
+
+
+# ---------------------------------------------------------------------------
+# Costs reduced inside the rollout's scan (nothing stored per sample)
+
+_SOFT_TAU = 0.01  # soft_peak's default tau, the one limit_penalties uses
+
+
+def _lse_init() -> tuple[jax.Array, jax.Array]:
+    """A streaming log-sum-exp: (running max m (no gradient; -inf while empty), sum of exp(z - m))."""
+    return jnp.array(-jnp.inf), jnp.array(0.0)
+
+
+def _lse_update(state, z, on):
+    """Add ``z`` where ``on``: the same value (and, m carrying no gradient, the same derivative) as
+    :func:`soft_peak`'s ``log sum exp(z - zmax) + zmax`` over the samples added."""
+    m, s = state
+    m_new = jax.lax.stop_gradient(jnp.maximum(m, jnp.where(on, z, -jnp.inf)))
+    M = jnp.where(jnp.isfinite(m), m, 0.0)
+    M_new = jnp.where(jnp.isfinite(m_new), m_new, 0.0)
+    scale = jnp.where(jnp.isfinite(m), jnp.exp(M - M_new), 1.0)  # <= 1; 1 while empty (s = 0)
+    term = jnp.where(on, jnp.exp(jnp.where(on, z, M_new) - M_new), 0.0)
+    return m_new, s * scale + term
+
+
+def _lse_value(state) -> jax.Array:
+    m, s = state
+    return jnp.log(s) + jnp.where(jnp.isfinite(m), m, 0.0)
+
+
+def _penalty(soft: jax.Array) -> jax.Array:
+    e = jnp.maximum(soft - 1.0, 0.0)
+    return e**2 / (1.0 + e)
+
+
+@dataclasses.dataclass(frozen=True)
+class CostReducer:
+    """The reducer (:class:`qcar_jax.rollout.Reducer`) of :func:`rollout_costs`.
+
+    Its state: the sample index, the Wk filter's 8 states and the previous
+    acceleration (the FOH step of :func:`wk_filter_matrices`, as :func:`wk_filter`),
+    per window (``t_start``; and the penalties' ``limits.t_start`` if it differs) the
+    count of counted samples, running sums of squares (and a_w^4, lift-offs), running
+    peaks, and streaming log-sum-exps for :func:`soft_peak`. Static settings only
+    (hashable): the car's values arrive as the (traced) ``car`` argument.
+    """
+
+    save_dt: float
+    t_start: float = 0.0
+    limits: CostLimits | None = None
+
+    def _signals(self, car, out):
+        p = out["plant"]
+        zs, zs_d, zu, zu_d, zr, u, acc = p[0], p[1], p[2], p[3], p[4], p[6], p[7]
+        static = (jnp.asarray(car.ms) + jnp.asarray(car.mu)) * GRAVITY
+        r = (jnp.asarray(car.kt) * (zr - zu)) / static
+        return dict(acc=acc, r=r, travel=zs - zu, u=u, power=u * (zs_d - zu_d), ok=out["ok"])
+
+    def _windows(self) -> tuple[float, ...]:
+        if self.limits is None or self.limits.t_start == self.t_start:
+            return (self.t_start,)
+        return (self.t_start, self.limits.t_start)
+
+    def _fold(self, car, state, out, aw, j):
+        x = self._signals(car, out)
+        t = j.astype(jnp.float64) * self.save_dt
+        ws = [(x["ok"] & (t >= ts - 1e-12)).astype(jnp.float64) for ts in self._windows()]
+        w = ws[0]
+        s = dict(state["sums"])
+        s["n"] = s["n"] + w
+        for name, v in (
+            ("acc", x["acc"] ** 2),
+            ("aw", aw**2),
+            ("aw4", aw**4),
+            ("r", x["r"] ** 2),
+            ("lift", (x["r"] < -1.0).astype(jnp.float64)),
+            ("travel", x["travel"] ** 2),
+            ("u", x["u"] ** 2),
+            ("power", x["power"] ** 2),
+        ):
+            s[name] = s[name] + w * v
+        pk = {k: jnp.maximum(state["peaks"][k], jnp.where(w > 0, jnp.abs(x[k]), 0.0)) for k in ("r", "travel", "u")}
+        new = dict(state, sums=s, peaks=pk, ok=x["ok"])
+        if self.limits is not None:
+            lim = self.limits
+            on = ws[-1] > 0
+            zs = {
+                "force": jnp.abs(x["u"]) / lim.force_limit,
+                "rattle": jnp.abs(x["travel"]) / lim.rattle_space,
+                "lift_off": -x["r"],
+            }
+            new["soft"] = {k: _lse_update(state["soft"][k], zs[k] / _SOFT_TAU, on) for k in zs}
+        return new
+
+    def init(self, car, out0):
+        _, _, C, D = (jnp.asarray(v) for v in wk_filter_matrices(float(self.save_dt))[1:])
+        a0 = out0["plant"][7]
+        zero = jnp.array(0.0)
+        state = dict(
+            j=jnp.array(0, dtype=jnp.int32),
+            x=jnp.zeros(C.shape[0]),
+            a=a0,
+            sums={k: zero for k in ("n", "acc", "aw", "aw4", "r", "lift", "travel", "u", "power")},
+            peaks={k: zero for k in ("r", "travel", "u")},
+            ok=out0["ok"],
+        )
+        if self.limits is not None:
+            state["soft"] = {k: _lse_init() for k in ("force", "rattle", "lift_off")}
+        aw0 = jnp.zeros(C.shape[0]) @ C + D * a0
+        return self._fold(car, state, out0, aw0, state["j"])
+
+    def update(self, car, state, out):
+        Phi, g0, g1, C, D = (jnp.asarray(v) for v in wk_filter_matrices(float(self.save_dt)))
+        a = out["plant"][7]
+        a_prev = state["a"]
+        x = state["x"] @ Phi.T + a_prev * g0 + (a - a_prev) * g1
+        aw = x @ C + D * a
+        j = state["j"] + 1
+        return self._fold(car, dict(state, j=j, x=x, a=a), out, aw, j)
+
+    def finish(self, car, state):
+        s, pk = state["sums"], state["peaks"]
+        n = jnp.maximum(s["n"], 1.0)
+
+        def rms(k):
+            return _sqrt(s[k] / n)
+
+        s4 = s["aw4"] * self.save_dt
+        pos = s4 > 0
+        out = {
+            "rms_acc": rms("acc"),
+            "wk_rms_acc": rms("aw"),
+            "vdv": jnp.where(pos, jnp.where(pos, s4, 1.0) ** 0.25, 0.0),
+            "rms_tyre": rms("r"),
+            "peak_tyre": pk["r"],
+            "lift_off": s["lift"] / n,
+            "rms_travel": rms("travel"),
+            "peak_travel": pk["travel"],
+            "rms_force": rms("u"),
+            "peak_force": pk["u"],
+            "rms_power": rms("power"),
+            "stable": state["ok"].astype(jnp.float64),
+        }
+        if self.limits is not None:
+            out["penalties"] = {k: _penalty(_SOFT_TAU * _lse_value(v)) for k, v in state["soft"].items()}
+        return out
+
+
+def rollout_costs(
+    car: QuarterCar,
+    params: Any,
+    road: Any,
+    *,
+    scheme: str | None = None,
+    T: float,
+    nominal: QuarterCar | None = None,
+    t_start: float = 0.0,
+    save_dt: float = 1e-3,
+    dt: float | None = None,
+    m: int = 4,
+    digital: Any = None,
+    limits: CostLimits | None = None,
+    checkpoint: bool = True,
+) -> dict[str, jax.Array]:
+    """:func:`all_costs` of ``simulate(car, params, road, ...)``, reduced inside the rollout's scan.
+
+    Same arguments and validation as :func:`qcar_jax.simulate` (``params`` a controller
+    object, or a scheme's parameters with ``scheme``), plus ``t_start`` (as in
+    :func:`all_costs`). Nothing is stored per sample: the Wk filter runs as extra
+    states of the scan at the save spacing (the same FOH step as :func:`wk_filter`), the
+    sums, peaks and counts are running accumulators, masked by ``ok`` and
+    ``t >= t_start`` as :func:`window` does. With ``limits`` the result also holds
+    ``"penalties"``, what :func:`limit_penalties` returns (its soft peaks as streaming
+    log-sum-exps; the penalties' window starts at ``limits.t_start``).
+    ``checkpoint`` (static): chunked checkpointing of the scan for reverse mode.
+    """
+    from .inputs import check_inputs
+
+    check_range("t_start", t_start, low=0.0, low_inclusive=True, unit="s")
+    if limits is not None and not isinstance(limits, CostLimits):
+        raise ValueError(f"limits must be a qcar_jax.costs.CostLimits or None, got {type(limits).__name__}")
+    ctrl, nominal, steps = check_inputs(car, params, road, scheme, T, nominal, save_dt, dt, m, digital)
+    check_checkpoint(checkpoint)
+    checkpoint = bool(checkpoint)
+    if digital is not None:
+        from .digital import rollout_digital
+
+        n_save, k, n_sub, h = steps
+        red = CostReducer(save_dt=k * (n_sub * h), t_start=float(t_start), limits=limits)
+        return rollout_digital(
+            car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h, reducer=red, checkpoint=checkpoint
+        )
+    n_save, n_sub, h = steps
+    red = CostReducer(save_dt=n_sub * h, t_start=float(t_start), limits=limits)
+    return _rollout_costs(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, reducer=red, checkpoint=checkpoint)
+
+
+@functools.partial(jax.jit, static_argnames=("n_save", "n_sub", "h", "reducer", "checkpoint", "unroll"))
+def _rollout_costs(car, nominal, ctrl, road, *, n_save, n_sub, h, reducer, checkpoint=True, unroll=1):
+    from .rollout import rollout
+
+    kw = dict(reducer=reducer, checkpoint=checkpoint, unroll=unroll)
+    return rollout(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, **kw)

@@ -55,8 +55,8 @@ from .inputs import check_scheme
 from .integrators import ROAD_NODES, balance, etd_weights, phi_weights, step_matrix
 from .loop import N_PLANT, plant_block, signal_matrix
 from .model import Poles, QuarterCar, check_range
-from .roads import on_grid
-from .rollout import PlantState, Trajectory, _checkpointed_scan, plant_nl, plant_substep
+from .roads import stream
+from .rollout import PlantState, Reducer, Trajectory, drive, plant_nl, plant_substep
 from .sampling import METHODS, Digital, _unchecked_digital, grid, replace_unchecked
 
 _REEXPORTS = (grid, replace_unchecked)
@@ -283,11 +283,38 @@ def simulate_samples(
     return rollout_digital(car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h, diagnostics=True)
 
 
-def _simulate_digital(car, nominal, poles, road, digital, *, scheme, n_save, k, n_sub, h, m, diagnostics=False):
+def _simulate_digital(
+    car,
+    nominal,
+    poles,
+    road,
+    digital,
+    *,
+    scheme,
+    n_save,
+    k,
+    n_sub,
+    h,
+    m,
+    diagnostics=False,
+    reducer=None,
+    checkpoint=True,
+):
     """Old entry point of the batch code (``(scheme, poles)``; unchecked)."""
     ctrl = _controller(poles, scheme, m)
     return rollout_digital(
-        car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h, diagnostics=diagnostics
+        car,
+        nominal,
+        ctrl,
+        road,
+        digital,
+        n_save=n_save,
+        k=k,
+        n_sub=n_sub,
+        h=h,
+        diagnostics=diagnostics,
+        reducer=reducer,
+        checkpoint=checkpoint,
     )
 
 
@@ -308,9 +335,28 @@ def _channels(measures: tuple[str, ...], digital: Digital, nz: jax.Array):
     return bias, noise, quant
 
 
-@partial(jax.jit, static_argnames=("n_save", "k", "n_sub", "h", "diagnostics"))
-def rollout_digital(car, nominal, ctrl, road, digital, *, n_save, k, n_sub, h, diagnostics=False):
+@partial(jax.jit, static_argnames=("n_save", "k", "n_sub", "h", "diagnostics", "reducer", "checkpoint"))
+def rollout_digital(
+    car,
+    nominal,
+    ctrl,
+    road,
+    digital,
+    *,
+    n_save,
+    k,
+    n_sub,
+    h,
+    diagnostics=False,
+    reducer: Reducer | None = None,
+    checkpoint: bool = True,
+):
     """The digital loop of plant ``car`` and ANY controller family ``ctrl`` (its realisation discretised).
+
+    Returns a :class:`Trajectory` (and with ``diagnostics`` the :class:`Samples`), or with
+    ``reducer`` (static, see :func:`qcar_jax.rollout.drive`) what it makes of the saved
+    samples inside the scan, the same loop body. ``checkpoint`` (static): chunked
+    ``jax.checkpoint`` of the scan for reverse mode.
 
     What it reads: the family's ``measures`` sampled every Ts. Noise, bias and the ADC
     step act on the position sensors zs and zu; velocities and the road height (the
@@ -333,19 +379,21 @@ def rollout_digital(car, nominal, ctrl, road, digital, *, n_save, k, n_sub, h, d
     w = etd_weights(A_pb, bn_p / dp, br_p / dp, h)
     sm = step_matrix(w, dp)
 
-    # Road nodes of every substep, grouped (save point, sample, substep).
-    zr_nodes = on_grid(road, h, n_samples * n_sub, ROAD_NODES)[0].reshape(n_save, k, n_sub, len(ROAD_NODES))
-    zr_save = on_grid(road, k * Ts, n_save + 1)
-    zr_save = jnp.stack([v[:, 0] for v in zr_save], axis=1)  # (n_save + 1, 3)
+    # The road is read inside the scan: the nodes of plant substep i, and at save point j.
+    nodes = stream(road, h, ROAD_NODES)
+    save_pt = stream(road, k * Ts)
+
+    def zr_save(j):
+        z, zd, zdd = save_pt(j)
+        return jnp.stack([z[0], zd[0], zdd[0]])
 
     # Measurement noise, one pair (zs, zu) per sample (the samples at t = 0 .. T).
     if digital.key is None:
-        noise = jnp.zeros((n_samples + 1, 2))
+        noise = jnp.zeros((1, 2))  # the same zeros at every sample
     else:
         rms = jnp.stack([digital.noise_rms_zs, digital.noise_rms_zu])
         noise = jax.random.normal(digital.key, (n_samples + 1, 2)) * rms[None, :]
-    noise = noise.reshape(-1, 2)
-    noise0, noise_rest = noise[0], noise[1:].reshape(n_save, k, 2)
+    noise = noise.reshape(-1, 2)  # sample s's pair is noise[s] (read inside the scan)
     q = digital.quant_step
     umax = digital.umax
     c_y = jnp.stack([nominal.ms, nominal.mu])
@@ -396,45 +444,54 @@ def rollout_digital(car, nominal, ctrl, road, digital, *, n_save, k, n_sub, h, d
         diag = jnp.stack([pos[0], pos[1], y, u, c]) if diagnostics else None
         return carry, (z_hat, diag)
 
-    def substep(carry, zr4):
-        return carry._replace(plant=plant_substep(sm, dp, nl, 2, carry.plant, zr4)), None
+    def substep(carry, i):
+        return carry._replace(plant=plant_substep(sm, dp, nl, 2, carry.plant, nodes(i)[0])), None
 
-    def period(carry, xs):
-        """Integrate the plant over one sample period, then run the controller cycle at its end."""
-        zr_sub, nz = xs
+    def period(carry, s):
+        """Integrate the plant over sample period s (to sample s + 1), then run the controller cycle at its end."""
         if n_sub == 1:
-            carry, _ = substep(carry, zr_sub[0])
+            carry, _ = substep(carry, s)
         else:
-            carry, _ = jax.lax.scan(substep, carry, zr_sub)
-        return sample(carry, nz, zr_sub[-1, -1])
+            carry, _ = jax.lax.scan(substep, carry, s * n_sub + jnp.arange(n_sub, dtype=jnp.int32))
+        nz = noise[jnp.minimum(s + 1, noise.shape[0] - 1)]
+        return sample(carry, nz, nodes((s + 1) * n_sub - 1)[0][-1])
 
     signals = _digital_outputs(car, nominal, ctrl, A_p, bn_p, br_p, dp, a_nom, b_nom)
 
     def outputs(carry, z_hat, zr3):
         return signals(carry.plant.X, z_hat * dob.d, zr3) | {"ok": carry.plant.ok}
 
-    def save_step(carry, xs):
-        zr_k, nz_k, zr3 = xs
+    def save_step(carry, _):
+        carry, j = carry  # j: save intervals done
         if k == 1:
-            carry, (z_hat, diag) = period(carry, (zr_k[0], nz_k[0]))
+            carry, (z_hat, diag) = period(carry, j)
             diag = None if diag is None else diag[None]
         else:
-            carry, (z_hats, diag) = jax.lax.scan(period, carry, (zr_k, nz_k))
+            carry, (z_hats, diag) = jax.lax.scan(period, carry, j * k + jnp.arange(k, dtype=jnp.int32))
             z_hat = z_hats[-1]
-        out = outputs(carry, z_hat, zr3)
+        out = outputs(carry, z_hat, zr_save(j + 1))
         if diagnostics:
             out["samples"] = diag
-        return carry, out
+        return (carry, j + 1), out
 
     Np = _PLANT_DIGITAL
     carry0 = DigitalState(
         PlantState(jnp.zeros(Np), jnp.zeros(len(ROAD_NODES)), jnp.array(True)), jnp.zeros(n), jnp.array(0.0)
     )
-    carry0, (z_hat0, diag0) = sample(carry0, noise0, zr_save[0, 0])
-    first = outputs(carry0, z_hat0, zr_save[0])
-    outs = _checkpointed_scan(save_step, carry0, (zr_nodes, noise_rest, zr_save[1:]), n_save)
+    zr3_0 = zr_save(0)
+    carry0, (z_hat0, diag0) = sample(carry0, noise[0], zr3_0[0])
+    first = outputs(carry0, z_hat0, zr3_0)
+    if diagnostics:
+        if reducer is not None:
+            raise ValueError("rollout_digital: diagnostics need the stored samples (no reducer)")
+        first["samples"] = jnp.zeros((k, 5))  # a placeholder, dropped below
+    carry0 = (carry0, jnp.array(0, dtype=jnp.int32))
+    outs = drive(save_step, carry0, None, n_save, first, car=car, reducer=reducer, checkpoint=checkpoint)
+    if reducer is not None:
+        return outs
     samples = outs.pop("samples", None)
-    outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
+    if samples is not None:
+        samples = samples[1:]
     plant, est, truth = outs["plant"], outs["estimates"], outs["truth"]
     names = ("zs", "zs_dot", "zu", "zu_dot", "zr", "zr_dot", "u", "zs_ddot", "zu_ddot")
     extra = {"x_hat": outs["x_hat"]} if "x_hat" in outs else {}

@@ -32,6 +32,7 @@ __all__ = [
     "iso8608",
     "ISO8608_CLASSES",
     "on_grid",
+    "stream",
 ]
 
 # Geometric-mean displacement PSD Gd(n0) [m^3] at n0 = 0.1 cycles/m, ISO 8608.
@@ -161,7 +162,8 @@ class SampledRoad:
         t = jnp.asarray(t, dtype=jnp.float64)
         ts, zs = self.t, self.zr
         if self.interp == "bspline":
-            return _bspline(zs, ts[0], self.spacing, t)
+            # a static start (known t[0]) keeps the segment index unbatched under vmap: slices, not gathers
+            return _bspline(zs, ts[0] if self.start is None else self.start, self.spacing, t)
         if self.spacing is not None:
             i = jnp.floor((t - ts[0]) / self.spacing).astype(jnp.int32)
         else:
@@ -193,6 +195,32 @@ class SampledRoad:
         zr = jnp.stack(heights, axis=-1)
         return zr, jnp.stack(slopes, axis=-1), jnp.zeros_like(zr)
 
+    def stream(self, dt: float, offsets: tuple[float, ...] = (0.0,)):
+        """:func:`stream` for this road: gathers of the samples when they lie on the grid (as :meth:`grid`)."""
+        j = None if self.spacing is None else dt / self.spacing
+        if self.interp != "linear" or self.start != 0.0 or j is None or abs(j - round(j)) > 1e-9 or round(j) < 1:
+            offs = jnp.asarray(offsets)
+            return lambda k: self.evaluate((k + offs) * dt)
+        j = round(j)
+        n = self.zr.shape[-1]
+
+        def sample(i):  # z[i] of grid's padded samples: one extrapolated sample at the end
+            return jnp.where(i >= n, 2 * self.zr[n - 1] - self.zr[n - 2], self.zr[jnp.clip(i, 0, n - 1)])
+
+        def at(k):
+            heights, slopes = [], []
+            for off in offsets:
+                pos = off * j
+                s = int(np.floor(pos + 1e-9))
+                frac = pos - s
+                lo, hi = sample(s + k * j), sample(s + 1 + k * j)
+                heights.append(lo + frac * (hi - lo))
+                slopes.append((hi - lo) / self.spacing)
+            zr = jnp.stack(heights)
+            return zr, jnp.stack(slopes), jnp.zeros_like(zr)
+
+        return at
+
 
 INTERPOLATIONS = ("linear", "bspline")
 
@@ -200,15 +228,28 @@ INTERPOLATIONS = ("linear", "bspline")
 def _bspline(c: jax.Array, t0: jax.Array, h: float, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Uniform cubic B-spline with control points ``c`` at t0 + k h (ends clamped by repetition)."""
     n = c.shape[-1]
-    cc = jnp.concatenate([c[:1], c, c[-1:], c[-1:]])  # sample k is cc[k + 1]
     x = (t - t0) / h
     i = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, n - 2)
     u = x - i
-    p0, p1, p2, p3 = cc[i], cc[i + 1], cc[i + 2], cc[i + 3]
+    # control points i-1 .. i+2, the ends clamped by repetition (clipped gathers, no padded copy)
+    p0, p1, p2, p3 = (c[jnp.clip(i + d, 0, n - 1)] for d in (-1, 0, 1, 2))
     z = ((1 - u) ** 3 * p0 + (3 * u**3 - 6 * u**2 + 4) * p1 + (-3 * u**3 + 3 * u**2 + 3 * u + 1) * p2 + u**3 * p3) / 6
     zd = (-3 * (1 - u) ** 2 * p0 + (9 * u**2 - 12 * u) * p1 + (-9 * u**2 + 6 * u + 3) * p2 + 3 * u**2 * p3) / (6 * h)
     zdd = (6 * (1 - u) * p0 + (18 * u - 12) * p1 + (6 - 18 * u) * p2 + 6 * u * p3) / (6 * h**2)
     return z, zd, zdd
+
+
+def stream(road: Any, dt: float, offsets: tuple[float, ...] = (0.0,)):
+    """Row ``k`` of :func:`on_grid` (any ``n``), formed when called: ``f(k) -> (zr, zr', zr'')``, each of
+    shape ``(len(offsets),)``, the road at t = (k + offset) dt, ``k`` a (traced) integer.
+
+    For rollouts that read the road inside their scan instead of materialising ``(n, len(offsets))``
+    arrays; the same arithmetic as :func:`on_grid`, so the same values.
+    """
+    if hasattr(road, "stream"):
+        return road.stream(dt, offsets)
+    offs = jnp.asarray(offsets)
+    return lambda k: road.evaluate((k + offs) * dt)
 
 
 def _generic_grid(road: Any, dt: float, n: int, offsets: tuple[float, ...]):

@@ -16,9 +16,9 @@ import jax.numpy as jnp
 from .controllers.skyhook import semi_active_force
 from .integrators import ROAD_NODES, balance, etd_weights, step_matrix
 from .loop import N_PLANT, ClosedLoop
-from .roads import on_grid
+from .roads import stream
 
-__all__ = ["Trajectory", "BOUNDS", "PlantState", "plant_nl", "plant_substep", "rollout"]
+__all__ = ["Trajectory", "BOUNDS", "PlantState", "Reducer", "drive", "plant_nl", "plant_substep", "rollout"]
 
 # A rollout is flagged (ok = False) and frozen once a state leaves these bounds.
 BOUNDS = {
@@ -122,37 +122,111 @@ def _chunk_size(n: int) -> int:
     return best
 
 
-# Reverse-mode memory control (read at trace time; experiments/benchmark.py turns
-# it off to measure what checkpointing saves).
-CHECKPOINT = True
+def _scan(f, carry, xs, n: int, checkpoint: bool = True, unroll: int = 1):
+    """``lax.scan(f, carry, xs, length=n)`` as a scan over chunks of ~sqrt(n) steps (final carry, outputs).
 
-
-def _checkpointed_scan(f, carry, xs, n: int):
-    """``lax.scan(f, carry, xs)`` (outputs only) as a scan over chunks of ~sqrt(n) steps.
-
-    Each chunk is ``jax.checkpoint``-ed: reverse mode stores the carry at the
-    chunk boundaries and the residuals of one chunk at a time (recomputed in
-    the backward pass), so memory grows like sqrt(n) instead of n, at the
-    cost of one extra forward pass. Forward-only use is unaffected.
+    With ``checkpoint`` each chunk is ``jax.checkpoint``-ed: reverse mode stores the
+    carry at the chunk boundaries and the residuals of one chunk at a time
+    (recomputed in the backward pass), so memory grows like sqrt(n) instead of n,
+    at the cost of one extra forward pass. Forward-only use is unaffected.
+    ``checkpoint`` is static (a Python bool): it changes the traced program. ``unroll``:
+    ``lax.scan``'s unrolling of the (inner) loop over steps.
     """
     c = _chunk_size(n)
-    if not CHECKPOINT or c == 1 or c == n:
-        return jax.lax.scan(f, carry, xs)[1]
+    if not checkpoint or c == 1 or c == n:
+        return jax.lax.scan(f, carry, xs, length=n, unroll=unroll)
 
     @jax.checkpoint
     def chunk(carry, xs_chunk):
-        return jax.lax.scan(f, carry, xs_chunk)
+        return jax.lax.scan(f, carry, xs_chunk, length=c, unroll=unroll)
 
     xs_c = jax.tree.map(lambda a: a.reshape((n // c, c) + a.shape[1:]), xs)
-    _, outs = jax.lax.scan(chunk, carry, xs_c)
-    return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), outs)
+    carry, outs = jax.lax.scan(chunk, carry, xs_c, length=n // c)
+    return carry, jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), outs)
+
+
+def _checkpointed_scan(f, carry, xs, n: int, checkpoint: bool = True):
+    """The outputs of :func:`_scan` (the old entry point)."""
+    return _scan(f, carry, xs, n, checkpoint)[1]
+
+
+class Reducer:
+    """What a rollout does with the outputs of each saved sample, inside its scan (a protocol).
+
+    ``init(car, out0)`` -> state from the sample at t = 0, ``update(car, state, out)`` ->
+    state for each further sample, ``finish(car, state)`` -> the rollout's result, ``car``
+    the plant (traced). ``out`` is the dict of signal groups the rollout's output function
+    forms (``plant``, ``truth``, ``estimates``, ``ok``, ...); JAX's DCE drops the groups a
+    reducer does not read. A reducer is a static argument of the jitted rollouts: make it
+    hashable by value (a frozen dataclass of its settings), or each new instance recompiles.
+    """
+
+    def init(self, car, out0):
+        raise NotImplementedError
+
+    def update(self, car, state, out):
+        raise NotImplementedError
+
+    def finish(self, car, state):
+        raise NotImplementedError
+
+
+def drive(
+    save_step,
+    carry0,
+    xs,
+    n_save: int,
+    first,
+    *,
+    car=None,
+    reducer: Reducer | None = None,
+    checkpoint: bool = True,
+    unroll: int = 1,
+):
+    """Run a rollout's scan over its ``n_save`` save intervals, the ONE loop of every rollout.
+
+    ``save_step(carry, xs_j) -> (carry, out)`` advances one save interval and forms the
+    outputs ``out`` at its end; ``first`` are the outputs at t = 0. Without ``reducer`` the
+    outputs are stacked (shape (n_save + 1, ...), ``first`` prepended: a Trajectory's
+    signals); with one they are folded into its state in the carry and nothing is stored
+    per sample (:func:`qcar_jax.costs.rollout_costs`).
+    """
+    if reducer is None:
+        _, outs = _scan(save_step, carry0, xs, n_save, checkpoint, unroll)
+        return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
+
+    def body(c, x):
+        carry, r = c
+        carry, out = save_step(carry, x)
+        return (carry, reducer.update(car, r, out)), None
+
+    (_, r), _ = _scan(body, (carry0, reducer.init(car, first)), xs, n_save, checkpoint, unroll)
+    return reducer.finish(car, r)
 
 
 _PLANT_SIGNALS = ("zs", "zs_dot", "zu", "zu_dot", "zr", "zr_dot", "u", "zs_ddot", "zu_ddot")
 
 
-def rollout(car, nominal, ctrl, road, *, n_save: int, n_sub: int, h: float) -> Trajectory:
-    """The continuous loop of plant ``car`` and controller ``ctrl`` (designed on ``nominal``), from rest."""
+def rollout(
+    car,
+    nominal,
+    ctrl,
+    road,
+    *,
+    n_save: int,
+    n_sub: int,
+    h: float,
+    reducer: Reducer | None = None,
+    checkpoint: bool = True,
+    unroll: int = 1,
+):
+    """The continuous loop of plant ``car`` and controller ``ctrl`` (designed on ``nominal``), from rest.
+
+    Returns a :class:`Trajectory`, or with ``reducer`` (see :func:`drive`) what it makes of
+    the saved samples inside the scan. ``checkpoint`` (static): chunked
+    ``jax.checkpoint`` of the scan for reverse mode (see :func:`_scan`); ``unroll`` (static):
+    ``lax.scan`` unrolling of the loop over save intervals.
+    """
     cl = ctrl.loop(car, nominal)
     N = cl.A.shape[0]
     # Coordinates: Y = Tm X (observer part = estimation error), then Y = d * Yb
@@ -163,8 +237,14 @@ def rollout(car, nominal, ctrl, road, *, n_save: int, n_sub: int, h: float) -> T
     A_bal = A_y * d[None, :] / d[:, None]
     w = etd_weights(A_bal, (Tm @ cl.b_nl) / d, (Tm @ cl.b_road) / d, h)
 
-    n_steps = n_save * n_sub
-    zr_nodes = on_grid(road, h, n_steps, ROAD_NODES)[0].reshape(n_save, n_sub, len(ROAD_NODES))
+    # The road is read inside the scan (nothing per step materialised): the nodes of
+    # integration step k, and (height, slope, curvature) at save point j.
+    nodes = stream(road, h, ROAD_NODES)
+    save_pt = stream(road, n_sub * h)
+
+    def zr_save(j):
+        z, zd, zdd = save_pt(j)
+        return jnp.stack([z[0], zd[0], zdd[0]])
 
     gains = ctrl.semi_gains()
     semi = gains is not None
@@ -180,35 +260,33 @@ def rollout(car, nominal, ctrl, road, *, n_save: int, n_sub: int, h: float) -> T
 
     n_pred = 4 if semi else 2  # predictor rows: d, d' (and zs', zu')
 
-    def step(state, zr4):
-        return plant_substep(sm, d, nl, n_pred, state, zr4), None
+    def step(state, k):
+        return plant_substep(sm, d, nl, n_pred, state, nodes(k)[0]), None
 
     # Outputs are formed inside the scan, one sample at a time: JAX's scan DCE
     # then drops every signal the caller does not use (a cost needs a few),
     # and no (n, N) state history is materialised.
     TiD = Ti * d[None, :]  # X = TiD @ Xb
-    zr_save = on_grid(road, n_sub * h, n_save + 1)
-    zr_save = jnp.stack([v[:, 0] for v in zr_save], axis=1)  # (n_save + 1, 3)
-
     signals = _output_fn(cl, ctrl, TiD)
 
     def outputs(Xb, zr3, ok):
         return signals(Xb, zr3) | {"ok": ok}
 
     X0 = jnp.zeros(N)
-    carry0 = PlantState(X0, jnp.zeros(len(ROAD_NODES)), jnp.array(True))
+    carry0 = (PlantState(X0, jnp.zeros(len(ROAD_NODES)), jnp.array(True)), jnp.array(0, dtype=jnp.int32))
 
-    def save_step(carry, xs):
-        zr_sub, zr3 = xs
+    def save_step(carry, _):
+        state, j = carry  # j: save intervals done
         if n_sub == 1:
-            carry, _ = step(carry, zr_sub[0])
+            state, _ = step(state, j)
         else:
-            carry, _ = jax.lax.scan(step, carry, zr_sub)
-        return carry, outputs(carry.X, zr3, carry.ok)
+            state, _ = jax.lax.scan(step, state, j * n_sub + jnp.arange(n_sub, dtype=jnp.int32))
+        return (state, j + 1), outputs(state.X, zr_save(j + 1), state.ok)
 
-    outs = _checkpointed_scan(save_step, carry0, (zr_nodes, zr_save[1:]), n_save)
-    first = outputs(X0, zr_save[0], jnp.array(True))
-    outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
+    first = outputs(X0, zr_save(0), jnp.array(True))
+    outs = drive(save_step, carry0, None, n_save, first, car=car, reducer=reducer, checkpoint=checkpoint, unroll=unroll)
+    if reducer is not None:
+        return outs
     t = jnp.arange(n_save + 1) * (n_sub * h)
     plant, est, truth = outs["plant"], outs["estimates"], outs["truth"]
     extra = {"x_hat": outs["x_hat"]} if "x_hat" in outs else {}

@@ -15,8 +15,8 @@ from functools import partial
 from typing import Any
 
 import jax
+import numpy as np
 
-from . import rollout as _rollout_module
 from .controllers import check_params as _check_params
 from .controllers import from_scheme
 from .controllers.skyhook import semi_active_force
@@ -28,12 +28,6 @@ from .rollout import BOUNDS, Trajectory, _checkpointed_scan, _output_fn, rollout
 __all__ = ["Trajectory", "simulate", "BOUNDS"]
 _REEXPORTS = (semi_active_force, _checkpointed_scan, _output_fn, _steps, MAX_STEPS)
 _check_inputs = check_inputs  # the old private name
-
-
-def __getattr__(name):  # the old module attribute (read by the benchmark harness)
-    if name == "CHECKPOINT":
-        return _rollout_module.CHECKPOINT
-    raise AttributeError(name)
 
 
 def simulate(
@@ -48,6 +42,7 @@ def simulate(
     dt: float | None = None,
     m: int = 4,
     digital: Any = None,
+    checkpoint: bool = True,
 ) -> Trajectory:
     """Roll out the closed loop from rest.
 
@@ -82,16 +77,28 @@ def simulate(
         read); ``dt`` is then the plant's substep (dividing Ts;
         default: Ts split into steps of at most 1 ms). Signals at a saved time
         are right limits (after that sample's command), ``u`` the force applied.
+      checkpoint: reverse-mode memory control (static): the scan runs in chunks of
+        ~sqrt(n) steps, each ``jax.checkpoint``-ed (memory ~ sqrt(n), one extra forward
+        pass in the backward one); False: a plain scan (reverse mode stores every step).
 
     Returns:
       :class:`Trajectory` on t = 0, save_dt, ..., T.
     """
     ctrl, nominal, steps = check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital)
+    check_checkpoint(checkpoint)
     if digital is not None:
         n_save, k, n_sub, h = steps
-        return rollout_digital(car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h)
+        return rollout_digital(
+            car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h, checkpoint=bool(checkpoint)
+        )
     n_save, n_sub, h = steps
-    return _simulate_controller(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h)
+    return _simulate_controller(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, checkpoint=bool(checkpoint))
+
+
+def check_checkpoint(checkpoint: Any) -> None:
+    """``ValueError`` unless ``checkpoint`` is a Python bool (it is static: it changes the program)."""
+    if not isinstance(checkpoint, (bool, np.bool_)):
+        raise ValueError(f"checkpoint must be True or False, got {checkpoint!r}")
 
 
 def check_params(scheme: str, poles: Any, nominal: QuarterCar, m: int = 4) -> None:
@@ -99,12 +106,15 @@ def check_params(scheme: str, poles: Any, nominal: QuarterCar, m: int = 4) -> No
     _check_params(scheme, poles, nominal, m)
 
 
-@partial(jax.jit, static_argnames=("n_save", "n_sub", "h"))
-def _simulate_controller(car, nominal, ctrl, road, *, n_save, n_sub, h) -> Trajectory:
-    return rollout(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h)
+@partial(jax.jit, static_argnames=("n_save", "n_sub", "h", "checkpoint"))
+def _simulate_controller(car, nominal, ctrl, road, *, n_save, n_sub, h, checkpoint=True) -> Trajectory:
+    return rollout(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, checkpoint=checkpoint)
 
 
-@partial(jax.jit, static_argnames=("scheme", "n_save", "n_sub", "h", "m"))
-def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m) -> Trajectory:
-    """The continuous rollout of ``(scheme, poles)`` (unchecked; old entry point of the batch code)."""
-    return rollout(car, nominal, from_scheme(scheme, poles, m), road, n_save=n_save, n_sub=n_sub, h=h)
+@partial(jax.jit, static_argnames=("scheme", "n_save", "n_sub", "h", "m", "checkpoint", "reducer"))
+def _simulate(car, nominal, poles, road, *, scheme, n_save, n_sub, h, m, checkpoint=True, reducer=None):
+    """The continuous rollout of ``(scheme, poles)`` (unchecked; old entry point of the batch code).
+
+    A :class:`Trajectory`, or with ``reducer`` (e.g. :class:`qcar_jax.costs.CostReducer`) its result."""
+    ctrl = from_scheme(scheme, poles, m)
+    return rollout(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, reducer=reducer, checkpoint=checkpoint)
