@@ -18,12 +18,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from .costs import all_costs
+from .costs import CostReducer
 from .model import Poles, QuarterCar
-from .objective import Objective, scenario_objective
+from .objective import Objective, costs_objective
 from .roads import SampledRoad
 from .scenarios import Batch
-from .simulate import _simulate, check_params
+from .simulate import _simulate, check_checkpoint, check_params
 from .stability import closed_loop_abscissa, closed_loop_smoothed_abscissa
 
 __all__ = ["passive_costs", "batch_objective", "batch_rollouts"]
@@ -33,17 +33,27 @@ def _road(zr: jax.Array, dt: float, interp: str = "bspline") -> SampledRoad:
     return SampledRoad(t=jnp.arange(zr.shape[-1]) * dt, zr=zr, spacing=dt, start=0.0, interp=interp)
 
 
-def _rollout(car, nominal, poles, zr, *, scheme, dt, m, digital=None, index=None, interp="bspline"):
+def _rollout(
+    car, nominal, poles, zr, *, scheme, dt, m, digital=None, index=None, interp="bspline", costs=None, checkpoint=True
+):
+    """One scenario's rollout on the batch grid: a Trajectory, or with ``costs`` (a (t_start, CostLimits
+    or None) pair) only its costs, reduced in the scan (:func:`qcar_jax.costs.rollout_costs`)."""
     road = _road(zr, dt, interp)
+
+    def reducer(save_dt):
+        return None if costs is None else CostReducer(save_dt=save_dt, t_start=costs[0], limits=costs[1])
+
     if digital is None:
-        return _simulate(car, nominal, poles, road, scheme=scheme, n_save=zr.shape[-1] - 1, n_sub=1, h=dt, m=m)
+        kw = dict(reducer=reducer(1 * dt), checkpoint=checkpoint)
+        return _simulate(car, nominal, poles, road, scheme=scheme, n_save=zr.shape[-1] - 1, n_sub=1, h=dt, m=m, **kw)
     from .digital import _simulate_digital, grid, replace_unchecked
 
     n_save, k, n_sub, h = grid((zr.shape[-1] - 1) * dt, dt, float(digital.Ts), None)
+    kw = dict(reducer=reducer(k * (n_sub * h)), checkpoint=checkpoint)
     if digital.key is not None and index is not None:  # each scenario its own noise
         digital = replace_unchecked(digital, key=jax.random.fold_in(digital.key, index))
     return _simulate_digital(
-        car, nominal, poles, road, digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m
+        car, nominal, poles, road, digital, scheme=scheme, n_save=n_save, k=k, n_sub=n_sub, h=h, m=m, **kw
     )
 
 
@@ -60,9 +70,8 @@ def _abscissa(car, nominal, poles, scheme, m, digital):
 def _passive(cars, nominal, zr, *, dt, t_start, m, interp):
     poles = Poles.paper()  # the observer runs open loop; the plant outputs do not depend on it
 
-    def one(car, z):
-        tr = _rollout(car, nominal, poles, z, scheme="passive", dt=dt, m=m, interp=interp)
-        return all_costs(tr, car, t_start)
+    def one(car, z):  # all_costs, reduced inside the scan
+        return _rollout(car, nominal, poles, z, scheme="passive", dt=dt, m=m, interp=interp, costs=(t_start, None))
 
     return jax.vmap(one)(cars, zr)
 
@@ -72,20 +81,22 @@ def passive_costs(batch: Batch, nominal: QuarterCar, t_start: float = 0.0, m: in
     return _passive(batch.cars, nominal, batch.zr, dt=batch.dt, t_start=float(t_start), m=m, interp=batch.road_interp)
 
 
-@partial(jax.jit, static_argnames=("scheme", "objective", "dt", "m", "Ts", "interp"))
-def _objective(poles, nominal, cars, zr, passive, digital, *, scheme, objective, dt, m, Ts, interp):
+@partial(jax.jit, static_argnames=("scheme", "objective", "dt", "m", "Ts", "interp", "checkpoint"))
+def _objective(poles, nominal, cars, zr, passive, digital, *, scheme, objective, dt, m, Ts, interp, checkpoint=True):
     from .digital import replace_unchecked
 
     if digital is not None:
         digital = replace_unchecked(digital, Ts=Ts)  # the grid needs it concrete
 
     def one(car, z, pas, i):
-        tr = _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m, digital=digital, index=i, interp=interp)
+        lim = objective.limits
+        kw = dict(digital=digital, index=i, interp=interp, costs=(lim.t_start, lim), checkpoint=checkpoint)
+        costs = _rollout(car, nominal, poles, z, scheme=scheme, dt=dt, m=m, **kw)  # reduced inside the scan
         alpha = _abscissa(car, nominal, poles, scheme, m, digital)
         sigma = None
         if objective.stability_measure == "smoothed" and digital is None:
             sigma = closed_loop_smoothed_abscissa(car, nominal, poles, scheme, m, eps=objective.stability_eps)
-        out = scenario_objective(tr, car, pas, alpha, objective, sigma)
+        out = costs_objective(costs, pas, alpha, objective, sigma)
         out["alpha"] = alpha
         out["sigma"] = alpha if sigma is None else sigma
         return out
@@ -103,6 +114,7 @@ def batch_objective(
     objective: Objective,
     m: int = 4,
     digital: Any = None,
+    checkpoint: bool = True,
 ) -> dict:
     """Per-scenario objective of ``poles`` (``total``, ``costs``, ``ratios``, ``penalties``, ``alpha``).
 
@@ -110,8 +122,10 @@ def batch_objective(
     With ``digital`` (a :class:`~qcar_jax.digital.Digital` whose Ts divides the
     batch's grid) the rollouts are the sampled-data loop's and ``alpha`` is its
     log(spectral radius) / Ts; scenario i draws its noise from fold_in(key, i).
+    ``checkpoint`` (static): chunked checkpointing of the rollout's scan for reverse mode.
     """
     check_params(scheme, poles, nominal, m)
+    check_checkpoint(checkpoint)
     Ts = _static_Ts(digital)
     return _objective(
         poles,
@@ -126,6 +140,7 @@ def batch_objective(
         m=m,
         Ts=Ts,
         interp=batch.road_interp,
+        checkpoint=bool(checkpoint),
     )
 
 

@@ -59,7 +59,14 @@ from .costs import COST_NAMES, CostLimits, all_costs, limit_penalties
 from .model import QuarterCar, check_range
 from .simulate import Trajectory
 
-__all__ = ["Objective", "WEIGHTABLE", "STABILITY_MEASURES", "scenario_objective", "stability_penalty"]
+__all__ = [
+    "Objective",
+    "WEIGHTABLE",
+    "STABILITY_MEASURES",
+    "scenario_objective",
+    "costs_objective",
+    "stability_penalty",
+]
 
 # Costs that may carry a weight, and what each is normalised by.
 WEIGHTABLE = {
@@ -165,7 +172,26 @@ def scenario_objective(
       ``{"total": J, "costs": {...}, "ratios": {...}, "penalties": {...}}``.
     """
     lim = objective.limits
-    costs = all_costs(traj, car, lim.t_start)
+    costs = all_costs(traj, car, lim.t_start) | {"penalties": limit_penalties(traj, car, lim)}
+    return costs_objective(costs, passive, alpha, objective, sigma)
+
+
+def costs_objective(
+    costs: Mapping[str, Any],
+    passive: Mapping[str, jax.Array],
+    alpha: jax.Array,
+    objective: Objective,
+    sigma: jax.Array | None = None,
+) -> dict[str, Any]:
+    """:func:`scenario_objective` from the rollout's costs instead of its Trajectory.
+
+    ``costs``: :func:`~qcar_jax.costs.all_costs` at ``objective.limits.t_start`` plus
+    ``"penalties"``, :func:`~qcar_jax.costs.limit_penalties` at ``objective.limits`` (what
+    :func:`~qcar_jax.costs.rollout_costs` returns with ``limits=objective.limits``).
+    """
+    lim = objective.limits
+    costs = dict(costs)
+    limit_pens = costs.pop("penalties")
     # A diverged rollout's cost and limit terms are replaced by 0 (its costs,
     # from the samples before the failure, are reported but meaningless) and
     # carry no gradient: near the failure the trajectory depends exponentially
@@ -194,7 +220,7 @@ def scenario_objective(
             r = costs[k] / objective.power_scale
         ratios[k] = r
         total = total + w * r
-    lp = {k: guard(v) for k, v in limit_penalties(traj, car, lim).items()}
+    lp = {k: guard(v) for k, v in limit_pens.items()}
     diverged = 1.0 - costs["stable"]
     pens = {
         "force": objective.penalty_force * lp["force"],

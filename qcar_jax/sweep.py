@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import _check_keys, _number, apply_overrides, parse_cars, parse_poles, read_toml
-from .costs import COST_NAMES, all_costs
+from .costs import COST_NAMES, CostReducer
 from .gains import M_MAX
 from .io import open_run_dir, seal_run_dir, write_json, write_npz, write_text
 from .model import Poles, QuarterCar
@@ -495,8 +495,9 @@ def _alpha(cars, noms, poles, *, scheme, m):
 def _evaluate(cars, noms, poles, zr, *, scheme, dt, m, t_start, rattle, force, interp):
     def one(car, nom, p, z):
         road = SampledRoad(t=jnp.arange(z.shape[-1]) * dt, zr=z, spacing=dt, start=0.0, interp=interp)
-        tr = _simulate(car, nom, p, road, scheme=scheme, n_save=z.shape[-1] - 1, n_sub=1, h=dt, m=m)
-        c = all_costs(tr, car, t_start)
+        # all_costs, reduced inside the rollout's scan (nothing stored per sample)
+        red = CostReducer(save_dt=1 * dt, t_start=t_start)
+        c = dict(_simulate(car, nom, p, road, scheme=scheme, n_save=z.shape[-1] - 1, n_sub=1, h=dt, m=m, reducer=red))
         c["over_force"] = (c["peak_force"] > force).astype(jnp.float64)
         c["over_rattle"] = (c["peak_travel"] > rattle).astype(jnp.float64)
         c["lifts_off"] = (c["lift_off"] > 0).astype(jnp.float64)

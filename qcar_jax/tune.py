@@ -597,12 +597,13 @@ def _n_unstable(out: dict) -> int:
 class Tuner:
     """The jitted pieces of a tuning run for one config (shapes fixed: no retracing)."""
 
-    def __init__(self, cfg: TuneConfig):
+    def __init__(self, cfg: TuneConfig, checkpoint: bool = True):
+        """``checkpoint``: the rollouts' chunked checkpointing for reverse mode (the benchmark turns it off)."""
         self.cfg = cfg
         self.params = Params.from_config(cfg)
         self.opt = cfg.optimizer.build(cfg.steps)
         self.mask = jnp.asarray(self.params.mask())
-        kw = dict(scheme=cfg.scheme, objective=cfg.objective, m=cfg.m, digital=cfg.digital)
+        kw = dict(scheme=cfg.scheme, objective=cfg.objective, m=cfg.m, digital=cfg.digital, checkpoint=checkpoint)
 
         # Only arrays cross the jit boundary (a Batch's labels are static and
         # differ from batch to batch: passing it would recompile every step).
