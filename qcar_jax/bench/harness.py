@@ -18,6 +18,9 @@ Sections (each a function returning JSON-able rows, each with a renderer):
   the number of recompiles across calls with other poles, roads and cars;
 - ``limits``: FLOPs per step (XLA's count and by hand) against the measured
   time and this CPU's float64 GEMM rate; memory per scenario in a batch;
+- ``costonly``: the cost-only rollout (``costs.rollout_costs``) against the Trajectory
+  path: throughput at batch 256 and 1024, memory per scenario, value-and-gradient vs
+  value (checkpointed or not), one rollout's latency against scan unrolling;
 - ``dfo``: gradient tuning vs Nelder-Mead, CMA-ES and random search (:mod:`.dfo`);
 - ``sweeps``: Monte Carlo sweeps of 10 000 rollouts, chunk-size scaling.
 
@@ -44,7 +47,7 @@ from .paths import config_path
 
 __all__ = ["SECTIONS", "QUICK_SECTIONS", "run", "render", "main"]
 
-SECTIONS = ("solvers", "batches", "profile", "gradients", "compile", "limits", "dfo", "sweeps")
+SECTIONS = ("solvers", "batches", "profile", "gradients", "compile", "limits", "costonly", "dfo", "sweeps")
 QUICK_SECTIONS = ("solvers", "batches", "profile", "gradients", "compile", "limits")
 SLOW = (4.0, 0.7, 80.0, 3.0, 80.0)  # moderate poles that stay bounded on rough roads (wc, zc, wo, zo, po)
 
@@ -361,16 +364,13 @@ def gradient_case(mode: str, n_batch: int, repeats: int, horizon: float = 15.0) 
     """
     import jax.numpy as jnp
 
-    import qcar_jax.rollout as sim
     from qcar_jax.tune import Tuner, load_tune_config
 
-    if mode == "reverse_nockpt":
-        sim.CHECKPOINT = False
     over = {"tuning.batch_size": n_batch, "tuning.T": horizon}
     if mode == "forward":
         over["tuning.gradient"] = "forward"
     cfg = load_tune_config(config_path("tune.toml"), over)
-    tu = Tuner(cfg)
+    tu = Tuner(cfg, checkpoint=mode != "reverse_nockpt")  # a static argument of the rollout
     batch, passive = tu.batch(0)
     theta = jnp.asarray(tu.params.theta0())
     fn = tu._value if mode == "value" else tu._value_and_grad
@@ -653,6 +653,188 @@ def render_limits(res: dict) -> list[str]:
 
 
 # ---------------------------------------------------------------------------
+# Cost-only rollouts (issue 14)
+
+
+def _cost_fns(T: float, *, unroll: int = 1, checkpoint: bool = True):
+    """(cost-only, Trajectory path) batched functions of ISO roads: every cost of ``costs.all_costs``
+    (t_start 0.5 s) and the limit penalties, for the moderate design on the paper car."""
+
+    import qcar_jax as q
+    from qcar_jax.controllers import from_scheme
+    from qcar_jax.costs import CostLimits, CostReducer, _rollout_costs, all_costs, limit_penalties
+
+    car, poles = q.QuarterCar.paper(), q.Poles(*SLOW)
+    lim = CostLimits(t_start=0.5)
+    n = round(T / 1e-3)
+    red = CostReducer(save_dt=1e-3, t_start=0.5, limits=lim)
+
+    def costs(r, p=poles):
+        kw = dict(n_save=n, n_sub=1, h=1e-3, reducer=red, checkpoint=checkpoint, unroll=unroll)
+        return _rollout_costs(car, car, from_scheme("model", p), r, **kw)
+
+    def traj(r, p=poles):
+        tr = q.simulate(car, p, r, scheme="model", T=T, checkpoint=checkpoint)
+        return all_costs(tr, car, 0.5) | {"penalties": limit_penalties(tr, car, lim)}
+
+    return costs, traj, poles
+
+
+def cost_only(quick: bool) -> dict:
+    """The cost-only rollout (``costs.rollout_costs``) against ``all_costs(simulate(...))``, one run."""
+    import jax
+    import jax.numpy as jnp
+
+    import qcar_jax as q
+
+    T = 3.0 if quick else 15.0
+    n = round(T / 1e-3)
+    reps = 2 if quick else 5
+    costs, traj, poles = _cost_fns(T)
+    res: dict = {"horizon_s": T, "throughput": [], "memory": [], "grad": [], "unroll": []}
+    for B in (64,) if quick else (256, 1024):
+        roads = _iso_roads(B, T)
+        for name, fn in (("costs", costs), ("trajectory", traj)):
+            f = jax.jit(jax.vmap(fn))
+            r = _first_and_median(lambda f=f, roads=roads: f(roads), reps if B <= 256 else 3)
+            r |= {"path": name, "batch": B, "ns_per_scenario_step": 1e9 * r["median_s"] / (B * n)}
+            res["throughput"].append(r)
+            _log(f"  {name} batch {B}: {r['median_s']:.3g} s")
+        del roads
+    roads = _iso_roads(64, T)
+    for name, fn in (("costs", costs), ("trajectory", traj)):
+        ma = jax.jit(jax.vmap(fn)).lower(roads).compile().memory_analysis()
+        if ma is not None:
+            res["memory"].append(
+                {
+                    "path": name,
+                    "batch": 64,
+                    "temp_bytes": int(ma.temp_size_in_bytes),
+                    "arg_bytes": int(ma.argument_size_in_bytes),
+                    "out_bytes": int(ma.output_size_in_bytes),
+                }
+            )
+    # value vs value-and-gradient (w.r.t. the log-poles), checkpointed or not, batch 64
+    x0 = jnp.log(jnp.asarray([getattr(poles, k) for k in ("wc", "zc", "wo", "zo", "po")]))
+    B = 16 if quick else 64
+    roads = _iso_roads(B, T)
+    for name in ("costs", "trajectory"):
+        for ck in (True, False):
+            c_fn, t_fn, _ = _cost_fns(T, checkpoint=ck)
+            fn = c_fn if name == "costs" else t_fn
+
+            def loss(x, fn=fn):
+                p = q.Poles(*jnp.exp(x))
+                c = jax.vmap(lambda r: fn(r, p))(roads)
+                return jnp.mean(c["wk_rms_acc"] + c["rms_tyre"] + sum(c["penalties"].values()))
+
+            val, vg = jax.jit(loss), jax.jit(jax.value_and_grad(loss))
+            rv = _first_and_median(lambda val=val: val(x0), reps)
+            rg = _first_and_median(lambda vg=vg: vg(x0), reps)
+            ma = vg.lower(x0).compile().memory_analysis()
+            res["grad"].append(
+                {
+                    "path": name,
+                    "checkpoint": ck,
+                    "batch": B,
+                    "value_s": rv["median_s"],
+                    "value_and_grad_s": rg["median_s"],
+                    "ratio": rg["median_s"] / rv["median_s"],
+                    "grad_temp_bytes": int(ma.temp_size_in_bytes) if ma is not None else None,
+                }
+            )
+            _log(f"  grad {name} checkpoint={ck}: {rg['median_s'] / rv['median_s']:.2f}x")
+    # latency of one rollout against scan unrolling
+    road = jax.tree.map(lambda a: a[0], _iso_roads(1, T))
+    for u in (1, 2, 4, 8):
+        c_fn, _, _ = _cost_fns(T, unroll=u)
+        f = jax.jit(c_fn)
+        r = _first_and_median(lambda f=f: f(road), reps + 2)
+        res["unroll"].append({"unroll": u, "median_s": r["median_s"], "first_call_s": r["first_call_s"]})
+        _log(f"  unroll {u}: {r['median_s']:.3g} s")
+    return res
+
+
+def render_cost_only(res: dict) -> list[str]:
+    T = res["horizon_s"]
+    L = ["## Cost-only rollouts (costs reduced inside the scan)", ""]
+    L.append(
+        f"`costs.rollout_costs` (every cost of `costs.all_costs` and the limit penalties, accumulated in the scan's"
+        f" carry) against the Trajectory path `all_costs(simulate(...))` + `limit_penalties`, {T:g}-s ISO C roads at"
+        " 20 m/s, the moderate design, one device, the same run. Both paths read the road inside the scan now."
+    )
+    L.append("")
+    L.append("| path | batch | median [s] | ns per scenario-step | first call [s] |")
+    L.append("|---|---|---|---|---|")
+    for r in res["throughput"]:
+        L.append(
+            f"| {r['path']} | {r['batch']} | {r['median_s']:.3g} | {r['ns_per_scenario_step']:.0f} | "
+            f"{r['first_call_s']:.1f} |"
+        )
+    L.append("")
+    by = {(r["path"], r["batch"]): r for r in res["throughput"]}
+    for B in sorted({r["batch"] for r in res["throughput"]}):
+        c, t = by.get(("costs", B)), by.get(("trajectory", B))
+        if c and t:
+            L.append(f"- Batch {B}: cost-only {t['median_s'] / c['median_s']:.2f}x faster than the Trajectory path.")
+    c256 = by.get(("costs", 256))
+    if c256:
+        ok = "met" if c256["ns_per_scenario_step"] <= 120 else "NOT met"
+        L.append(
+            f"- Target <= 120 ns per scenario-step at batch 256: **{ok}** ({c256['ns_per_scenario_step']:.0f} ns)."
+        )
+    c1k = by.get(("costs", 1024))
+    if c1k:
+        ok = "met" if c1k["median_s"] < 2.0 else "NOT met"
+        L.append(f"- Target 1024 rollouts < 2 s on one device: **{ok}** ({c1k['median_s']:.2f} s).")
+    if c256 and by.get(("trajectory", 256)):
+        ratio = by[("trajectory", 256)]["median_s"] / c256["median_s"]
+        L.append(
+            f"- Target >= 3x the Trajectory path (batch 256): **{'met' if ratio >= 3 else 'NOT met'}** ({ratio:.2f}x)."
+        )
+    if res["memory"]:
+        L.append("")
+        L.append("| path | XLA temp per scenario [KiB] | arguments per scenario [KiB] | output per scenario [KiB] |")
+        L.append("|---|---|---|---|")
+        for m in res["memory"]:
+            b = m["batch"]
+            L.append(
+                f"| {m['path']} | {m['temp_bytes'] / b / 1024:.1f} | {m['arg_bytes'] / b / 1024:.1f} | "
+                f"{m['out_bytes'] / b / 1024:.2f} |"
+            )
+        L.append("")
+        L.append(
+            "(batch 64; the arguments are the road's samples, t and zr, 8 B each per ms; target <= 256 KiB in all.)"
+        )
+    if res["grad"]:
+        L.append("")
+        L.append(
+            "| path | checkpointed | batch | value [s] | value + gradient [s] | ratio | gradient's XLA temp [MiB] |"
+        )
+        L.append("|---|---|---|---|---|---|---|")
+        for g in res["grad"]:
+            temp = f"{g['grad_temp_bytes'] / 2**20:.1f}" if g.get("grad_temp_bytes") is not None else "n/a"
+            L.append(
+                f"| {g['path']} | {'yes' if g['checkpoint'] else 'no'} | {g['batch']} | {g['value_s']:.3g} | "
+                f"{g['value_and_grad_s']:.3g} | {g['ratio']:.2f}x | {temp} |"
+            )
+        L.append("")
+        L.append(
+            "(Loss: mean of wk_rms_acc + rms_tyre + the three limit penalties, reverse mode w.r.t. the log-poles.)"
+        )
+    if res["unroll"]:
+        L.append("")
+        L.append(f"One {T:g}-s cost-only rollout (the latency a notebook user sees), against `lax.scan` unrolling:")
+        L.append("")
+        L.append("| unroll | median [s] | first call (compile) [s] |")
+        L.append("|---|---|---|")
+        for u in res["unroll"]:
+            L.append(f"| {u['unroll']} | {u['median_s']:.4f} | {u['first_call_s']:.1f} |")
+    L.append("")
+    return L
+
+
+# ---------------------------------------------------------------------------
 # Sweeps
 
 
@@ -792,6 +974,8 @@ def _section(name: str, quick: bool, devices: int, data: dict) -> Any:
         return compile_times(quick)
     if name == "limits":
         return limits(quick, data.get("batches"))
+    if name == "costonly":
+        return cost_only(quick)
     if name == "dfo":
         from .dfo import dfo_comparison
 
@@ -849,6 +1033,7 @@ def render(data: dict) -> str:
         "gradients": render_gradients,
         "compile": render_compile,
         "limits": render_limits,
+        "costonly": render_cost_only,
         "sweeps": render_sweeps,
     }
     for name in SECTIONS:
