@@ -90,6 +90,7 @@ nav:
       - Controller comparison: compare_controllers.md
       - Digital results: digital_results.md
       - Sensor bounds: sensor_bounds.md
+      - A design you could build: buildable_design.md
   - How it is tested: testing.md
   - Code layout: layout.md
   - API reference:

@@ -127,6 +127,12 @@ def _radii(ctrl, digital, masses):
     return jax.vmap(lambda ms: sampled_spectral_radius(NOMINAL.replace(ms=ms), NOMINAL, ctrl, None, digital))(masses)
 
 
+def dkey(name: str, d: dict, delay: bool) -> str:
+    """A cache key of a design and delay setting (an LQG design's key names its weights, so a
+    different choice is computed afresh)."""
+    return f"{name}|{delay}" + (f"|{d['note']}" if name.startswith("LQG") else "")
+
+
 def mass_grid(c: dict) -> np.ndarray:
     lo, hi = c["spec"]["mass_range"]
     return np.arange(lo, hi + 1e-9, c["spec"]["mass_step"])
@@ -256,6 +262,31 @@ def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
     return done
 
 
+def ranges_step(c: dict, cache: Cache, bounds: dict) -> dict:
+    """What the unknown mass costs: the contiguous stable mass range around the nominal of the
+    sampled LQG that trusts its sensors as they are (noise_scale 1), per sensor set and force weight."""
+    done = cache.get("ranges")
+    ms = mass_grid(c)
+    i0 = int(np.argmin(np.abs(ms - NOMINAL.ms)))
+    for sname in c["sensors"]:
+        for rf in c["lqg"]["r_force"]:
+            key = f"{sname}|{rf:g}"
+            if key in done:
+                continue
+            ctrl = lqg_candidate(c, bounds, sname, rf, 1.0, 1.0, False)
+            if ctrl is None:
+                continue
+            ok = radii(c, ctrl, "zoh", False) < 1.0
+            lo = hi = i0
+            while lo > 0 and ok[lo - 1]:
+                lo -= 1
+            while hi < len(ms) - 1 and ok[hi + 1]:
+                hi += 1
+            done[key] = {"stable_at_nominal": bool(ok[i0]), "range": [float(ms[lo]), float(ms[hi])]}
+            cache.put("ranges", done)
+    return done
+
+
 def chosen_lqg(c: dict, select: dict, sname: str, delay: bool) -> dict | None:
     """The candidate with the lowest worst-case Wk ratio among those stable over the mass grid and
     within the tyre and travel limits on the design road."""
@@ -360,7 +391,7 @@ def stability_step(c, cache, des):
     done = cache.get("stability")
     for name, d in tqdm(des.items(), desc="stability", disable=None):
         for delay in d.get("delays", (False, True)):
-            key = f"{name}|{delay}"
+            key = dkey(name, d, delay)
             if key in done:
                 continue
             r = radii(c, d["ctrl"], d["method"], delay)
@@ -386,7 +417,7 @@ def stress_step(c, cache, des):
     keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 2), len(masses))
     for name, d in tqdm(des.items(), desc="stress (ISO D)", disable=None):
         for delay in d.get("delays", (False, True)):
-            key = f"{name}|{delay}"
+            key = dkey(name, d, delay)
             if key in done:
                 continue
             r = rollout_costs(c, d["ctrl"], d["sensors"], d["method"], delay, masses, zrb, keys, 1.0)
@@ -415,7 +446,7 @@ def heldout_step(c, cache, des):
         cache.put("heldout", done)
     for name, d in tqdm(des.items(), desc="held-out roads", disable=None):
         for delay in d.get("delays", (False, True)):
-            key = f"{name}|{delay}"
+            key = dkey(name, d, delay)
             if key in done:
                 continue
             r = rollout_costs(c, d["ctrl"], d["sensors"], d["method"], delay, masses, zr, keys, ev["t_start"])
@@ -439,7 +470,7 @@ def montecarlo_step(c, cache, des, n: int):
     names = ["passive"] + [nm for nm in des if nm.startswith("LQG")]
     for name in names:
         for delay in ((False,) if name == "passive" else des[name].get("delays", (False, True))):
-            key = f"{name}|{delay}"
+            key = "passive|False" if name == "passive" else dkey(name, des[name], delay)
             # masses and roads of sample i do not depend on n (a prefix of one seeded stream), so a
             # run with a larger n reuses the chunks already done
             rec = done.get(key, {"chunk": chunk, "chunks": {}})
@@ -469,7 +500,7 @@ def _mc_arrays(rec: dict, n: int) -> dict[str, np.ndarray]:
     return {k: np.concatenate([np.asarray(rec["chunks"][i][k], dtype=float) for i in keys]) for k in rec["chunks"][keys[0]]}
 
 
-def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_json: Path, n_mc: int) -> None:
+def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_json: Path, n_mc: int, ranges=None) -> None:
     ev = c["evaluation"]
     B = c["bound"]
     L = [
@@ -524,27 +555,38 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
             f"| {row['sensors']} | {'yes' if row['delay'] else 'no'} | {row['r_force']:g} | {row['noise_scale']:g} | "
             f"{row['q_tyre_scale']:g} | {row['max_radius']:.8f} | {perf} | {mark} |"
         )
+    if ranges:
+        L += ["", "What the unknown mass costs: the sampled LQG that trusts its sensors as they are (noise_scale 1)",
+              f"is stable only over this contiguous range around {NOMINAL.ms:g} kg:", "",
+              "| sensors | r_force | stable range [kg] |", "|---|---|---|"]
+        for key, r in sorted(ranges.items()):
+            sn, rf = key.split("|")
+            rng_ = f"{r['range'][0]:g}-{r['range'][1]:g}" if r["stable_at_nominal"] else "unstable at the nominal mass"
+            L.append(f"| {sn} | {rf} | {rng_} |")
     L += ["", "## (a) Stability over the mass range", "",
           f"Largest spectral radius of the linearised sampled loop over {c['spec']['mass_range'][0]:g}-{c['spec']['mass_range'][1]:g} kg (step {c['spec']['mass_step']:g} kg),",
           f"and {c['stress']['T']:g}-s rollouts on ISO {c['stress']['road_class']} at {c['stress']['speed']:g} m/s at {' and '.join(f'{m:g}' for m in c['stress']['masses'])} kg with the fraction of samples whose",
           "command is clipped at the saturation (a bounded rollout with the command pinned at the limit is a",
           "limit cycle, not a working loop).", "",
-          "| design | sensors | delay | max radius | stable over the range | ISO D rollouts (saturated fraction) |",
+          "| design | sensors | delay | max radius | stable over the range | ISO D rollouts at the two masses (fraction of commands clipped) |",
           "|---|---|---|---|---|---|"]
 
     def sfmt(st):
-        return " / ".join(
-            ("diverged" if not v["stable"] else "limit cycle" if v["saturated"] > SAT_LIMIT else "bounded")
-            + f" ({v['saturated']:.2f})"
-            for v in st.values()
-        )
+        def one(v):
+            if not v["stable"]:
+                return "diverged"
+            if v["saturated"] > 0.5:
+                return f"pinned at the limit ({v['saturated']:.2f}): a limit cycle"
+            return "bounded" + (f", clipped {v['saturated']:.2f}" if v["saturated"] > SAT_LIMIT else "")
+
+        return " / ".join(one(v) for v in st.values())
 
     for name, d in des.items():
         for delay in d.get("delays", (False, True)):
-            a_ = stab[f"{name}|{delay}"]
+            a_ = stab[dkey(name, d, delay)]
             L.append(
                 f"| {name} | {d['sensors'] or '-'} | {'yes' if delay else 'no'} | {a_['max_radius']:.8f} | "
-                f"{'yes' if a_['stable_all'] else _rng(a_)} | {sfmt(stress.get(f'{name}|{delay}', {}))} |"
+                f"{'yes' if a_['stable_all'] else _rng(a_)} | {sfmt(stress.get(dkey(name, d, delay), {}))} |"
             )
     L += ["", "## (b) Held-out roads", "",
           f"Fresh ISO 8608 {', '.join(ev['classes'])} at {', '.join(f'{s:g}' for s in ev['speeds'])} m/s ({ev['T']:g} s, costs from {ev['t_start']:g} s),",
@@ -558,7 +600,7 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
     summary = {}
     for name, d in des.items():
         for delay in d.get("delays", (False, True)):
-            h = held[f"{name}|{delay}"]
+            h = held[dkey(name, d, delay)]
             cells, div, pinned = [], 0, 0
             for m in ev["masses"]:
                 labs = [lab for lab in h if lab.endswith(f"|{m:g}")]
@@ -582,20 +624,24 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
         L += [f"ms ~ U({c['spec']['mass_range'][0]:g}, {c['spec']['mass_range'][1]:g}) kg, ISO {c['montecarlo']['road_class']} at {c['montecarlo']['speed']:g} m/s, {c['montecarlo']['T']:g} s, each sample its own road and noise.", "",
               "| design | delay | n | diverged | Wk p50 / p95 | tyre p50 / p95 | saturated (mean) |", "|---|---|---|---|---|---|---|"]
         p = _mc_arrays(mc["passive|False"], n_mc) if "passive|False" in mc else None
-        for key, rec in mc.items():
-            if key.startswith("passive") or p is None:
-                continue
-            a = _mc_arrays(rec, n_mc)
-            n = len(a["stable"])
-            ok = a["stable"] > 0.5
-            wk = a["wk_rms_acc"][ok] / p["wk_rms_acc"][:n][ok]
-            ty = a["rms_tyre"][ok] / p["rms_tyre"][:n][ok]
-            name, delay = key.rsplit("|", 1)
-            L.append(
-                f"| {name} | {'yes' if delay == 'True' else 'no'} | {n} | {int((~ok).sum())} | {np.median(wk):.3f} / {np.quantile(wk, 0.95):.3f} | "
-                f"{np.median(ty):.3f} / {np.quantile(ty, 0.95):.3f} | {np.mean(a['saturated']):.4f} |"
-            )
+        for name, d in des.items():
+            for delay in d.get("delays", (False, True)):
+                rec = mc.get(dkey(name, d, delay))
+                if rec is None or p is None:
+                    continue
+                a = _mc_arrays(rec, n_mc)
+                n = len(a["stable"])
+                ok = a["stable"] > 0.5
+                wk = a["wk_rms_acc"][ok] / p["wk_rms_acc"][:n][ok]
+                ty = a["rms_tyre"][ok] / p["rms_tyre"][:n][ok]
+                L.append(
+                    f"| {name} | {'yes' if delay else 'no'} | {n} | {int((~ok).sum())} | {np.median(wk):.3f} / "
+                    f"{np.quantile(wk, 0.95):.3f} | {np.median(ty):.3f} / {np.quantile(ty, 0.95):.3f} | "
+                    f"{np.mean(a['saturated']):.4f} |"
+                )
     L += ["", "## Provenance", "", "```json", json.dumps(provenance(c, c["spec"]["seed"]), indent=1, default=str), "```", ""]
+    at = L.index("## The bound, and what ignoring the sampling costs")
+    L[at:at] = _brief(c, des, bounds, stab, summary, mc, n_mc, ranges)[1:] + [""]
     write_text(out_md, "\n".join(L))
     best = {}
     for sname in c["sensors"]:
@@ -615,6 +661,74 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
                 "note": d["note"],
             }
     write_json(out_json, best)
+
+
+TARGET_WK = {"S1": 0.92, "S2": 0.86}
+
+
+def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None) -> list[str]:
+    """The results in brief: per LQG design, the targets of issue 17 met or not, with the numbers."""
+    L = ["", "## In brief", "",
+         "| design | stable 150-400 kg (radius) | held-out worst Wk / tyre / peak travel, 180-320 kg | target Wk | "
+         "Monte Carlo diverged | bound (continuous, r_force 1e-4 / chosen) |",
+         "|---|---|---|---|---|---|"]
+    for name, d in des.items():
+        if not name.startswith("LQG"):
+            continue
+        delay = d["delays"][0]
+        st = stab.get(dkey(name, d, delay), {})
+        sm = summary.get(f"{name}|{delay}", {})
+        if sm:
+            wk = max(v["wk"] for v in sm.values())
+            ty = max(v["tyre"] for v in sm.values())
+            tr = max(v["travel"] for v in sm.values())
+            div = sum(v["diverged"] for v in sm.values())
+            perf = f"{wk:.3f} / {ty:.3f} / {tr:.3f}" + (f" ({div} diverged)" if div else "")
+        else:
+            wk, perf = None, "-"
+        sname = d["sensors"]
+        tgt = TARGET_WK.get(sname)
+        met = "" if wk is None or tgt is None else (" (met)" if wk <= tgt and ty <= 1.0 and tr <= 0.12 else " (**not met**)")
+        rec = mc.get(dkey(name, d, delay)) if mc else None
+        mcs = "-"
+        if rec:
+            a = _mc_arrays(rec, n_mc)
+            mcs = f"{int((a['stable'] < 0.5).sum())} of {len(a['stable'])}"
+        b0 = _bound_row(bounds, sname, 1e-4)
+        rf = float(d["note"].split("r_force=")[1].split(",")[0]) if "r_force=" in d["note"] else None
+        b1 = _bound_row(bounds, sname, rf) if rf is not None else None
+        bs = " / ".join(f"{b['aw_ratio']:.3f}" for b in (b0, b1) if b is not None)
+        L.append(
+            f"| {name} | {'yes' if st.get('stable_all') else 'no'} ({st.get('max_radius', float('nan')):.8f}) | "
+            f"{perf} | {tgt}{met} | {mcs} | {bs} |"
+        )
+    L += ["", "What limits each (measured below):", ""]
+    for sname in c["sensors"]:
+        b0, b1 = _bound_row(bounds, sname, 1e-4), _bound_row(bounds, sname, 0.1)
+        if b0 is None or b1 is None:
+            continue
+        r0 = bounds[f"{sname}|0.0001"]
+        line = (
+            f"- **{sname}**: the bound {b0['aw_ratio']:.3f} needs a {b0['u_cmd'] / 1e3:.1f} kN RMS command (far past the "
+            f"{c['spec']['umax'] / 1e3:g} kN saturation; its continuous controller run at {c['spec']['Ts'] * 1e3:g} ms has "
+            f"sampled-loop radius {r0['radius|False']:.8f}, {r0['radius|True']:.4g} with a delay); at a force weight the "
+            f"saturation allows ({b1['u_cmd']:.0f} N RMS) the bound is {b1['aw_ratio']:.3f}."
+        )
+        rk = (ranges or {}).get(f"{sname}|0.1")
+        if rk and rk["range"] != list(c["spec"]["mass_range"]):
+            line += (
+                f" Its sampled LQG trusting the sensors is stable only for {rk['range'][0]:g}-{rk['range'][1]:g} kg: "
+                "robustness to the unknown mass needs the filter to trust them less (noise_scale), which costs most of the gain "
+                "(the unknown mass limits it; a load estimate, not used here, is the next step)."
+            )
+        else:
+            line += (
+                " Its sampled LQG is stable over the whole range as designed; the margin to the target goes to the tyre "
+                "weight that keeps the tyre load <= 1 at every mass and road, and the peak travel on the roughest road "
+                "(ISO D at 30 m/s) is what the design does not hold."
+            )
+        L.append(line)
+    return L
 
 
 def _rng(a):
@@ -650,6 +764,7 @@ def main(argv=None) -> int:
     bounds = bounds_step(c, cache) if "select" in steps else cache.get("bounds")
     print("the sampled-data LQG candidates (radius over the mass grid, the design road)", flush=True)
     select = select_step(c, cache, bounds) if "select" in steps else cache.get("select")
+    ranges = ranges_step(c, cache, bounds) if "select" in steps else cache.get("ranges")
     des = designs(c, bounds, select)
     stab = stability_step(c, cache, des) if "stability" in steps else cache.get("stability")
     stress = stress_step(c, cache, des) if "stress" in steps else cache.get("stress")
@@ -657,7 +772,7 @@ def main(argv=None) -> int:
     n = int(args.mc_n if args.mc_n is not None else c["montecarlo"]["n"])
     mc = montecarlo_step(c, cache, des, n)[0] if "montecarlo" in steps else cache.get("montecarlo")
     if "report" in steps:
-        report(c, des, bounds, select, stab, stress, held, mc, Path(args.report), Path(args.designs_json), n)
+        report(c, des, bounds, select, stab, stress, held, mc, Path(args.report), Path(args.designs_json), n, ranges)
         print(f"wrote {args.report} and {args.designs_json}")
     return 0
 

@@ -1,0 +1,51 @@
+"""The shipped buildable designs (configs/buildable_design.json, made by
+experiments/buildable_design.py) load and run as built: a sampled loop stable at the ends and
+middle of 150-400 kg, and short digital rollouts on a rough road that stay bounded without
+the command ever being clipped (a loop held by the saturation would be clipped often)."""
+
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import qcar_jax as qj
+from qcar_jax import roads
+from qcar_jax.digital import sampled_spectral_radius, simulate_samples
+from qcar_jax.params import digital_from_json, load_design_file
+
+FILE = Path(__file__).resolve().parents[1] / "configs" / "buildable_design.json"
+NAMES = sorted(json.loads(FILE.read_text()))
+CAR = qj.QuarterCar.paper()
+
+
+def test_the_file_has_a_design_per_sensor_set():
+    assert {"S1", "S2"} <= {n.split("_")[0] for n in NAMES}
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_loads_and_runs_as_built_from_150_to_400_kg(name):
+    ctrl, dig = load_design_file(FILE, name)
+    assert dig.Ts == 1e-3 and dig.has_lag and dig.umax == 3000.0 and dig.key is not None
+    plain = dig.replace(key=None, noise_rms_zs=0.0, noise_rms_zu=0.0, noise_rms_acc=0.0, noise_rms_travel=0.0)
+    for ms in (150.0, 216.75, 400.0):
+        assert float(sampled_spectral_radius(CAR.replace(ms=ms), CAR, ctrl, None, plain)) < 1.0, ms
+    smooth = roads.iso8608(jax.random.PRNGKey(5), road_class="C", speed=20.0, duration=2.0)
+    rough = roads.iso8608(jax.random.PRNGKey(5), road_class="D", speed=30.0, duration=2.0)
+    for ms in (150.0, 400.0):
+        traj, s = simulate_samples(CAR.replace(ms=ms), ctrl, smooth, dig, T=2.0, nominal=CAR)
+        assert bool(traj.stable[()]), ms
+        assert float(np.max(np.abs(np.asarray(s.command)))) < dig.umax, ms  # never clipped on ISO C
+        traj, s = simulate_samples(CAR.replace(ms=ms), ctrl, rough, dig, T=2.0, nominal=CAR)
+        clipped = float(np.mean(np.abs(np.asarray(s.command)) >= dig.umax))
+        assert bool(traj.stable[()]) and clipped < 0.05, (ms, clipped)  # ISO D at 30 m/s: peaks only
+
+
+def test_bad_digital_entries_name_the_field():
+    with pytest.raises(ValueError, match="S9.digital.seed"):
+        digital_from_json({"Ts": 1e-3, "seed": "x"}, "S9.digital")
+    with pytest.raises(ValueError, match="S9.digital"):
+        digital_from_json({"Ts": 1e-3, "colour": 1}, "S9.digital")
+    with pytest.raises(ValueError, match="no design 'nope'"):
+        load_design_file(FILE, "nope")
