@@ -145,7 +145,10 @@ def error_loop_matrix(car: QuarterCar, nominal: QuarterCar, poles: Poles, scheme
     extended structure): ``Tm @ A @ Ti`` of :func:`~qcar_jax.closed_loop`.
     """
     from .baselines import BASELINES
+    from .controllers.chapter import _Chapter
 
+    if isinstance(poles, _Chapter) and type(poles.poles) is Poles:  # the same design as an object
+        poles, scheme, m = poles.poles, poles.scheme, poles.m
     if scheme not in BASELINES and type(poles) is Poles:
         return _chapter_error_matrix(car, nominal, poles, scheme, m)
     cl = closed_loop(car, nominal, poles, scheme, m)

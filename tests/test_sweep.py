@@ -112,8 +112,14 @@ def test_flat_mass_true_gives_the_controller_the_plant_mass(tmp_path):
     table = S.scenario_table(cfg)
     car = q.QuarterCar.paper()
     plant = car.replace(ms=float(table["car.ms"][1]))
-    a = float(q.stability.closed_loop_abscissa(plant, plant, q.Poles(4.0, 0.7, 80.0, 3.0, 80.0), "model"))
-    assert res["paper road|slow/model|alpha"][1] == pytest.approx(a, rel=1e-9)
+    slow = q.Poles(4.0, 0.7, 80.0, 3.0, 80.0)
+    a = float(q.stability.closed_loop_abscissa(plant, plant, slow, "model"))
+    other = float(q.stability.closed_loop_abscissa(plant, car, slow, "model"))  # the nominal car's mass instead
+    # With the mass matched the abscissa is the controller's fourfold root -wc zc = -2.8, which
+    # rounding fixes only to ~eps^(1/4) (1e-6 here; a batched and a single eigenvalue call differ
+    # by 2e-7): compared at 1e-5, far inside the gap to the mismatched-mass loop.
+    assert abs(a + 4.0 * 0.7) < 1e-5 * 2.8 and abs(other - a) > 1e-2
+    assert res["paper road|slow/model|alpha"][1] == pytest.approx(a, rel=1e-5)
 
 
 def test_diverging_scenarios_are_counted_not_crashing(tmp_path):
