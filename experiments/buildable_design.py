@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 import tomllib
@@ -160,16 +159,31 @@ def bounds_step(c: dict, cache: Cache) -> dict:
             t0 = time.perf_counter()
             try:
                 b = hb.sensor_bound(
-                    NOMINAL, sens, band=bd, w_road=w, tyre_ratio=1.0, travel_rms_max=B["travel_rms_max"],
-                    r_force=rf, Ts=c["spec"]["Ts"], actuator_hz=c["spec"]["actuator_hz"], iters=B["iters"],
+                    NOMINAL,
+                    sens,
+                    band=bd,
+                    w_road=w,
+                    tyre_ratio=1.0,
+                    travel_rms_max=B["travel_rms_max"],
+                    r_force=rf,
+                    Ts=c["spec"]["Ts"],
+                    actuator_hz=c["spec"]["actuator_hz"],
+                    iters=B["iters"],
                 )
             except ValueError as e:  # a weight with no feasible point
                 done[key] = {"sensors": sname, "r_force": rf, "error": str(e)}
                 cache.put("bounds", done)
                 continue
             ctrl = hb.sensor_controller(
-                NOMINAL, sens, b["q_tyre"], rf, band=bd, Ts=c["spec"]["Ts"], actuator_hz=c["spec"]["actuator_hz"],
-                w_road=w, q_travel=b["q_travel"],
+                NOMINAL,
+                sens,
+                b["q_tyre"],
+                rf,
+                band=bd,
+                Ts=c["spec"]["Ts"],
+                actuator_hz=c["spec"]["actuator_hz"],
+                w_road=w,
+                q_travel=b["q_travel"],
             )
             row = {"sensors": sname, "r_force": rf, "bound": b}
             for delay in (False, True):
@@ -227,18 +241,26 @@ def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
     zr = np.repeat(zr1, len(masses), axis=0)
     keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 101), len(masses))
     if "passive" not in done:
-        done["passive"] = {k: v.tolist() for k, v in rollout_costs(c, None, None, "zoh", False, masses, zr, keys, 1.0, passive=True).items()}
+        done["passive"] = {
+            k: v.tolist()
+            for k, v in rollout_costs(c, None, None, "zoh", False, masses, zr, keys, 1.0, passive=True).items()
+        }
         cache.put("select", done)
     pas = done["passive"]
     done.setdefault("design_masses", [float(m) for m in masses])
     done.setdefault("design_road", dr)
+
     def scales(s_):
         ns_ = L["noise_scale"]
         return ns_[s_] if isinstance(ns_, dict) else ns_
 
     grid_ = [
         (s_, rf, ns, qs, d)
-        for s_ in c["sensors"] for d in (False, True) for rf in L["r_force"] for ns in scales(s_) for qs in L["q_tyre_scale"]
+        for s_ in c["sensors"]
+        for d in (False, True)
+        for rf in L["r_force"]
+        for ns in scales(s_)
+        for qs in L["q_tyre_scale"]
     ]
 
     for sname, rf, ns, qs, delay in tqdm(grid_, desc="LQG candidates", disable=None):
@@ -249,7 +271,14 @@ def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
         if ctrl is None:
             continue
         r = radii(c, ctrl, "zoh", delay)
-        row = {"sensors": sname, "delay": delay, "r_force": rf, "noise_scale": ns, "q_tyre_scale": qs, "max_radius": float(r.max())}
+        row = {
+            "sensors": sname,
+            "delay": delay,
+            "r_force": rf,
+            "noise_scale": ns,
+            "q_tyre_scale": qs,
+            "max_radius": float(r.max()),
+        }
         if r.max() < 1.0:
             res = rollout_costs(c, ctrl, sname, "zoh", delay, masses, zr, keys, 1.0)
             row["stable"] = bool(np.all(res["stable"]))
@@ -315,8 +344,12 @@ def designs(c: dict, bounds: dict, select: dict) -> dict[str, dict]:
             )
     s1 = "S1" if "S1" in c["sensors"] else None
     paper = q.Poles.paper()
-    out["chapter (7)+(14)"] = dict(ctrl=from_scheme("model", paper), sensors=s1, method="zoh", note="the chapter's poles")
-    out["chapter (20)+(23)"] = dict(ctrl=from_scheme("lumped", paper), sensors=s1, method="zoh", note="the chapter's poles")
+    out["chapter (7)+(14)"] = dict(
+        ctrl=from_scheme("model", paper), sensors=s1, method="zoh", note="the chapter's poles"
+    )
+    out["chapter (20)+(23)"] = dict(
+        ctrl=from_scheme("lumped", paper), sensors=s1, method="zoh", note="the chapter's poles"
+    )
     tuned = json.loads((REPO / "configs" / "tuned_poles.json").read_text())
     for key, label in (("model_robust", "tuned robust (7)+(14)"), ("lumped_robust", "tuned robust (20)+(23)")):
         if key in tuned:
@@ -324,10 +357,23 @@ def designs(c: dict, bounds: dict, select: dict) -> dict[str, dict]:
             p = q.Poles(**{k: poles[k] for k in ("wc", "zc", "wo", "zo", "po")})
             out[label] = dict(ctrl=from_scheme(scheme, p), sensors=s1, method="zoh", note="configs/tuned_poles.json")
     ext = Extended(
-        wc=[9.0, 40.0], zc=[0.8, 1.5], wo=[300.0, 350.0, 400.0, 450.0], zo=[1.5, 1.7, 1.9, 2.1], po=40.0,
-        kappa=0.108, lowpass=True, w_xi=31.0, reference=True, lam_s=1.44, w_lo=1.76, lam_u=0.979, w_hi=500.0,
+        wc=[9.0, 40.0],
+        zc=[0.8, 1.5],
+        wo=[300.0, 350.0, 400.0, 450.0],
+        zo=[1.5, 1.7, 1.9, 2.1],
+        po=40.0,
+        kappa=0.108,
+        lowpass=True,
+        w_xi=31.0,
+        reference=True,
+        lam_s=1.44,
+        w_lo=1.76,
+        lam_u=0.979,
+        w_hi=500.0,
     )  # configs/compare.toml's extended starting point
-    out["Extended (compare.toml)"] = dict(ctrl=ChapterExtended(ext, "model"), sensors=s1, method="zoh", note="noise-free tuned start")
+    out["Extended (compare.toml)"] = dict(
+        ctrl=ChapterExtended(ext, "model"), sensors=s1, method="zoh", note="noise-free tuned start"
+    )
     L = c["bound"]
     rms = dict(c["sensors"].get("S1", {"zs": 1e-4, "zu": 1e-4}))
     noise = q.KalmanNoise(
@@ -344,7 +390,9 @@ def designs(c: dict, bounds: dict, select: dict) -> dict[str, dict]:
 
 
 def _iso_batch(keys, road_class: str, speed: float, T: float) -> np.ndarray:
-    return np.stack([np.asarray(roads.iso8608(k, road_class, speed, T + 1e-3).zr)[: int(round(T / 1e-3)) + 1] for k in keys])
+    return np.stack(
+        [np.asarray(roads.iso8608(k, road_class, speed, T + 1e-3).zr)[: int(round(T / 1e-3)) + 1] for k in keys]
+    )
 
 
 def _one_costs(ctrl, dig, ms, z, key, *, n_save, k, n_sub, h, t_start, passive):
@@ -353,7 +401,9 @@ def _one_costs(ctrl, dig, ms, z, key, *, n_save, k, n_sub, h, t_start, passive):
     if passive:
         from qcar_jax.simulate import _simulate
 
-        tr = _simulate(car, NOMINAL, q.Poles.paper(), road, scheme="passive", n_save=z.shape[0] - 1, n_sub=1, h=1e-3, m=4)
+        tr = _simulate(
+            car, NOMINAL, q.Poles.paper(), road, scheme="passive", n_save=z.shape[0] - 1, n_sub=1, h=1e-3, m=4
+        )
         out = costs.all_costs(tr, car, t_start)
         out["saturated"] = jnp.zeros(())
     else:
@@ -381,8 +431,17 @@ def rollout_costs(c: dict, ctrl, sensors, method, delay, masses, zr, keys, t_sta
     if isinstance(ctrl, StateSpace | DiscreteStateSpace):
         ctrl = ctrl.replace(label="")
     r = _batch_costs(
-        ctrl, dig, jnp.asarray(masses), jnp.asarray(zr), keys,
-        n_save=n_save, k=k, n_sub=n_sub, h=h, t_start=float(t_start), passive=passive,
+        ctrl,
+        dig,
+        jnp.asarray(masses),
+        jnp.asarray(zr),
+        keys,
+        n_save=n_save,
+        k=k,
+        n_sub=n_sub,
+        h=h,
+        t_start=float(t_start),
+        passive=passive,
     )
     return {k2: np.asarray(v) for k2, v in r.items()}
 
@@ -421,7 +480,10 @@ def stress_step(c, cache, des):
             if key in done:
                 continue
             r = rollout_costs(c, d["ctrl"], d["sensors"], d["method"], delay, masses, zrb, keys, 1.0)
-            done[key] = {f"{m:g}": {"stable": bool(r["stable"][i]), "saturated": float(r["saturated"][i])} for i, m in enumerate(masses)}
+            done[key] = {
+                f"{m:g}": {"stable": bool(r["stable"][i]), "saturated": float(r["saturated"][i])}
+                for i, m in enumerate(masses)
+            }
             cache.put("stress", done)
     return done
 
@@ -442,7 +504,9 @@ def heldout_step(c, cache, des):
     keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 4), len(cases))
     labels = [f"{cl}|{sp:g}|{ms:g}" for cl, sp, ms in cases]
     if "passive" not in done:
-        done["passive"] = _pack(rollout_costs(c, None, None, "zoh", False, masses, zr, keys, ev["t_start"], passive=True), labels)
+        done["passive"] = _pack(
+            rollout_costs(c, None, None, "zoh", False, masses, zr, keys, ev["t_start"], passive=True), labels
+        )
         cache.put("heldout", done)
     for name, d in tqdm(des.items(), desc="held-out roads", disable=None):
         for delay in d.get("delays", (False, True)):
@@ -456,7 +520,9 @@ def heldout_step(c, cache, des):
 
 
 def _pack(r: dict, labels: list[str]) -> dict:
-    return {lab: {k: (bool(v[i]) if k == "stable" else float(v[i])) for k, v in r.items()} for i, lab in enumerate(labels)}
+    return {
+        lab: {k: (bool(v[i]) if k == "stable" else float(v[i])) for k, v in r.items()} for i, lab in enumerate(labels)
+    }
 
 
 def montecarlo_step(c, cache, des, n: int):
@@ -469,7 +535,7 @@ def montecarlo_step(c, cache, des, n: int):
     chunk = int(mc["chunk"])
     names = ["passive"] + [nm for nm in des if nm.startswith("LQG")]
     for name in names:
-        for delay in ((False,) if name == "passive" else des[name].get("delays", (False, True))):
+        for delay in (False,) if name == "passive" else des[name].get("delays", (False, True)):
             key = "passive|False" if name == "passive" else dkey(name, des[name], delay)
             # masses and roads of sample i do not depend on n (a prefix of one seeded stream), so a
             # run with a larger n reuses the chunks already done
@@ -486,7 +552,11 @@ def montecarlo_step(c, cache, des, n: int):
                 else:
                     d = des[name]
                     r = rollout_costs(c, d["ctrl"], d["sensors"], d["method"], delay, masses[idx], zr, keys, 1.0)
-                rec["chunks"][str(i0)] = {k2: np.asarray(v).tolist() for k2, v in r.items() if k2 in ("wk_rms_acc", "rms_tyre", "stable", "saturated", "peak_travel")}
+                rec["chunks"][str(i0)] = {
+                    k2: np.asarray(v).tolist()
+                    for k2, v in r.items()
+                    if k2 in ("wk_rms_acc", "rms_tyre", "stable", "saturated", "peak_travel")
+                }
                 done[key] = rec
                 cache.put("montecarlo", done)
     return done, masses
@@ -497,10 +567,14 @@ def montecarlo_step(c, cache, des, n: int):
 
 def _mc_arrays(rec: dict, n: int) -> dict[str, np.ndarray]:
     keys = sorted((k for k in rec["chunks"] if int(k) < n), key=int)
-    return {k: np.concatenate([np.asarray(rec["chunks"][i][k], dtype=float) for i in keys]) for k in rec["chunks"][keys[0]]}
+    return {
+        k: np.concatenate([np.asarray(rec["chunks"][i][k], dtype=float) for i in keys]) for k in rec["chunks"][keys[0]]
+    }
 
 
-def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_json: Path, n_mc: int, ranges=None) -> None:
+def report(
+    c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_json: Path, n_mc: int, ranges=None
+) -> None:
     ev = c["evaluation"]
     B = c["bound"]
     L = [
@@ -509,7 +583,8 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
         "Produced by `python experiments/buildable_design.py` from `configs/buildable.toml` (provenance at the end).",
         f"Spec: controller sampled every {c['spec']['Ts'] * 1e3:g} ms, first-order {c['spec']['actuator_hz']:g} Hz actuator,",
         f"{c['spec']['umax'] / 1e3:g} kN saturation, {c['spec']['quant_step'] * 1e6:g} um ADC step on position channels;",
-        "sensor sets " + "; ".join(f"{n}: " + ", ".join(f"{s} {r:g}" for s, r in ch.items()) for n, ch in c["sensors"].items())
+        "sensor sets "
+        + "; ".join(f"{n}: " + ", ".join(f"{s} {r:g}" for s, r in ch.items()) for n, ch in c["sensors"].items())
         + " (RMS white noise, m or m/s^2). One controller per design for the 216.75-kg car; the plant's body",
         f"mass {c['spec']['mass_range'][0]:g}-{c['spec']['mass_range'][1]:g} kg, unknown to the controller (no load estimate is used).",
         "",
@@ -550,26 +625,36 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
     chosen = {(sn, d): chosen_lqg(c, select, sn, d) for sn in c["sensors"] for d in (False, True)}
     for key, row in sorted((k, r) for k, r in select.items() if k not in SELECT_META):
         mark = "**yes**" if chosen.get((row["sensors"], row["delay"])) is row else ""
-        perf = (f"{row['wk']:.3f} | {row['tyre']:.3f} | {row['travel']:.3f}" if "wk" in row else "- | - | -")
+        perf = f"{row['wk']:.3f} | {row['tyre']:.3f} | {row['travel']:.3f}" if "wk" in row else "- | - | -"
         L.append(
             f"| {row['sensors']} | {'yes' if row['delay'] else 'no'} | {row['r_force']:g} | {row['noise_scale']:g} | "
             f"{row['q_tyre_scale']:g} | {row['max_radius']:.8f} | {perf} | {mark} |"
         )
     if ranges:
-        L += ["", "What the unknown mass costs: the sampled LQG that trusts its sensors as they are (noise_scale 1)",
-              f"is stable only over this contiguous range around {NOMINAL.ms:g} kg:", "",
-              "| sensors | r_force | stable range [kg] |", "|---|---|---|"]
+        L += [
+            "",
+            "What the unknown mass costs: the sampled LQG that trusts its sensors as they are (noise_scale 1)",
+            f"is stable only over this contiguous range around {NOMINAL.ms:g} kg:",
+            "",
+            "| sensors | r_force | stable range [kg] |",
+            "|---|---|---|",
+        ]
         for key, r in sorted(ranges.items()):
             sn, rf = key.split("|")
             rng_ = f"{r['range'][0]:g}-{r['range'][1]:g}" if r["stable_at_nominal"] else "unstable at the nominal mass"
             L.append(f"| {sn} | {rf} | {rng_} |")
-    L += ["", "## (a) Stability over the mass range", "",
-          f"Largest spectral radius of the linearised sampled loop over {c['spec']['mass_range'][0]:g}-{c['spec']['mass_range'][1]:g} kg (step {c['spec']['mass_step']:g} kg),",
-          f"and {c['stress']['T']:g}-s rollouts on ISO {c['stress']['road_class']} at {c['stress']['speed']:g} m/s at {' and '.join(f'{m:g}' for m in c['stress']['masses'])} kg with the fraction of samples whose",
-          "command is clipped at the saturation (a bounded rollout with the command pinned at the limit is a",
-          "limit cycle, not a working loop).", "",
-          "| design | sensors | delay | max radius | stable over the range | ISO D rollouts at the two masses (fraction of commands clipped) |",
-          "|---|---|---|---|---|---|"]
+    L += [
+        "",
+        "## (a) Stability over the mass range",
+        "",
+        f"Largest spectral radius of the linearised sampled loop over {c['spec']['mass_range'][0]:g}-{c['spec']['mass_range'][1]:g} kg (step {c['spec']['mass_step']:g} kg),",
+        f"and {c['stress']['T']:g}-s rollouts on ISO {c['stress']['road_class']} at {c['stress']['speed']:g} m/s at {' and '.join(f'{m:g}' for m in c['stress']['masses'])} kg with the fraction of samples whose",
+        "command is clipped at the saturation (a bounded rollout with the command pinned at the limit is a",
+        "limit cycle, not a working loop).",
+        "",
+        "| design | sensors | delay | max radius | stable over the range | ISO D rollouts at the two masses (fraction of commands clipped) |",
+        "|---|---|---|---|---|---|",
+    ]
 
     def sfmt(st):
         def one(v):
@@ -588,14 +673,22 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
                 f"| {name} | {d['sensors'] or '-'} | {'yes' if delay else 'no'} | {a_['max_radius']:.8f} | "
                 f"{'yes' if a_['stable_all'] else _rng(a_)} | {sfmt(stress.get(dkey(name, d, delay), {}))} |"
             )
-    L += ["", "## (b) Held-out roads", "",
-          f"Fresh ISO 8608 {', '.join(ev['classes'])} at {', '.join(f'{s:g}' for s in ev['speeds'])} m/s ({ev['T']:g} s, costs from {ev['t_start']:g} s),",
-          "ratios to the passive car on the same road and mass. Worst case over the nine roads per mass;",
-          f"targets: tyre <= 1.0, peak travel <= {ev['peak_travel_max']:g} m, Wk <= 0.92 (S1) / 0.86 (S2).", "",
-          f"A rollout whose command is clipped more than {SAT_LIMIT:.0%} of the time is marked (clipped: that fraction): bounded by",
-          "the saturation, not a working loop. Last column: diverged / clipped rollouts of the 36.", "",
-          "| design | delay | " + " | ".join(f"{m:g} kg Wk / tyre / travel" for m in ev["masses"]) + " | diverged / clipped |",
-          "|---|---|" + "---|" * len(ev["masses"]) + "---|"]
+    L += [
+        "",
+        "## (b) Held-out roads",
+        "",
+        f"Fresh ISO 8608 {', '.join(ev['classes'])} at {', '.join(f'{s:g}' for s in ev['speeds'])} m/s ({ev['T']:g} s, costs from {ev['t_start']:g} s),",
+        "ratios to the passive car on the same road and mass. Worst case over the nine roads per mass;",
+        f"targets: tyre <= 1.0, peak travel <= {ev['peak_travel_max']:g} m, Wk <= 0.92 (S1) / 0.86 (S2).",
+        "",
+        f"A rollout whose command is clipped more than {SAT_LIMIT:.0%} of the time is marked (clipped: that fraction): bounded by",
+        "the saturation, not a working loop. Last column: diverged / clipped rollouts of the 36.",
+        "",
+        "| design | delay | "
+        + " | ".join(f"{m:g} kg Wk / tyre / travel" for m in ev["masses"])
+        + " | diverged / clipped |",
+        "|---|---|" + "---|" * len(ev["masses"]) + "---|",
+    ]
     pas = held["passive"]
     summary = {}
     for name, d in des.items():
@@ -616,13 +709,21 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
                 pinned += sum(h[lab]["saturated"] > SAT_LIMIT for lab in good)
                 cells.append(f"{wk:.3f} / {ty:.3f} / {tr:.3f}" + (f" (clipped {sat:.2f})" if sat > SAT_LIMIT else ""))
                 summary.setdefault(f"{name}|{delay}", {})[f"{m:g}"] = {
-                    "wk": wk, "tyre": ty, "travel": tr, "clipped": sat, "diverged": len(labs) - len(good)
+                    "wk": wk,
+                    "tyre": ty,
+                    "travel": tr,
+                    "clipped": sat,
+                    "diverged": len(labs) - len(good),
                 }
             L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {div} / {pinned} |")
     L += ["", "## (c) Monte Carlo of the body mass", ""]
     if mc:
-        L += [f"ms ~ U({c['spec']['mass_range'][0]:g}, {c['spec']['mass_range'][1]:g}) kg, ISO {c['montecarlo']['road_class']} at {c['montecarlo']['speed']:g} m/s, {c['montecarlo']['T']:g} s, each sample its own road and noise.", "",
-              "| design | delay | n | diverged | Wk p50 / p95 | tyre p50 / p95 | saturated (mean) |", "|---|---|---|---|---|---|---|"]
+        L += [
+            f"ms ~ U({c['spec']['mass_range'][0]:g}, {c['spec']['mass_range'][1]:g}) kg, ISO {c['montecarlo']['road_class']} at {c['montecarlo']['speed']:g} m/s, {c['montecarlo']['T']:g} s, each sample its own road and noise.",
+            "",
+            "| design | delay | n | diverged | Wk p50 / p95 | tyre p50 / p95 | saturated (mean) |",
+            "|---|---|---|---|---|---|---|",
+        ]
         p = _mc_arrays(mc["passive|False"], n_mc) if "passive|False" in mc else None
         for name, d in des.items():
             for delay in d.get("delays", (False, True)):
@@ -639,7 +740,15 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
                     f"{np.quantile(wk, 0.95):.3f} | {np.median(ty):.3f} / {np.quantile(ty, 0.95):.3f} | "
                     f"{np.mean(a['saturated']):.4f} |"
                 )
-    L += ["", "## Provenance", "", "```json", json.dumps(provenance(c, c["spec"]["seed"]), indent=1, default=str), "```", ""]
+    L += [
+        "",
+        "## Provenance",
+        "",
+        "```json",
+        json.dumps(provenance(c, c["spec"]["seed"]), indent=1, default=str),
+        "```",
+        "",
+    ]
     at = L.index("## The bound, and what ignoring the sampling costs")
     L[at:at] = _brief(c, des, bounds, stab, summary, mc, n_mc, ranges)[1:] + [""]
     write_text(out_md, "\n".join(L))
@@ -650,8 +759,15 @@ def report(c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_jso
             if nm not in des:
                 continue
             d = des[nm]
-            dig = {"Ts": c["spec"]["Ts"], "method": d["method"], "delay": delay, "actuator_hz": c["spec"]["actuator_hz"],
-                   "umax": c["spec"]["umax"], "quant_step": c["spec"]["quant_step"], "seed": c["spec"]["seed"]}
+            dig = {
+                "Ts": c["spec"]["Ts"],
+                "method": d["method"],
+                "delay": delay,
+                "actuator_hz": c["spec"]["actuator_hz"],
+                "umax": c["spec"]["umax"],
+                "quant_step": c["spec"]["quant_step"],
+                "seed": c["spec"]["seed"],
+            }
             for sig, rms in c["sensors"][sname].items():
                 dig[SENSOR_NOISE[sig]] = float(rms)
             best[sname + ("_delay" if delay else "")] = {
@@ -668,10 +784,14 @@ TARGET_WK = {"S1": 0.92, "S2": 0.86}
 
 def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None) -> list[str]:
     """The results in brief: per LQG design, the targets of issue 17 met or not, with the numbers."""
-    L = ["", "## In brief", "",
-         "| design | stable 150-400 kg (radius) | held-out worst Wk / tyre / peak travel, 180-320 kg | target Wk | "
-         "Monte Carlo diverged | bound (continuous, r_force 1e-4 / chosen) |",
-         "|---|---|---|---|---|---|"]
+    L = [
+        "",
+        "## In brief",
+        "",
+        "| design | stable 150-400 kg (radius) | held-out worst Wk / tyre / peak travel, 180-320 kg | target Wk | "
+        "Monte Carlo diverged | bound (continuous, r_force 1e-4 / chosen) |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, d in des.items():
         if not name.startswith("LQG"):
             continue
@@ -688,7 +808,11 @@ def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None) -> list[str]:
             wk, perf = None, "-"
         sname = d["sensors"]
         tgt = TARGET_WK.get(sname)
-        met = "" if wk is None or tgt is None else (" (met)" if wk <= tgt and ty <= 1.0 and tr <= 0.12 else " (**not met**)")
+        met = (
+            ""
+            if wk is None or tgt is None
+            else (" (met)" if wk <= tgt and ty <= 1.0 and tr <= 0.12 else " (**not met**)")
+        )
         rec = mc.get(dkey(name, d, delay)) if mc else None
         mcs = "-"
         if rec:

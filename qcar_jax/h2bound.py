@@ -342,6 +342,19 @@ def _scaled(p: dict, w_road: float) -> tuple[np.ndarray, np.ndarray]:
     return s, P
 
 
+def _design_model(car: QuarterCar, band, actuator_hz, w_road):
+    """``(plant, w_road, s, A, B, E, rows)``: :func:`sensor_plant` in the scaled state x = s x~
+    (each state's passive RMS), shared by the continuous and the sampled designs."""
+    p = sensor_plant(car, band, actuator_hz)
+    w = iso_road_intensity() if w_road is None else float(w_road)
+    check_range("w_road", w, low=0.0)
+    s, _ = _scaled(p, w)
+    Si = 1.0 / s
+    A = (Si[:, None] * p["A"]) * s[None, :]  # S^-1 A S
+    rows = {k: (c * s, d) for k, (c, d) in p["rows"].items()}
+    return p, w, s, A, Si * p["B"], Si * p["E"], rows
+
+
 def sensor_design(
     car: QuarterCar,
     sensors: Any,
@@ -371,15 +384,7 @@ def sensor_design(
     check_range("q_tyre", q_tyre, low=0.0)
     check_range("r_force", r_force, low=0.0)
     check_range("q_travel", q_travel, low=0.0, low_inclusive=True)
-    p = sensor_plant(car, band, actuator_hz)
-    w = iso_road_intensity() if w_road is None else float(w_road)
-    check_range("w_road", w, low=0.0)
-    s, _ = _scaled(p, w)
-    Si = 1.0 / s
-    A = (Si[:, None] * p["A"]) * s[None, :]  # S^-1 A S
-    B = Si * p["B"]
-    E = Si * p["E"]
-    rows = {k: (c * s, d) for k, (c, d) in p["rows"].items()}
+    p, w, s, A, B, E, rows = _design_model(car, band, actuator_hz, w_road)
     n = A.shape[0]
     (ca, da), (ct, _), (cr, _) = rows["aw"], rows["tyre"], rows["travel"]
     cr = cr / TRAVEL_REF
@@ -636,15 +641,7 @@ def sampled_controller(
     check_range("r_force", r_force, low=0.0)
     check_range("q_travel", q_travel, low=0.0, low_inclusive=True)
     check_range("quant_step", quant_step, low=0.0, low_inclusive=True, unit="m")
-    p = sensor_plant(car, band, actuator_hz)
-    w = iso_road_intensity() if w_road is None else float(w_road)
-    check_range("w_road", w, low=0.0)
-    s, _ = _scaled(p, w)
-    Si = 1.0 / s
-    A = (Si[:, None] * p["A"]) * s[None, :]
-    B = Si * p["B"]
-    E = Si * p["E"]
-    rows = {k: (c * s, d) for k, (c, d) in p["rows"].items()}
+    p, w, s, A, B, E, rows = _design_model(car, band, actuator_hz, w_road)
     n = A.shape[0]
     (ca, da), (ct, _), (cr, _) = rows["aw"], rows["tyre"], rows["travel"]
     cr = cr / TRAVEL_REF
@@ -678,7 +675,6 @@ def sampled_controller(
         Cc = -K @ IMC
         Dc = -K @ Mk
         T_w = s  # w = x_hat (scaled) -> physical
-        Sx = np.zeros((n, 4))
     else:
         # augmented x_a = [x; c] (c: the command applied now), u_k = the next one
         na = n + 1
@@ -703,13 +699,12 @@ def sampled_controller(
         By[:n] = Phi @ Mk
         By[n] = Dc
         T_w = np.r_[s, 1.0]
-        Sx = np.zeros((na, 4))
     # to physical units: w_phys = T_w * w; the measurements are already physical
     Ad = (T_w[:, None] * Ad) / T_w[None, :]
     Bu = T_w * Bu
     By = T_w[:, None] * By
     Cc = Cc / T_w
-    S = Sx
+    S = np.zeros((T_w.size, 4))  # x_hat's first rows estimate [zs - zu, zs', zu - zr, zu']
     S[0, 0], S[0, 2], S[1, 1], S[2, 2], S[3, 3] = 1.0, -1.0, 1.0, 1.0, 1.0
     return DiscreteStateSpace(
         Ad=Ad,

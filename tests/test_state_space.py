@@ -10,6 +10,7 @@ import jax
 import numpy as np
 import pytest
 import scipy.linalg as sla
+from scipy.integrate import trapezoid
 
 import qcar_jax as qj
 from qcar_jax import roads
@@ -45,7 +46,9 @@ def test_a_copy_of_the_lqg_realisation_drives_the_car_like_the_lqg_family():
     cont_b = qj.simulate(CAR, ss, ROAD, T=T)
     assert bool(cont_b.stable[()]) and float(np.max(np.abs(cont_b.u))) > 10.0
     _close(cont_b, cont_a, 1e-9)
-    dig = Digital(Ts=1e-3, noise_rms_zs=1e-4, noise_rms_zu=1e-4, actuator_hz=20.0, umax=3000.0, key=jax.random.PRNGKey(1))
+    dig = Digital(
+        Ts=1e-3, noise_rms_zs=1e-4, noise_rms_zu=1e-4, actuator_hz=20.0, umax=3000.0, key=jax.random.PRNGKey(1)
+    )
     _close(qj.simulate(CAR, ss, ROAD, T=T, digital=dig), qj.simulate(CAR, fam, ROAD, T=T, digital=dig), 1e-9)
 
 
@@ -166,7 +169,9 @@ def test_sampled_radius_matches_an_independent_scipy_discretisation(measures):
     A = np.array([[-30.0, 40.0], [-40.0, -30.0]])
     scale = {"zs_ddot": 50.0, "travel": 1e4, "zs": 1e4, "zu": 1e4}
     By = rng.normal(size=(2, p)) * np.array([scale[m] for m in measures])[None, :] * 0.1
-    ss = StateSpace(A=A, Bu=[1e-3, -2e-3], By=By, C=[0.3, -0.2], D=[-0.5 * scale[m] for m in measures], measures=measures)
+    ss = StateSpace(
+        A=A, Bu=[1e-3, -2e-3], By=By, C=[0.3, -0.2], D=[-0.5 * scale[m] for m in measures], measures=measures
+    )
     for ms in (150.0, 216.75, 400.0):
         car = CAR.replace(ms=ms)
         dig = Digital(Ts=2e-3, actuator_hz=20.0)
@@ -187,15 +192,23 @@ def _zoh_copy(ss, Ts):
     d = np.asarray(dc.d)
     Ad = d[:, None] * np.asarray(dc.Ad) / d[None, :]
     return DiscreteStateSpace(
-        Ad=Ad, Bu=d * np.asarray(dc.Bu), By=d[:, None] * np.asarray(dc.By), C=np.asarray(dc.F) / d,
-        D=np.asarray(dc.Dd), S=ss.S, Ts=Ts, measures=ss.measures,
+        Ad=Ad,
+        Bu=d * np.asarray(dc.Bu),
+        By=d[:, None] * np.asarray(dc.By),
+        C=np.asarray(dc.F) / d,
+        D=np.asarray(dc.Dd),
+        S=ss.S,
+        Ts=Ts,
+        measures=ss.measures,
     )
 
 
 def test_a_discrete_copy_of_a_zoh_controller_drives_the_car_identically():
     ss = _copy(LQGFamily(_lqg()))
     dss = _zoh_copy(ss, 1e-3)
-    dig = Digital(Ts=1e-3, noise_rms_zs=1e-4, noise_rms_zu=1e-4, actuator_hz=20.0, umax=3000.0, key=jax.random.PRNGKey(2))
+    dig = Digital(
+        Ts=1e-3, noise_rms_zs=1e-4, noise_rms_zu=1e-4, actuator_hz=20.0, umax=3000.0, key=jax.random.PRNGKey(2)
+    )
     a = qj.simulate(CAR, dss, ROAD, T=T, digital=dig)
     b = qj.simulate(CAR, ss, ROAD, T=T, digital=dig)
     assert bool(a.stable[()])
@@ -246,13 +259,13 @@ def test_van_loan_cost_and_noise_match_quadrature():
     F[:n, :n], F[:n, n:] = A, B
     ts = np.linspace(0, Ts, 2001)
     vals = np.array([sla.expm(F * t).T @ Wc @ sla.expm(F * t) for t in ts])
-    ref = np.trapezoid(vals, ts, axis=0) if hasattr(np, "trapezoid") else np.trapz(vals, ts, axis=0)
+    ref = trapezoid(vals, ts, axis=0)
     np.testing.assert_allclose(M, ref, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(Phi, sla.expm(A * Ts), rtol=1e-12, atol=1e-14)
     En = rng.normal(size=(n, 1))
     Qn = _van_loan_noise(A, En @ En.T, Ts)
     valsn = np.array([sla.expm(A * t) @ En @ En.T @ sla.expm(A * t).T for t in ts])
-    refn = np.trapezoid(valsn, ts, axis=0) if hasattr(np, "trapezoid") else np.trapz(valsn, ts, axis=0)
+    refn = trapezoid(valsn, ts, axis=0)
     np.testing.assert_allclose(Qn, refn, rtol=1e-6, atol=1e-12)
 
 

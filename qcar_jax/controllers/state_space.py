@@ -18,9 +18,8 @@ controller of a sensor set, Kalman filter included) or imported from python-cont
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
-
 import dataclasses
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -68,7 +67,9 @@ class StateSpace(AbstractController):
     def __post_init__(self) -> None:
         meas = self.measures
         if isinstance(meas, str) or not isinstance(meas, tuple | list) or not meas:
-            raise ValueError(f"StateSpace.measures = {meas!r}; allowed: a non-empty tuple of {', '.join(SAMPLED_SIGNALS)}")
+            raise ValueError(
+                f"StateSpace.measures = {meas!r}; allowed: a non-empty tuple of {', '.join(SAMPLED_SIGNALS)}"
+            )
         for name in meas:
             if name not in SAMPLED_SIGNALS:
                 raise ValueError(f"StateSpace.measures: {name!r}; allowed: one of {', '.join(SAMPLED_SIGNALS)}")
@@ -156,10 +157,19 @@ class DiscreteStateSpace(AbstractController):
         object.__setattr__(self, "Ts", float(self.Ts))
         try:
             proxy = StateSpace(
-                A=self.Ad, Bu=self.Bu, By=self.By, C=self.C, D=self.D, S=self.S, measures=self.measures, label=self.label
+                A=self.Ad,
+                Bu=self.Bu,
+                By=self.By,
+                C=self.C,
+                D=self.D,
+                S=self.S,
+                measures=self.measures,
+                label=self.label,
             )
         except ValueError as e:
-            raise ValueError(str(e).replace("StateSpace.A", "StateSpace.Ad").replace("StateSpace.", "DiscreteStateSpace.")) from None
+            raise ValueError(
+                str(e).replace("StateSpace.A", "StateSpace.Ad").replace("StateSpace.", "DiscreteStateSpace.")
+            ) from None
         for name, src in (("Ad", "A"), ("Bu", "Bu"), ("By", "By"), ("C", "C"), ("D", "D"), ("S", "S")):
             object.__setattr__(self, name, getattr(proxy, src))
         object.__setattr__(self, "measures", proxy.measures)
@@ -181,7 +191,9 @@ class DiscreteStateSpace(AbstractController):
         from ..digital import DiscreteController
 
         if not isinstance(Ts, jax.core.Tracer) and abs(float(Ts) - self.Ts) > 1e-12 * self.Ts:
-            raise ValueError(f"Digital.Ts = {float(Ts):g} s: this DiscreteStateSpace was designed for Ts = {self.Ts:g} s")
+            raise ValueError(
+                f"Digital.Ts = {float(Ts):g} s: this DiscreteStateSpace was designed for Ts = {self.Ts:g} s"
+            )
         n, p = self.By.shape
         eye = jnp.eye(n)
         return DiscreteController(
@@ -211,8 +223,15 @@ class DiscreteStateSpace(AbstractController):
             raise ValueError(f"{where}: missing {', '.join(missing)}")
         try:
             return cls(
-                Ad=d["Ad"], Bu=d["Bu"], By=d["By"], C=d["C"], D=d["D"], S=d.get("S"), Ts=d["Ts"],
-                measures=tuple(d["measures"]), label=str(d.get("label", "")),
+                Ad=d["Ad"],
+                Bu=d["Bu"],
+                By=d["By"],
+                C=d["C"],
+                D=d["D"],
+                S=d.get("S"),
+                Ts=d["Ts"],
+                measures=tuple(d["measures"]),
+                label=str(d.get("label", "")),
             )
         except (TypeError, ValueError) as e:
             raise ValueError(f"{where}: {e}") from None
