@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 from .costs import COST_NAMES, CostLimits
-from .evaluate import batch_objective, passive_costs
+from .evaluate import batch_objective, limit_cycle_figures, passive_costs
 from .model import QuarterCar
 from .objective import Objective
 from .scenarios import Batch, ScenarioSpec, draw
@@ -90,6 +90,7 @@ def evaluate(
         row["max_peak_force"] = float(np.max(c["peak_force"][ok])) if ok.any() else math.nan
         row["max_peak_travel"] = float(np.max(c["peak_travel"][ok])) if ok.any() else math.nan
         row["alpha"] = float(np.max(np.asarray(out["alpha"])))
+        row.update(limit_cycle_figures(out))
         res[name] = row
     return res
 

@@ -301,7 +301,11 @@ def rms_power(traj: Trajectory, t_start: float = 0.0) -> jax.Array:
 
 
 def all_costs(traj: Trajectory, car: QuarterCar, t_start: float = 0.0) -> dict[str, jax.Array]:
-    """Every cost of :data:`COST_NAMES`, plus ``stable`` (1.0 / 0.0: the whole rollout good)."""
+    """Every cost of :data:`COST_NAMES`, plus ``stable`` (1.0 / 0.0: the whole rollout good) and
+    ``saturated`` (the fraction of the counted time the digital controller's command sat at its
+    force limit, ``Trajectory.saturated``; 0 in continuous time). A loop that is unstable but
+    held bounded by the saturation is ``stable`` with ``saturated`` near 1: judge it with the
+    linearised loop's stability too (:func:`qcar_jax.evaluate.limit_cycle_figures`)."""
     dt = traj.save_dt
     w = window(traj, t_start)
     aw = wk_filter(traj.zs_ddot, dt)
@@ -321,6 +325,7 @@ def all_costs(traj: Trajectory, car: QuarterCar, t_start: float = 0.0) -> dict[s
         "rms_force": _rms(traj.u, w),
         "peak_force": _peak(traj.u, w),
         "rms_power": _rms(traj.u * (traj.zs_dot - traj.zu_dot), w),
+        "saturated": _mean(traj.saturated, w) if traj.saturated is not None else jnp.zeros_like(w[..., 0]),
         "stable": traj.ok[..., -1].astype(jnp.float64),
     }
     return out
@@ -417,7 +422,8 @@ class CostReducer:
         zs, zs_d, zu, zu_d, zr, u, acc = p[0], p[1], p[2], p[3], p[4], p[6], p[7]
         static = (jnp.asarray(car.ms) + jnp.asarray(car.mu)) * GRAVITY
         r = (jnp.asarray(car.kt) * (zr - zu)) / static
-        return dict(acc=acc, r=r, travel=zs - zu, u=u, power=u * (zs_d - zu_d), ok=out["ok"])
+        sat = out.get("saturated", jnp.zeros_like(acc))
+        return dict(acc=acc, r=r, travel=zs - zu, u=u, power=u * (zs_d - zu_d), sat=sat, ok=out["ok"])
 
     def _windows(self) -> tuple[float, ...]:
         if self.limits is None or self.limits.t_start == self.t_start:
@@ -440,6 +446,7 @@ class CostReducer:
             ("travel", x["travel"] ** 2),
             ("u", x["u"] ** 2),
             ("power", x["power"] ** 2),
+            ("sat", x["sat"]),
         ):
             s[name] = s[name] + w * v
         pk = {k: jnp.maximum(state["peaks"][k], jnp.where(w > 0, jnp.abs(x[k]), 0.0)) for k in ("r", "travel", "u")}
@@ -463,7 +470,7 @@ class CostReducer:
             j=jnp.array(0, dtype=jnp.int32),
             x=jnp.zeros(C.shape[0]),
             a=a0,
-            sums={k: zero for k in ("n", "acc", "aw", "aw4", "r", "lift", "travel", "u", "power")},
+            sums={k: zero for k in ("n", "acc", "aw", "aw4", "r", "lift", "travel", "u", "power", "sat")},
             peaks={k: zero for k in ("r", "travel", "u")},
             ok=out0["ok"],
         )
@@ -502,6 +509,7 @@ class CostReducer:
             "rms_force": rms("u"),
             "peak_force": pk["u"],
             "rms_power": rms("power"),
+            "saturated": s["sat"] / n,
             "stable": state["ok"].astype(jnp.float64),
         }
         if self.limits is not None:

@@ -492,7 +492,9 @@ def rollout_digital(
         new = DigitalState(PlantState(P_new / dp, hist, good), wb_new, c_next)
         carry = jax.tree.map(lambda a, b: jnp.where(good, a, b), new, carry)
         diag = jnp.stack([pos[0], pos[1], y, u, c]) if diagnostics else None
-        return carry, (z_hat, diag)
+        # the command computed at the limit (a held, frozen sample of a diverged loop counts as 0)
+        sat = (good & (jnp.abs(u) >= umax)).astype(jnp.float64)
+        return carry, (z_hat, diag, sat)
 
     def substep(carry, i):
         return carry._replace(plant=plant_substep(sm, dp, nl, 2, carry.plant, nodes(i)[0])), None
@@ -508,18 +510,18 @@ def rollout_digital(
 
     signals = _digital_outputs(car, nominal, ctrl, A_p, bn_p, br_p, dp, a_nom, b_nom)
 
-    def outputs(carry, z_hat, zr3):
-        return signals(carry.plant.X, z_hat * dob.d, zr3) | {"ok": carry.plant.ok}
+    def outputs(carry, z_hat, zr3, sat):
+        return signals(carry.plant.X, z_hat * dob.d, zr3) | {"ok": carry.plant.ok, "saturated": sat}
 
     def save_step(carry, _):
         carry, j = carry  # j: save intervals done
         if k == 1:
-            carry, (z_hat, diag) = period(carry, j)
+            carry, (z_hat, diag, sat) = period(carry, j)
             diag = None if diag is None else diag[None]
         else:
-            carry, (z_hats, diag) = jax.lax.scan(period, carry, j * k + jnp.arange(k, dtype=jnp.int32))
-            z_hat = z_hats[-1]
-        out = outputs(carry, z_hat, zr_save(j + 1))
+            carry, (z_hats, diag, sats) = jax.lax.scan(period, carry, j * k + jnp.arange(k, dtype=jnp.int32))
+            z_hat, sat = z_hats[-1], jnp.mean(sats)
+        out = outputs(carry, z_hat, zr_save(j + 1), sat)
         if diagnostics:
             out["samples"] = diag
         return (carry, j + 1), out
@@ -529,8 +531,8 @@ def rollout_digital(
         PlantState(jnp.zeros(Np), jnp.zeros(len(ROAD_NODES)), jnp.array(True)), jnp.zeros(n), jnp.array(0.0)
     )
     zr3_0 = zr_save(0)
-    carry0, (z_hat0, diag0) = sample(carry0, noise[0], zr3_0[0])
-    first = outputs(carry0, z_hat0, zr3_0)
+    carry0, (z_hat0, diag0, sat0) = sample(carry0, noise[0], zr3_0[0])
+    first = outputs(carry0, z_hat0, zr3_0, sat0)
     if diagnostics:
         if reducer is not None:
             raise ValueError("rollout_digital: diagnostics need the stored samples (no reducer)")
@@ -554,6 +556,7 @@ def rollout_digital(
         flat_hat=est[:, :4],
         ok=outs["ok"],
         save_dt=k * Ts,
+        saturated=outs["saturated"],
         **extra,
     )
     if not diagnostics:

@@ -17,6 +17,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .costs import CostReducer
 from .model import Poles, QuarterCar
@@ -26,7 +27,7 @@ from .scenarios import Batch
 from .simulate import _simulate, check_checkpoint, check_params
 from .stability import closed_loop_abscissa, closed_loop_smoothed_abscissa
 
-__all__ = ["passive_costs", "batch_objective", "batch_rollouts"]
+__all__ = ["passive_costs", "batch_objective", "batch_rollouts", "limit_cycle_figures"]
 
 
 def _road(zr: jax.Array, dt: float, interp: str = "bspline") -> SampledRoad:
@@ -182,3 +183,12 @@ def batch_rollouts(poles: Poles, batch: Batch, nominal: QuarterCar, *, scheme: s
         Ts=_static_Ts(digital),
         interp=batch.road_interp,
     )
+
+
+def limit_cycle_figures(out: dict) -> dict[str, Any]:
+    """``saturated``: the mean fraction of the time the command was at the force limit (digital
+    loop; 0 in continuous time); ``limit_cycles``: rollouts that stayed bounded although their
+    linearised loop is unstable (alpha >= 0: held by the saturation, not a working design)."""
+    stable = np.asarray(out["costs"]["stable"]) > 0.5
+    sat = np.asarray(out["costs"]["saturated"])
+    return {"saturated": float(np.mean(sat)), "limit_cycles": int(np.sum(stable & (np.asarray(out["alpha"]) >= 0)))}

@@ -570,7 +570,9 @@ def _dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, N: np.ndar
     raise ValueError("sampled_controller: the discrete Riccati equation did not converge (a weight is degenerate)")
 
 
-def _van_loan_cost(A: np.ndarray, B: np.ndarray, Wc: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _van_loan_cost(
+    A: np.ndarray, B: np.ndarray, Wc: np.ndarray, Ts: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(Phi, Gamma, M)``: the ZOH step of x' = A x + B u and M = the integral over one period of
     e^{F't} Wc e^{Ft}, F = [[A, B], [0, 0]] (the exact sampled-data cost of a held u)."""
     from .costs import _expm

@@ -28,7 +28,16 @@ import jax.numpy as jnp
 
 from .model import QuarterCar
 
-__all__ = ["N_PLANT", "SIGNALS", "SAMPLED_SIGNALS", "ClosedLoop", "plant_block", "assemble_loop", "assemble", "signal_matrix"]
+__all__ = [
+    "N_PLANT",
+    "SIGNALS",
+    "SAMPLED_SIGNALS",
+    "ClosedLoop",
+    "plant_block",
+    "assemble_loop",
+    "assemble",
+    "signal_matrix",
+]
 
 N_PLANT = 4
 # The signals a controller may measure: rows of [zs, zs', zu, zu'], the road height zr and the

@@ -64,6 +64,9 @@ class Trajectory:
     save_dt: float = dataclasses.field(metadata=dict(static=True))  # spacing of t [s] (static)
     # (n, 5): the "lqg" Kalman filter's estimate of [zs, zs', zu, zu', zr]; None for every other scheme
     x_hat: jax.Array | None = None
+    # digital loop only (None in continuous time): the fraction of the controller samples of the
+    # save interval ending at t whose command was at the force limit (saturated) [0..1]
+    saturated: jax.Array | None = None
 
     @property
     def stable(self) -> jax.Array:

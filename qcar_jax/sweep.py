@@ -46,13 +46,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import _check_keys, _number, apply_overrides, parse_cars, parse_poles, read_toml
-from .costs import COST_NAMES, CostReducer
+from .costs import COST_NAMES
+from .evaluate import _rollout
 from .gains import M_MAX
 from .io import open_run_dir, seal_run_dir, write_json, write_npz, write_text
 from .model import Poles, QuarterCar
-from .roads import INTERPOLATIONS, ISO8608_CLASSES, SampledRoad, iso8608, paper
+from .roads import INTERPOLATIONS, ISO8608_CLASSES, iso8608, paper
 from .scenarios import CAR_FIELDS, Distribution
-from .simulate import MAX_STEPS, _simulate
+from .simulate import MAX_STEPS
 from .stability import closed_loop_abscissa
 
 __all__ = ["SweepConfig", "parse_sweep_config", "load_sweep_config", "run_sweep", "load_results", "POLE_NAMES"]
@@ -72,7 +73,7 @@ _SWEEP_KEYS = {
     "force_limit",
     "road_interp",
 }
-RECORDED = tuple(COST_NAMES) + ("stable", "alpha", "over_force", "over_rattle", "lifts_off")
+RECORDED = tuple(COST_NAMES) + ("stable", "saturated", "alpha", "over_force", "over_rattle", "lifts_off")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +84,8 @@ class Design:
     # A design file's parameters (Extended or a baseline's pytree); None: the poles above.
     # "poles.*" perturbations apply to Poles designs only.
     params: Any = dataclasses.field(default=None, compare=False, hash=False)
+    # The digital settings it is built with (a design file entry's "digital"; else the sweep's [digital])
+    digital: Any = dataclasses.field(default=None, compare=False, hash=False)
 
     @property
     def key(self) -> str:
@@ -126,6 +129,9 @@ class SweepConfig:
     roads: tuple[RoadSpec, ...]
     designs: tuple[Design, ...]
     raw: dict[str, Any]
+    # [digital]: every design run as the sampled-data loop (qcar_jax.digital.Digital), alpha its
+    # log(spectral radius) / Ts; None: continuous time
+    digital: Any = None
 
 
 def _tuned_poles(base_dir: Path, path: Any) -> dict[str, dict[str, float]]:
@@ -148,7 +154,7 @@ def _tuned_poles(base_dir: Path, path: Any) -> dict[str, dict[str, float]]:
 def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> SweepConfig:
     """Validate a parsed TOML dictionary (errors name the key and the allowed values)."""
     base_dir = Path(base_dir)
-    _check_keys(data, "config", {"car", "sweep", "roads", "designs"}, {"nominal", "meta"})
+    _check_keys(data, "config", {"car", "sweep", "roads", "designs"}, {"nominal", "meta", "digital"})
     car, nominal = parse_cars(data)
 
     sw = data["sweep"]
@@ -191,6 +197,13 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         raise ValueError(f"sweep.t_start = {t_start:g}: must be below sweep.T = {T:g} s")
     rattle = number("rattle_space", 0.12, 0.0)
     force = number("force_limit", 3000.0, 0.0)
+    digital = None
+    if "digital" in data:
+        from .tune import parse_digital
+
+        if not isinstance(data["digital"], dict):
+            raise ValueError("digital: must be a table ([digital] with rate_hz or Ts, ...)")
+        digital = parse_digital(data["digital"], dt, "digital", grid="sweep.dt")
 
     perturb: list[tuple[str, Distribution]] = []
     grid: list[tuple[str, tuple[float, ...]]] = []
@@ -243,9 +256,15 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         raise ValueError("roads: names must be unique")
 
     des_t = data["designs"]
-    _check_keys(des_t, "designs", {"schemes", "poles"}, {"tuned_file", "passive", "files"})
-    schemes = des_t["schemes"]
-    if not isinstance(schemes, list) or not schemes or any(s not in ("model", "lumped") for s in schemes):
+    if not isinstance(des_t, dict):
+        raise ValueError("designs: must be a table (schemes and poles, and/or files)")
+    # poles under the chapter's schemes, and/or design files (a sweep of design files alone needs no poles)
+    required = {"schemes", "poles"} if "files" not in des_t or "poles" in des_t or "schemes" in des_t else set()
+    _check_keys(des_t, "designs", required, {"schemes", "poles", "tuned_file", "passive", "files"})
+    schemes = des_t.get("schemes", [])
+    if required and (
+        not isinstance(schemes, list) or not schemes or any(s not in ("model", "lumped") for s in schemes)
+    ):
         raise ValueError(f"designs.schemes = {schemes!r}: a non-empty list of model, lumped")
     tuned = _tuned_poles(base_dir, des_t.get("tuned_file"))
     designs: list[Design] = []
@@ -253,8 +272,8 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         raise ValueError(f"designs.passive = {des_t['passive']!r}: allowed true or false")
     if des_t.get("passive", True):
         designs.append(Design("passive", "passive", tuple(_paper_poles().items())))
-    poles_t = des_t["poles"]
-    if not isinstance(poles_t, dict) or not poles_t:
+    poles_t = des_t["poles"] if required else {}
+    if required and (not isinstance(poles_t, dict) or not poles_t):
         raise ValueError('designs.poles: a table of name = "paper" | "tuned:<key>" | {wc, zc, wo, zo, po}')
     for name, spec in poles_t.items():
         for s in schemes:
@@ -263,7 +282,13 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
     if not isinstance(files_t, dict):
         raise ValueError('designs.files: a table of name = "path/to/best_poles.json" (written by qcar-jax tune)')
     for name, path in files_t.items():
-        designs.append(_file_design(f"designs.files.{name}", name, path, base_dir, nominal, m))
+        des = _file_design(f"designs.files.{name}", name, path, base_dir, nominal, m)
+        if des.digital is not None:
+            k = round(dt / float(des.digital.Ts))
+            if k < 1 or abs(k * float(des.digital.Ts) - dt) > 1e-9 * dt:
+                Ts = float(des.digital.Ts)
+                raise ValueError(f"designs.files.{name}: its Digital.Ts = {Ts:g} s must divide sweep.dt = {dt:g} s")
+        designs.append(des)
     return SweepConfig(
         car=car,
         nominal=nominal,
@@ -284,6 +309,7 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         roads=roads,
         designs=tuple(designs),
         raw=data,
+        digital=digital,
     )
 
 
@@ -315,12 +341,16 @@ def _design_poles(where: str, spec: Any, scheme: str, tuned: dict | str) -> dict
 
 
 def _file_design(where: str, name: str, path: Any, base_dir: Path, nominal: QuarterCar, m: int) -> Design:
-    """A design from a tuning run's ``best_poles.json`` (its ``design`` entry) or a bare design table."""
-    from .params import design_from_json
+    """A design from a tuning run's ``best_poles.json`` (its ``design`` entry), a bare design table,
+    or ``"FILE#NAME"``: entry NAME of a file of named designs such as ``configs/buildable_design.json``
+    (``{NAME: {"design": ..., "digital": ...}}``; its ``digital`` settings, when given, are the ones
+    the design is run with, whatever the sweep's ``[digital]``)."""
+    from .params import design_from_json, digital_from_json
     from .simulate import check_params
 
     if not isinstance(path, str):
         raise ValueError(f"{where} = {path!r}: must be a path (string) to a best_poles.json")
+    path, _, entry = path.partition("#")
     p = base_dir / path
     if not p.is_file():
         raise ValueError(f"{where} = {path!r}: no such file (relative to the config's folder)")
@@ -328,14 +358,22 @@ def _file_design(where: str, name: str, path: Any, base_dir: Path, nominal: Quar
         data = json.loads(p.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{where}: {path!r} is not JSON ({e})") from None
+    digital = None
+    if entry:
+        if not isinstance(data, dict) or entry not in data or not isinstance(data[entry], dict):
+            names = ", ".join(data) if isinstance(data, dict) else "none"
+            raise ValueError(f"{where}: {path!r} has no design {entry!r} (allowed: {names})")
+        data = data[entry]
+        if "digital" in data:
+            digital = digital_from_json(data["digital"], f"{where}.digital")
     scheme, params = design_from_json(data.get("design", data), where)
     try:
         check_params(scheme, params, nominal, m)  # e.g. LQR solvable for the car the controller assumes
     except ValueError as e:
         raise ValueError(f"{where}: {e}") from None
     if isinstance(params, Poles):
-        return Design(name, scheme, tuple((k, float(getattr(params, k))) for k in POLE_NAMES))
-    return Design(name, scheme, tuple(_paper_poles().items()), params)
+        return Design(name, scheme, tuple((k, float(getattr(params, k))) for k in POLE_NAMES), digital=digital)
+    return Design(name, scheme, tuple(_paper_poles().items()), params, digital=digital)
 
 
 def _grid_values(axis: str, spec: Any) -> tuple[float, ...]:
@@ -477,33 +515,52 @@ def _road_chunk(indices: jax.Array, *, road: RoadSpec, T: float, dt: float) -> j
 
 
 @functools.lru_cache(maxsize=32)
-def _evaluator(scheme: str, dt: float, m: int, t_start: float, rattle: float, force: float, interp: str):
-    """``_evaluate`` jitted for one scheme; it runs on the device its (committed) inputs are on.
-    The spectral abscissa is computed apart (:func:`_alpha`), one chunk at a time while no
-    rollout runs: LAPACK's eigenvalue routine deadlocked when two host CPU devices called it
-    at once."""
-    return jax.jit(
-        partial(_evaluate, scheme=scheme, dt=dt, m=m, t_start=t_start, rattle=rattle, force=force, interp=interp)
-    )
+def _evaluator(
+    scheme: str, dt: float, m: int, t_start: float, rattle: float, force: float, interp: str, Ts: float | None
+):
+    """``_evaluate`` jitted for one scheme (and the digital loop's Ts); it runs on the device its
+    (committed) inputs are on. The spectral abscissa is computed apart (:func:`_alpha`), one chunk
+    at a time while no rollout runs: LAPACK's eigenvalue routine deadlocked when two host CPU
+    devices called it at once."""
+    kw = dict(scheme=scheme, dt=dt, m=m, t_start=t_start, rattle=rattle, force=force, interp=interp, Ts=Ts)
+    return jax.jit(partial(_evaluate, **kw))
 
 
-@partial(jax.jit, static_argnames=("scheme", "m"))
-def _alpha(cars, noms, poles, *, scheme, m):
-    return jax.vmap(lambda c, n, p: closed_loop_abscissa(c, n, p, scheme, m))(cars, noms, poles)
+def _with_Ts(digital: Any, Ts: float | None) -> Any:
+    """The digital settings with their (static) Ts concrete inside a trace (the grid needs it)."""
+    if digital is None:
+        return None
+    from .digital import replace_unchecked
+
+    return replace_unchecked(digital, Ts=Ts)
 
 
-def _evaluate(cars, noms, poles, zr, *, scheme, dt, m, t_start, rattle, force, interp):
-    def one(car, nom, p, z):
-        road = SampledRoad(t=jnp.arange(z.shape[-1]) * dt, zr=z, spacing=dt, start=0.0, interp=interp)
+@partial(jax.jit, static_argnames=("scheme", "m", "Ts"))
+def _alpha(cars, noms, poles, digital, *, scheme, m, Ts):
+    """The loop's decay rate linearised at rest: the continuous abscissa, or log(rho) / Ts of the sampled loop."""
+    digital = _with_Ts(digital, Ts)
+    if digital is None:
+        return jax.vmap(lambda c, n, p: closed_loop_abscissa(c, n, p, scheme, m))(cars, noms, poles)
+    from .digital import sampled_abscissa
+
+    return jax.vmap(lambda c, n, p: sampled_abscissa(c, n, p, scheme, digital, m))(cars, noms, poles)
+
+
+def _evaluate(cars, noms, poles, zr, digital, index, *, scheme, dt, m, t_start, rattle, force, interp, Ts):
+    """Every cost of one chunk. With ``digital`` the sampled-data loop; scenario ``index`` draws its
+    sensor noise from fold_in(key, index), the same whatever chunk or device runs it."""
+    digital = _with_Ts(digital, Ts)
+
+    def one(car, nom, p, z, i):
         # all_costs, reduced inside the rollout's scan (nothing stored per sample)
-        red = CostReducer(save_dt=1 * dt, t_start=t_start)
-        c = dict(_simulate(car, nom, p, road, scheme=scheme, n_save=z.shape[-1] - 1, n_sub=1, h=dt, m=m, reducer=red))
+        kw = dict(scheme=scheme, dt=dt, m=m, digital=digital, index=i, interp=interp, costs=(t_start, None))
+        c = dict(_rollout(car, nom, p, z, **kw))
         c["over_force"] = (c["peak_force"] > force).astype(jnp.float64)
         c["over_rattle"] = (c["peak_travel"] > rattle).astype(jnp.float64)
         c["lifts_off"] = (c["lift_off"] > 0).astype(jnp.float64)
         return c
 
-    return jax.vmap(one)(cars, noms, poles, zr)
+    return jax.vmap(one)(cars, noms, poles, zr, index)
 
 
 # ---------------------------------------------------------------------------
@@ -652,6 +709,12 @@ def run_sweep(
     return summary
 
 
+def design_digital(cfg: SweepConfig, des: Design) -> tuple[Any, float | None]:
+    """``(Digital or None, its Ts)`` a design runs with: its file's settings, else the sweep's ``[digital]``."""
+    dig = des.digital if des.digital is not None else cfg.digital
+    return dig, (None if dig is None else float(dig.Ts))
+
+
 def _dispatch(cfg: SweepConfig, table: dict[str, np.ndarray], c: int, device: Any) -> dict[str, Any]:
     """Start every road x design rollout of chunk ``c`` on ``device``; returns the pending results.
 
@@ -678,8 +741,13 @@ def _dispatch(cfg: SweepConfig, table: dict[str, np.ndarray], c: int, device: An
     for road in cfg.roads:
         zr = _road_chunk(put(idx_c), road=road, T=cfg.T, dt=cfg.dt)
         for des in cfg.designs:
-            f = _evaluator(des.scheme, cfg.dt, cfg.m, cfg.t_start, cfg.rattle_space, cfg.force_limit, cfg.road_interp)
-            pending[(road.name, des.key)] = f(cars, noms, jax.tree.map(put, host_poles[des.key]), zr)
+            dig, Ts = design_digital(cfg, des)
+            f = _evaluator(
+                des.scheme, cfg.dt, cfg.m, cfg.t_start, cfg.rattle_space, cfg.force_limit, cfg.road_interp, Ts
+            )
+            p = jax.tree.map(put, host_poles[des.key])
+            dig = None if dig is None else jax.tree.map(put, dig)
+            pending[(road.name, des.key)] = f(cars, noms, p, zr, dig, put(idx_c.astype(np.int32)))
     return {"index": idx[valid], "valid": valid, "car": car_d, "nom": nom_d, "poles": host_poles, "pending": pending}
 
 
@@ -687,12 +755,11 @@ def _finish(cfg: SweepConfig, job: dict[str, Any]) -> dict[str, np.ndarray]:
     """A dispatched chunk's arrays, its abscissas computed here (on the default device)."""
     valid = job["valid"]
     arrays: dict[str, np.ndarray] = {"index": job["index"]}
-    alpha = {
-        des.key: np.asarray(
-            _alpha(_as_car(job["car"]), _as_car(job["nom"]), job["poles"][des.key], scheme=des.scheme, m=cfg.m)
-        )
-        for des in cfg.designs
-    }
+    cars, noms = _as_car(job["car"]), _as_car(job["nom"])
+    alpha = {}
+    for des in cfg.designs:
+        dig, Ts = design_digital(cfg, des)
+        alpha[des.key] = np.asarray(_alpha(cars, noms, job["poles"][des.key], dig, scheme=des.scheme, m=cfg.m, Ts=Ts))
     for road in cfg.roads:
         for des in cfg.designs:
             res = {k: np.asarray(v) for k, v in job["pending"][(road.name, des.key)].items()}
@@ -745,16 +812,31 @@ def summarize(cfg: SweepConfig, res: dict[str, np.ndarray]) -> dict[str, Any]:
                 continue
             st = res[pre + "stable"] > 0.5
             n = int(st.size)
+            unstable = res[pre + "alpha"] >= 0
+            sat = res.get(pre + "saturated", np.zeros(n))  # (chunks of sweeps before it was recorded)
             row: dict[str, Any] = {
                 "road": road.name,
                 "design": des.key,
                 "n": n,
                 "diverged_rate": float(1 - st.mean()) if n else math.nan,
-                "linearly_unstable_rate": float(np.mean(res[pre + "alpha"] >= 0)) if n else math.nan,
+                "linearly_unstable_rate": float(np.mean(unstable)) if n else math.nan,
+                # bounded only because the force saturates: not a working design
+                "limit_cycle_rate": float(np.mean(st & unstable)) if n else math.nan,
+                "saturated_mean": float(np.mean(sat[st])) if st.any() else math.nan,
                 "over_force_rate": float(np.mean(res[pre + "over_force"][st])) if st.any() else math.nan,
                 "over_rattle_rate": float(np.mean(res[pre + "over_rattle"][st])) if st.any() else math.nan,
                 "lift_off_rate": float(np.mean(res[pre + "lifts_off"][st])) if st.any() else math.nan,
             }
+            pas = f"{road.name}|passive|"
+            if des.key != "passive" and pas + "stable" in res:
+                # per-scenario ratios to the passive car on the same plant and road (both bounded)
+                both = st & (res[pas + "stable"] > 0.5)
+                for k in ("wk_rms_acc", "rms_tyre"):
+                    p = res[pas + k][both]
+                    r = res[pre + k][both] / np.where(p > 0, p, np.nan)
+                    r = r[np.isfinite(r)]
+                    for sname, q in (("p50", 50), ("p95", 95), ("max", 100)):
+                        row[f"{k}_ratio_{sname}"] = float(np.percentile(r, q)) if r.size else math.nan
             for k in STAT_COSTS:
                 v = res[pre + k][st]
                 for sname, fn in (
@@ -782,19 +864,36 @@ def summary_markdown(cfg: SweepConfig, summary: dict[str, Any]) -> str:
         "; the controller is given each plant's true ms (flat_mass = true)"
         if cfg.flat_mass == "true"
         else f"; the controller assumes ms = {float(cfg.nominal.ms):g} kg"
-    ) + f". Costs from t = {cfg.t_start:g} s of {cfg.T:g} s, over the rollouts that stayed bounded."
+    ) + (
+        f". Costs from t = {cfg.t_start:g} s of {cfg.T:g} s, over the rollouts that stayed bounded; ratios to "
+        "passive per scenario (the passive car on the same plant and road), over those where both stayed bounded."
+    )
+    if cfg.digital is not None:
+        L[-1] += f" Digital controller: {_digital_text(cfg.digital)}."
+    own = [f"{des.key}: {_digital_text(des.digital)}" for des in cfg.designs if des.digital is not None]
+    if own:
+        L[-1] += " Designs with their own digital settings (their file's): " + "; ".join(own) + "."
+    if cfg.digital is not None or own:
+        L[-1] += (
+            " For a digital design, lin. unstable: the sampled loop's spectral radius >= 1; limit cycle: bounded "
+            "with an unstable linearised loop (held by the force limit: not a working design)."
+        )
     L.append("")
     L.append(
-        "| road | design | diverged | lin. unstable | > force limit | > rattle space | lifts off | "
-        "Wk RMS zs'' mean (p5/p50/p95) | RMS tyre ratio mean (p5/p50/p95) | peak force p95 [N] | peak travel p95 [m] |"
+        "| road | design | diverged | lin. unstable | limit cycle | > force limit | > rattle space | lifts off | "
+        "at force limit (mean) | Wk RMS zs'' mean (p5/p50/p95) | RMS tyre ratio mean (p5/p50/p95) | "
+        "peak force p95 [N] | peak travel p95 [m] | Wk / passive p50/p95 | tyre / passive p50/p95 |"
     )
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in summary["rows"]:
-        rates = [r[k] for k in ("diverged_rate", "linearly_unstable_rate", "over_force_rate", "over_rattle_rate")]
-        rates.append(r["lift_off_rate"])
+        rates = [r[k] for k in ("diverged_rate", "linearly_unstable_rate", "limit_cycle_rate", "over_force_rate")]
+        rates += [r["over_rattle_rate"], r["lift_off_rate"], r["saturated_mean"]]
         cells = [r["road"], r["design"]] + [_pct(x) for x in rates]
         cells += [_stats(r, "wk_rms_acc"), _stats(r, "rms_tyre"), _num(r["peak_force_p95"], "{:.0f}")]
         cells.append(_num(r["peak_travel_p95"], "{:.3f}"))
+        for k in ("wk_rms_acc", "rms_tyre"):
+            p50, p95 = r.get(f"{k}_ratio_p50", math.nan), r.get(f"{k}_ratio_p95", math.nan)
+            cells.append("-" if not np.isfinite(p50) else f"{p50:.3f}/{p95:.3f}")
         L.append("| " + " | ".join(cells) + " |")
     run = summary.get("run", {})
     if run.get("scenario_s_per_wall_s"):
@@ -805,6 +904,12 @@ def summary_markdown(cfg: SweepConfig, summary: dict[str, Any]) -> str:
             f"{run['scenario_s_per_wall_s']:.0f} simulated s per wall s."
         )
     return "\n".join(L) + "\n"
+
+
+def _digital_text(d: Any) -> str:
+    delay = ", one-sample delay" if d.delay else ""
+    lag = f", {float(d.actuator_hz):g} Hz actuator" if d.has_lag else ""
+    return f"{1 / float(d.Ts):g} Hz, {d.method}{delay}{lag}, |u| <= {float(d.umax):g} N"
 
 
 def _pct(x: float) -> str:
@@ -831,7 +936,8 @@ def _write_csv(path: Path, summary: dict[str, Any]) -> None:
         write_text(path, "")
         return
     s = io.StringIO()
-    w = csv.DictWriter(s, fieldnames=list(rows[0]))
+    fields = list(dict.fromkeys(k for r in rows for k in r))  # every row's keys (passive has no ratios)
+    w = csv.DictWriter(s, fieldnames=fields)
     w.writeheader()
     for r in rows:
         w.writerow({k: (f"{v:.8g}" if isinstance(v, float) else v) for k, v in r.items()})

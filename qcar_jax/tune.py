@@ -64,7 +64,7 @@ from .config import (
     read_toml,
 )
 from .costs import COST_NAMES, CostLimits
-from .evaluate import batch_objective, passive_costs
+from .evaluate import batch_objective, limit_cycle_figures, passive_costs
 from .gains import M_MAX
 from .io import atomic_file, check_out, open_run_dir, seal_run_dir, write_json, write_text
 from .model import Poles, QuarterCar
@@ -445,7 +445,7 @@ _DIGITAL_KEYS = {
 }
 
 
-def parse_digital(t: dict[str, Any], dt: float, where: str = "digital") -> Any:
+def parse_digital(t: dict[str, Any], dt: float, where: str = "digital", grid: str = "tuning.dt") -> Any:
     """A :class:`~qcar_jax.digital.Digital` from a ``[digital]`` table (``rate_hz`` or ``Ts``; the
     sample period must divide the tuning grid ``dt``; ``seed`` is required with noise)."""
     from .digital import Digital
@@ -477,7 +477,7 @@ def parse_digital(t: dict[str, Any], dt: float, where: str = "digital") -> Any:
         raise ValueError(f"{where}: {e}") from None
     k = round(dt / dig.Ts)
     if k < 1 or abs(k * dig.Ts - dt) > 1e-9 * dt:
-        raise ValueError(f"{where}: Digital.Ts = {dig.Ts:g} s must divide tuning.dt = {dt:g} s")
+        raise ValueError(f"{where}: Digital.Ts = {dig.Ts:g} s must divide {grid} = {dt:g} s")
     return dig
 
 
@@ -586,6 +586,7 @@ def _summaries(out: dict) -> dict[str, float]:
     for k in COST_NAMES:  # means over the rollouts that did not diverge
         row[f"cost_{k}"] = float(np.mean(np.asarray(out["costs"][k])[stable])) if stable.any() else math.nan
     row["alpha_max"] = float(jnp.max(out["alpha"]))
+    row.update(limit_cycle_figures(out))
     return row
 
 
@@ -735,6 +736,8 @@ def _history_columns(cfg: TuneConfig) -> list[str]:
         "step_time_s",
         "diverged",
         "alpha_max",
+        "limit_cycles",
+        "saturated",
     ]
     cols += [f"ratio_{k}" for k, _ in cfg.objective.weights] + [f"pen_{k}" for k in PENALTIES]
     cols += [f"cost_{k}" for k in COST_NAMES] + list(flat_names(cfg.poles))

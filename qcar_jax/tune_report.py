@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .costs import COST_NAMES, GRAVITY  # noqa: E402
-from .evaluate import batch_objective, batch_rollouts  # noqa: E402
+from .evaluate import batch_objective, batch_rollouts, limit_cycle_figures  # noqa: E402
 from .io import write_text  # noqa: E402
 from .model import Poles  # noqa: E402
 from .objective import PENALTIES  # noqa: E402
@@ -50,6 +50,7 @@ def validation_table(cfg, poles: Poles, val_batch, val_passive) -> dict[str, Any
         v = np.asarray(out["ratios"][k])
         row[f"ratio_{k}"] = float(np.mean(v[stable])) if stable.any() else float("nan")
     row["diverged"] = int((~stable).sum())
+    row.update(limit_cycle_figures(out))
     row["n"] = int(stable.size)
     lim = cfg.objective.limits
     row["force_limit_exceeded"] = int(np.sum(np.asarray(out["costs"]["peak_force"]) > lim.force_limit))
@@ -164,6 +165,8 @@ def write_report(cfg, tuner, out: Path, history, initial: Poles, best: Poles, va
     keys = ["objective"] + [f"ratio_{k}" for k, _ in cfg.objective.weights] + list(COST_NAMES)
     keys += [f"pen_{k}" for k in PENALTIES] + [
         "diverged",
+        "limit_cycles",
+        "saturated",
         "force_limit_exceeded",
         "rattle_exceeded",
         "stable_ms_low",
@@ -174,7 +177,9 @@ def write_report(cfg, tuner, out: Path, history, initial: Poles, best: Poles, va
         "",
         f"Validation set: {init_row['n']} scenarios (seed {cfg.validation_seed}); costs and ratios (per-scenario",
         "cost / passive cost) are means over the scenarios that did not diverge (`diverged` counts the others);",
-        "penalties and the objective are means over all of them.",
+        "penalties and the objective are means over all of them. `limit_cycles`: rollouts that stayed bounded",
+        "with an unstable linearised loop (held by the force limit: not working); `saturated`: mean fraction of",
+        "the time the command sat at the force limit (digital loop).",
         "",
         f"Initial parameters: {_poles_str(initial)}  ",
         f"Tuned parameters:   {_poles_str(best)}",

@@ -335,7 +335,7 @@ def test_all_costs_synthetic_trajectory():
     mask = TT >= T_START
     want = expected_costs(sig, mask, DT)
     got = costs.all_costs(traj, CAR, T_START)
-    assert set(got) == set(costs.COST_NAMES) | {"stable"}
+    assert set(got) == set(costs.COST_NAMES) | {"stable", "saturated"}
     assert_costs(got, want, "all_costs")
     assert_costs(individual_costs(traj, T_START), want, "individual")
     assert float(got["stable"]) == 1.0

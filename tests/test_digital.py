@@ -318,6 +318,51 @@ def test_saturation_quantisation_bias_noise_and_delay_are_what_the_settings_say(
     assert np.max(np.abs(cmd)) > 1.0
 
 
+def test_saturated_fraction_counts_the_commands_at_the_limit():
+    """``Trajectory.saturated``: per save interval, the fraction of its controller samples whose
+    command reached the limit (from the Samples, independently); its cost is the windowed mean,
+    the same from the stored trajectory and from the cost-only rollout."""
+    road = q.roads.bump(0.05, 0.1, 0.2)
+    dig = Digital(Ts=1e-3, umax=150.0, method="tustin")
+    for k in (1, 2):
+        tr, s = simulate_samples(CAR, SLOWER, road, dig, scheme="model", T=0.6, save_dt=k * 1e-3)
+        at = (np.abs(np.asarray(s.command)) >= 150.0).astype(float)
+        want = np.concatenate([at[:1], at[1:].reshape(-1, k).mean(axis=1)])
+        np.testing.assert_array_equal(np.asarray(tr.saturated), want)
+        assert 0.2 < want.mean() < 0.9
+        full = q.costs.all_costs(tr, CAR, t_start=0.1)
+        red = q.costs.rollout_costs(
+            CAR, SLOWER, road, scheme="model", T=0.6, save_dt=k * 1e-3, digital=dig, t_start=0.1
+        )
+        np.testing.assert_allclose(float(red["saturated"]), float(full["saturated"]), rtol=1e-12)
+        np.testing.assert_allclose(float(full["saturated"]), want[np.asarray(tr.t) >= 0.1 - 1e-12].mean(), rtol=1e-12)
+    # continuous time has no force limit: 0, and no per-sample field
+    tr = q.simulate(CAR, SLOWER, road, scheme="model", T=0.6)
+    assert tr.saturated is None and float(q.costs.all_costs(tr, CAR)["saturated"]) == 0.0
+
+
+def test_a_limit_cycle_is_flagged_not_counted_as_working():
+    """The chapter's poles at 1 kHz (ZOH, 20 Hz actuator, 3 kN): the sampled loop is unstable, but
+    the saturation holds the rollout bounded (``stable`` 1). The command sits at the limit most of
+    the time and ``limit_cycle_figures`` counts the rollout as a limit cycle."""
+    from qcar_jax.evaluate import limit_cycle_figures
+
+    dig = Digital(Ts=1e-3, umax=3000.0, actuator_hz=20.0)
+    alpha = float(sampled_abscissa(CAR, CAR, q.Poles.paper(), "model", dig))
+    assert alpha > 0
+    road = q.roads.bump(0.05, 0.1, 0.2)
+    c = q.costs.rollout_costs(CAR, q.Poles.paper(), road, scheme="model", T=1.0, digital=dig, t_start=0.5)
+    assert float(c["stable"]) == 1.0 and float(c["saturated"]) > 0.5
+    fig = limit_cycle_figures({"costs": {k: np.asarray(v)[None] for k, v in c.items()}, "alpha": np.array([alpha])})
+    assert fig["limit_cycles"] == 1 and fig["saturated"] == float(c["saturated"])
+    dig = Digital(Ts=1e-3, umax=3000.0)  # slow poles, no actuator lag: a working loop
+    small = q.roads.bump(0.01, 0.1, 0.2)
+    ok = q.costs.rollout_costs(CAR, SLOWER, small, scheme="model", T=1.0, digital=dig, t_start=0.5)
+    a_ok = float(sampled_abscissa(CAR, CAR, SLOWER, "model", dig))
+    fig = limit_cycle_figures({"costs": {k: np.asarray(v)[None] for k, v in ok.items()}, "alpha": np.array([a_ok])})
+    assert a_ok < 0 and fig == {"saturated": 0.0, "limit_cycles": 0}
+
+
 def test_actuator_lag_is_first_order_with_the_set_bandwidth():
     """With a 20 Hz actuator the force obeys f_{k+1} = c_k + (f_k - c_k) e^{-2 pi 20 Ts} exactly."""
     road = q.roads.bump(0.05, 0.1, 0.2)

@@ -37,4 +37,3 @@ def test_released_programs_give_their_mappings_back():
     maps2, exe2 = n_maps(), len(client.live_executables())
     assert exe2 <= exe0, (exe0, exe2)
     assert maps2 - maps0 <= 0.2 * (maps1 - maps0), (maps0, maps1, maps2)
-

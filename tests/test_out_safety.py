@@ -270,7 +270,7 @@ def test_sweep_set_overrides_and_a_missing_tuned_file_is_named(tmp_path, capsys)
     assert main(argv) == 2
     assert "sweep.T" in capsys.readouterr().err
     # a config copied away from its tuned_poles.json says which file it looked for
-    d = SWEEP_CONFIG.replace('slow = {', 'best = "tuned"\nslow = {').replace(
+    d = SWEEP_CONFIG.replace("slow = {", 'best = "tuned"\nslow = {').replace(
         "[designs]\n", '[designs]\ntuned_file = "tuned_poles.json"\n'
     )
     tomllib.loads(d)

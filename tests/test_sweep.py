@@ -57,6 +57,9 @@ def cfg_of(edit=None):
         (lambda d: d["designs"]["poles"].update(t="tuned:robust"), r"tuned_file"),
         (lambda d: d.update(roads=[]), r"roads: must be a non-empty"),
         (lambda d: d["roads"][0].update(road_class="Q"), r"roads\[0\]\.road_class"),
+        (lambda d: d.update(digital={"rate_hz": 300.0}), r"digital: Digital\.Ts .* must divide sweep\.dt"),
+        (lambda d: d.update(digital={"rate_hz": 1000.0, "umax": -1.0}), r"digital: .*umax"),
+        (lambda d: d.update(digital={"rate": 1000.0}), r"digital\.rate: unknown key"),
     ],
 )
 def test_bad_config_names_the_field(edit, match):
@@ -103,6 +106,50 @@ def test_results_equal_direct_simulation_and_costs(tmp_path):
         assert res["paper road|passive|rms_acc"][i] == pytest.approx(float(q.costs.rms_acceleration(p, 0.2)), rel=1e-9)
     # the masses were drawn from the seed, inside the range
     assert np.all((table["car.ms"] >= 150) & (table["car.ms"] <= 400)) and np.unique(table["car.ms"]).size == 7
+
+
+def test_digital_sweep_equals_direct_digital_rollouts_and_flags_limit_cycles(tmp_path):
+    """``[digital]``: every design as the sampled-data loop (1 kHz, sensor noise drawn per scenario
+    from fold_in(seed key, scenario index), 3 kN): costs equal the direct digital rollout's,
+    alpha is log(rho) / Ts of the sampled loop, and the summary's limit-cycle rate counts the
+    bounded rollouts whose sampled loop is unstable."""
+    dig_t = {"rate_hz": 1000.0, "noise_rms_zs": 1e-4, "noise_rms_zu": 1e-4, "seed": 5, "umax": 3000.0}
+
+    def edit(d):
+        d["digital"] = dig_t
+        d["sweep"].update(n=4, T=1.0)
+        d["roads"] = [{"kind": "paper"}]
+        d["designs"]["poles"] = {"slower": {"wc": 3.0, "zc": 0.7, "wo": 40.0, "zo": 1.0, "po": 40.0}, "paper": "paper"}
+        d["designs"]["passive"] = False
+
+    cfg = cfg_of(edit)
+    summ = S.run_sweep(cfg, tmp_path / "run", progress=False, report=False)
+    res = S.load_results(tmp_path / "run")
+    table = S.scenario_table(cfg)
+    car = q.QuarterCar.paper()
+    dig = q.digital.Digital(Ts=1e-3, noise_rms_zs=1e-4, noise_rms_zu=1e-4, umax=3000.0, key=jax.random.PRNGKey(5))
+    t = np.arange(1001) * 1e-3
+    road = q.roads.from_samples(t, np.asarray(q.roads.paper().evaluate(t)[0]))
+    designs = {"slower": q.Poles(wc=3.0, zc=0.7, wo=40.0, zo=1.0, po=40.0), "paper": q.Poles.paper()}
+    for i in (0, 3):  # across chunks (chunk size 3)
+        plant = car.replace(ms=float(table["car.ms"][i]))
+        d_i = dig.replace(key=jax.random.fold_in(dig.key, i))
+        for name, poles in designs.items():
+            c = q.costs.rollout_costs(plant, poles, road, scheme="model", T=1.0, nominal=car, digital=d_i, t_start=0.2)
+            for k in ("wk_rms_acc", "rms_tyre", "peak_force", "saturated", "stable"):
+                got = res[f"paper road|{name}/model|{k}"][i]
+                assert got == pytest.approx(float(c[k]), rel=1e-9, abs=1e-12), (name, k)
+            a = float(q.digital.sampled_abscissa(plant, car, poles, "model", dig))
+            assert res[f"paper road|{name}/model|alpha"][i] == pytest.approx(a, rel=1e-9)
+    rows = {r["design"]: r for r in summ["rows"]}
+    for name in designs:
+        pre = f"paper road|{name}/model|"
+        lc = np.mean((res[pre + "stable"] > 0.5) & (res[pre + "alpha"] >= 0))
+        assert rows[f"{name}/model"]["limit_cycle_rate"] == lc
+    assert rows["paper/model"]["linearly_unstable_rate"] == 1.0  # the chapter's poles need ~16 MHz
+    assert rows["slower/model"]["linearly_unstable_rate"] < 1.0
+    md = S.summary_markdown(cfg, summ)
+    assert "limit cycle" in md and "1000 Hz" in md
 
 
 def test_flat_mass_true_gives_the_controller_the_plant_mass(tmp_path):
@@ -244,6 +291,7 @@ def test_design_files_of_any_structure_run_and_match_direct_simulation(tmp_path)
     [
         ({"x": 3}, r"designs\.files\.x = 3: must be a path"),
         ({"x": "missing.json"}, r"designs\.files\.x = 'missing\.json': no such file"),
+        ({"x": "buildable_design.json#S9"}, r"designs\.files\.x: 'buildable_design\.json' has no design 'S9'"),
     ],
 )
 def test_bad_design_files(files, match):
@@ -251,3 +299,31 @@ def test_bad_design_files(files, match):
     d["designs"]["files"] = files
     with pytest.raises(ValueError, match=match):
         S.parse_sweep_config(d, base_dir=ROOT / "configs")
+
+
+def test_named_design_file_entries_run_as_built(tmp_path):
+    """designs.files "FILE#NAME": an entry of configs/buildable_design.json, run with its own digital
+    settings (delay, 20 Hz actuator, accelerometer and deflection noise drawn per scenario), no poles
+    needed; costs equal the direct rollout of params.load_design_file's controller and Digital."""
+    import jax.numpy as jnp
+
+    d = copy.deepcopy(BASE)
+    d["sweep"].update(n=2, chunk_size=2, T=1.0)
+    d["roads"] = [{"kind": "iso8608", "road_class": "C", "speed": 20.0, "seed": 2}]
+    d["designs"] = {"files": {"S2d": "buildable_design.json#S2_delay"}, "passive": False}
+    cfg = S.parse_sweep_config(d, base_dir=ROOT / "configs")
+    assert [x.key for x in cfg.designs] == ["S2d/discrete_state_space"] and cfg.designs[0].digital.delay
+    S.run_sweep(cfg, tmp_path / "out", progress=False, report=False)
+    res = S.load_results(tmp_path / "out")
+    table = S.scenario_table(cfg)
+    ctrl, dig = q.params.load_design_file(ROOT / "configs" / "buildable_design.json", "S2_delay")
+    for i in (0, 1):
+        car = q.QuarterCar.paper().replace(ms=float(table["car.ms"][i]))
+        zr = S._road_chunk(jnp.asarray([i]), road=cfg.roads[0], T=cfg.T, dt=cfg.dt)[0]
+        road = q.roads.SampledRoad(t=np.arange(zr.shape[0]) * cfg.dt, zr=zr)
+        d_i = dig.replace(key=jax.random.fold_in(dig.key, i))
+        c = q.costs.rollout_costs(car, ctrl, road, T=cfg.T, nominal=q.QuarterCar.paper(), digital=d_i, t_start=0.2)
+        pre = f"{cfg.roads[0].name}|S2d/discrete_state_space|"
+        for k in ("wk_rms_acc", "rms_tyre", "stable", "saturated"):
+            assert res[pre + k][i] == pytest.approx(float(c[k]), rel=1e-9, abs=1e-12), k
+        assert res[pre + "alpha"][i] < 0  # stable over the whole mass range

@@ -58,8 +58,11 @@ def main() -> None:
             jax.clear_caches()
             gc.collect()
         if i % 10 == 0 or i == a.n:
-            print(f"{i:6d} programs  maps={n_maps():6d}  live executables={len(client.live_executables()):5d}"
-                  f"  {time.time() - t0:6.1f} s", flush=True)
+            print(
+                f"{i:6d} programs  maps={n_maps():6d}  live executables={len(client.live_executables()):5d}"
+                f"  {time.time() - t0:6.1f} s",
+                flush=True,
+            )
     print("survived", flush=True)
 
 
