@@ -710,7 +710,10 @@ def run_sweep(
 
 
 def design_digital(cfg: SweepConfig, des: Design) -> tuple[Any, float | None]:
-    """``(Digital or None, its Ts)`` a design runs with: its file's settings, else the sweep's ``[digital]``."""
+    """``(Digital or None, its Ts)`` a design runs with: its file's settings, else the sweep's ``[digital]``
+    (the passive car has no controller to sample: always continuous)."""
+    if des.scheme == "passive":
+        return None, None
     dig = des.digital if des.digital is not None else cfg.digital
     return dig, (None if dig is None else float(dig.Ts))
 

@@ -1,0 +1,478 @@
+"""The load-scheduled design of issue 17: the S2 sampled-data LQG chosen by a load estimate.
+
+    python experiments/buildable_scheduled.py [--config configs/buildable.toml] [--out runs/buildable]
+        [--mc-n N] [--only select,heldout,stress,montecarlo,report]
+
+Why: trusting its accelerometer, the S2 LQG designed for one body mass is stable only for plants
+between about 0.6 and 1.05 times that mass (qcar_jax.h2bound.sampled_controller, 1 kHz, 20 Hz
+actuator): no single one covers 150-400 kg without a filter that trusts the sensors 10-30 times
+less (docs/buildable_design.md: Wk 0.96-0.98 x passive). Issue 17 allows a load estimate if it is
+modelled as a measurement with its own error and dynamics.
+
+The load estimate: from the static suspension deflection (ms g = ks x_static, low-pass filtered
+with a time constant of seconds); modelled as m_hat = ms (1 + e) with e ~ U(-err, err) (err = 5 %,
+[schedule] error), constant over a rollout: the load changes at standstill and the slow filter
+has settled before the drive. Not modelled: the schedule's switching while a load changes on the
+move (the frozen-time loops are all stable, and the estimate moves in seconds, far slower than
+the loop).
+
+The design: a bank of sampled LQGs (h2bound.sampled_controller, sensors S2, trusting them by
+``noise_scale``) designed at body masses m_j = grid_low * (1 + grid_step)^j; the controller in use
+is the bank entry nearest to m_hat (1 + bias) on that geometric grid (bias > 0 leans to a heavier
+design: the loop tolerates a plant lighter than its design mass far better than a heavier one).
+Chosen over (r_force, noise_scale, q_tyre scale, bias): the sampled loop's spectral radius < 1 for
+every ms on the 2.5-kg grid of 150-400 kg and every e on a grid of [-err, err], then the lowest
+worst-case Wk ratio at the target masses with e = -err and +err on the design road (tyre ratio <=
+tyre_max, peak travel <= travel_max). Then, as for every other design (same roads, same seeds,
+same passive rollouts as experiments/buildable_design.py): held-out roads, the ISO D stress test
+and the Monte Carlo (ms ~ U(150, 400) and e ~ U(-err, err) per sample). Cached per step in
+``--out`` (schedule_*.json); the report section goes to docs/buildable_design.md's companion
+``docs/buildable_scheduled.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import buildable_design as bd  # noqa: E402
+
+from qcar_jax import costs  # noqa: E402
+from qcar_jax import h2bound as hb  # noqa: E402
+from qcar_jax.digital import rollout_digital, sampled_spectral_radius  # noqa: E402
+from qcar_jax.evaluate import _road  # noqa: E402
+from qcar_jax.io import provenance, write_text  # noqa: E402
+from qcar_jax.sampling import grid, replace_unchecked  # noqa: E402
+
+NOMINAL = bd.NOMINAL
+STEPS = ("select", "heldout", "stress", "montecarlo", "report")
+
+
+def sched_cfg(c: dict) -> dict:
+    s = dict(
+        sensors="S2",
+        error=0.05,
+        grid_low=120.0,
+        grid_high=480.0,
+        grid_step=0.02,
+        r_force=[0.1, 1.0],
+        noise_scale=[1.0, 3.0],
+        q_tyre_scale=[1.0, 1.3, 1.6],
+        bias_steps=[0, 2, 4, 6],
+        errors_checked=5,
+    )
+    given = c.get("schedule", {})
+    unknown = sorted(set(given) - set(s))
+    if unknown:
+        raise SystemExit(f"schedule.{unknown[0]}: unknown key (allowed: {', '.join(sorted(s))})")
+    s.update(given)
+    if s["sensors"] not in c["sensors"]:
+        raise SystemExit(f"schedule.sensors = {s['sensors']!r}: allowed one of {', '.join(c['sensors'])}")
+    for k in ("error", "grid_step"):
+        if not 0 < s[k] < 0.5:
+            raise SystemExit(f"schedule.{k} = {s[k]!r}: allowed range (0, 0.5)")
+    if not 0 < s["grid_low"] < s["grid_high"]:
+        raise SystemExit("schedule.grid_low, grid_high: allowed 0 < grid_low < grid_high [kg]")
+    return s
+
+
+def bank_masses(s: dict) -> np.ndarray:
+    n = int(math.ceil(math.log(s["grid_high"] / s["grid_low"]) / math.log1p(s["grid_step"]))) + 1
+    return s["grid_low"] * (1.0 + s["grid_step"]) ** np.arange(n)
+
+
+def bank_index(s: dict, m_hat: np.ndarray, bias_steps: int) -> np.ndarray:
+    """The bank entry in use for load estimates ``m_hat``: nearest on the geometric grid, ``bias_steps`` heavier."""
+    j = np.rint(np.log(np.asarray(m_hat) / s["grid_low"]) / math.log1p(s["grid_step"])).astype(int) + int(bias_steps)
+    n = len(bank_masses(s))
+    if np.any(j < 0) or np.any(j >= n):
+        raise ValueError(f"schedule: a load estimate outside the bank's grid ({s['grid_low']}-{s['grid_high']} kg)")
+    return j
+
+
+def build_bank(c: dict, bounds: dict, s: dict, rf: float, ns: float, qs: float, delay: bool):
+    """The bank's controllers, stacked into one pytree (leading axis: the bank entry)."""
+    b = bd._bound_row(bounds, s["sensors"], rf)
+    B = c["bound"]
+    ctrls = []
+    for m in bank_masses(s):
+        ctrl = hb.sampled_controller(
+            NOMINAL.replace(ms=float(m)),
+            bd.sensor_tuple(c, s["sensors"]),
+            b["q_tyre"] * qs,
+            rf,
+            band=bd.band(B["speed"]),
+            Ts=c["spec"]["Ts"],
+            delay=delay,
+            actuator_hz=c["spec"]["actuator_hz"],
+            w_road=hb.iso_road_intensity(B["road_class"], B["speed"]),
+            q_travel=b["q_travel"],
+            quant_step=c["spec"]["quant_step"],
+            noise_scale=ns,
+        )
+        ctrls.append(ctrl.replace(label=""))
+    return jax.tree.map(lambda *a: jnp.stack(a), *ctrls)
+
+
+@jax.jit
+def _radii(bank, idx, dig, masses):
+    def one(i, ms):
+        ctrl = jax.tree.map(lambda a: a[i], bank)
+        return sampled_spectral_radius(NOMINAL.replace(ms=ms), NOMINAL, ctrl, None, dig)
+
+    return jax.vmap(one)(idx, masses)
+
+
+@partial(jax.jit, static_argnames=("n_save", "k", "n_sub", "h", "t_start"))
+def _costs(bank, idx, dig, masses, zr, keys, *, n_save, k, n_sub, h, t_start):
+    """Cost-only digital rollouts, scenario i with bank entry idx[i], plant mass masses[i], road zr[i]."""
+
+    def one(i, ms, z, key):
+        ctrl = jax.tree.map(lambda a: a[i], bank)
+        red = costs.CostReducer(save_dt=k * (n_sub * h), t_start=t_start)
+        d = replace_unchecked(dig, key=key)
+        car = NOMINAL.replace(ms=ms)
+        return rollout_digital(car, NOMINAL, ctrl, _road(z, 1e-3), d, n_save=n_save, k=k, n_sub=n_sub, h=h, reducer=red)
+
+    return jax.vmap(one)(idx, masses, zr, keys)
+
+
+def run_costs(c, s, bank, bias_steps, delay, masses, errors, zr, keys, t_start):
+    T = (zr.shape[1] - 1) * 1e-3
+    n_save, k, n_sub, h = grid(T, 1e-3, float(c["spec"]["Ts"]), None)
+    idx = bank_index(s, np.asarray(masses) * (1.0 + np.asarray(errors)), bias_steps)
+    dig = bd.digital_for(c, s["sensors"], "zoh", delay)
+    r = _costs(
+        bank,
+        jnp.asarray(idx),
+        dig,
+        jnp.asarray(masses, dtype=float),
+        jnp.asarray(zr),
+        keys,
+        n_save=n_save,
+        k=k,
+        n_sub=n_sub,
+        h=h,
+        t_start=float(t_start),
+    )
+    return {k2: np.asarray(v) for k2, v in r.items()}
+
+
+def stability(c, s, bank, bias_steps, delay) -> dict:
+    ms = bd.mass_grid(c)
+    es = np.linspace(-s["error"], s["error"], int(s["errors_checked"]))
+    M, E = np.meshgrid(ms, es, indexing="ij")
+    idx = bank_index(s, M.ravel() * (1 + E.ravel()), bias_steps)
+    dig = bd.digital_for(c, None, "zoh", delay)
+    r = np.asarray(_radii(bank, jnp.asarray(idx), dig, jnp.asarray(M.ravel()))).reshape(M.shape)
+    return {"max_radius": float(r.max()), "worst_ms": float(M.ravel()[np.argmax(r)]), "radius_by_ms": r.max(1).tolist()}
+
+
+def cand_key(rf, ns, qs, b, delay) -> str:
+    return f"{delay}|{rf:g}|{ns:g}|{qs:g}|{b}"
+
+
+def select_step(c, cache, bounds, s, banks) -> dict:
+    """Every candidate schedule: stability over (ms, e), then costs on the design road at the target
+    masses with e = -err and +err (the select step's road, seeds and passive rollouts)."""
+    done = cache.get("schedule_select")
+    L = c["lqg"]
+    sel = cache.get("select")
+    pas = sel["passive"]
+    dr = L["design_road"]
+    zr1 = bd._iso_batch([jax.random.PRNGKey(c["spec"]["seed"] + 100)], dr["road_class"], dr["speed"], dr["T"])
+    tm = np.array(L["design_masses"], dtype=float)
+    masses = np.concatenate([tm, tm])
+    errors = np.concatenate([np.full(len(tm), -s["error"]), np.full(len(tm), s["error"])])
+    zr = np.repeat(zr1, len(masses), axis=0)
+    keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 101), len(tm))
+    keys = jnp.concatenate([keys, keys])
+    pw, pt = np.tile(np.asarray(pas["wk_rms_acc"]), 2), np.tile(np.asarray(pas["rms_tyre"]), 2)
+    grid_ = [
+        (rf, ns, qs, b)
+        for rf in s["r_force"]
+        for ns in s["noise_scale"]
+        for qs in s["q_tyre_scale"]
+        for b in s["bias_steps"]
+    ]
+    for rf, ns, qs, b in tqdm(grid_, desc="schedule candidates", disable=None):
+        key = cand_key(rf, ns, qs, b, False)
+        if key in done:
+            continue
+        bank = banks(rf, ns, qs, False)
+        row = {"r_force": rf, "noise_scale": ns, "q_tyre_scale": qs, "bias_steps": b} | stability(c, s, bank, b, False)
+        row.pop("radius_by_ms")
+        if row["max_radius"] < 1.0:
+            r = run_costs(c, s, bank, b, False, masses, errors, zr, keys, 1.0)
+            row["stable"] = bool(np.all(r["stable"] > 0.5))
+            row["wk"] = float(np.max(r["wk_rms_acc"] / pw))
+            row["tyre"] = float(np.max(r["rms_tyre"] / pt))
+            row["travel"] = float(np.max(r["peak_travel"]))
+            row["saturated"] = float(np.max(r["saturated"]))
+        done[key] = row
+        cache.put("schedule_select", done)
+    return done
+
+
+def chosen(c, s, select: dict) -> dict | None:
+    L = c["lqg"]
+    ok = [
+        r
+        for r in select.values()
+        if r.get("stable") and r["tyre"] <= L["tyre_max"] and r["travel"] <= L["travel_max"] and r["saturated"] < 0.01
+    ]
+    return min(ok, key=lambda r: r["wk"]) if ok else None
+
+
+def heldout_step(c, cache, s, ch, banks) -> dict:
+    """The held-out roads and masses of experiments/buildable_design.py, each at e = -err and +err."""
+    done = cache.get("schedule_heldout")
+    held = cache.get("heldout")
+    ev = c["evaluation"]
+    key0 = jax.random.PRNGKey(c["spec"]["seed"] + 3)
+    cases = [(cl, sp, ms) for cl in ev["classes"] for sp in ev["speeds"] for ms in ev["masses"]]
+    roads_z, i = {}, 0
+    for cl in ev["classes"]:
+        for sp in ev["speeds"]:
+            roads_z[(cl, sp)] = bd._iso_batch([jax.random.fold_in(key0, i)], cl, sp, ev["T"])[0]
+            i += 1
+    masses = np.array([m for _, _, m in cases], dtype=float)
+    zr = np.stack([roads_z[(cl, sp)] for cl, sp, _ in cases])
+    keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 4), len(cases))
+    labels = [f"{cl}|{sp:g}|{ms:g}" for cl, sp, ms in cases]
+    for delay in (False, True):
+        for e in (-s["error"], s["error"]):
+            key = f"{delay}|{e:+g}"
+            if key in done:
+                continue
+            bank = banks(ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay)
+            r = run_costs(c, s, bank, ch["bias_steps"], delay, masses, np.full(len(cases), e), zr, keys, ev["t_start"])
+            done[key] = bd._pack(r, labels)
+            cache.put("schedule_heldout", done)
+    done["passive"] = held["passive"]
+    return done
+
+
+def stress_step(c, cache, s, ch, banks) -> dict:
+    done = cache.get("schedule_stress")
+    st = c["stress"]
+    key0 = jax.random.PRNGKey(c["spec"]["seed"] + 1)
+    zr = bd._iso_batch([jax.random.fold_in(key0, 0)], st["road_class"], st["speed"], st["T"])
+    tm = np.array(st["masses"], dtype=float)
+    masses = np.concatenate([tm, tm])
+    errors = np.concatenate([np.full(len(tm), -s["error"]), np.full(len(tm), s["error"])])
+    zrb = np.repeat(zr, len(masses), axis=0)
+    keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 2), len(tm))
+    keys = jnp.concatenate([keys, keys])
+    for delay in (False, True):
+        key = str(delay)
+        if key in done:
+            continue
+        bank = banks(ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay)
+        stab = stability(c, s, bank, ch["bias_steps"], delay)
+        r = run_costs(c, s, bank, ch["bias_steps"], delay, masses, errors, zrb, keys, 1.0)
+        done[key] = {
+            "max_radius": stab["max_radius"],
+            "worst_ms": stab["worst_ms"],
+            "rollouts": {
+                f"{m:g}|{e:+g}": {"stable": bool(r["stable"][i] > 0.5), "saturated": float(r["saturated"][i])}
+                for i, (m, e) in enumerate(zip(masses, errors, strict=True))
+            },
+        }
+        cache.put("schedule_stress", done)
+    return done
+
+
+def montecarlo_step(c, cache, s, ch, banks, n: int) -> dict:
+    """ms ~ U(150, 400) (the masses, roads and noise keys of experiments/buildable_design.py's Monte
+    Carlo, sample for sample) and e ~ U(-err, err); the passive car's rollouts are that study's."""
+    mc = c["montecarlo"]
+    done = cache.get("schedule_montecarlo")
+    lo, hi = c["spec"]["mass_range"]
+    masses = np.random.default_rng(c["spec"]["seed"] + 5).uniform(lo, hi, n)
+    errors = np.random.default_rng(c["spec"]["seed"] + 8).uniform(-s["error"], s["error"], n)
+    key0 = jax.random.PRNGKey(c["spec"]["seed"] + 6)
+    chunk = int(mc["chunk"])
+    for delay in (False, True):
+        rec = done.get(str(delay), {"chunk": chunk, "chunks": {}})
+        bank = None
+        todo = [i for i in range(0, n, chunk) if str(i) not in rec["chunks"]]
+        for i0 in tqdm(todo, desc=f"scheduled Monte Carlo, delay={delay}", disable=None):
+            bank = bank if bank is not None else banks(ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay)
+            idx = np.arange(i0, min(i0 + chunk, n))
+            zr = bd._iso_batch([jax.random.fold_in(key0, int(i)) for i in idx], mc["road_class"], mc["speed"], mc["T"])
+            keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(c["spec"]["seed"] + 7), int(i)) for i in idx])
+            r = run_costs(c, s, bank, ch["bias_steps"], delay, masses[idx], errors[idx], zr, keys, 1.0)
+            rec["chunks"][str(i0)] = {
+                k2: np.asarray(v).tolist()
+                for k2, v in r.items()
+                if k2 in ("wk_rms_acc", "rms_tyre", "stable", "saturated", "peak_travel")
+            }
+            done[str(delay)] = rec
+            cache.put("schedule_montecarlo", done)
+    return done
+
+
+def _worst(held: dict, key: str, labels: list[str]) -> dict:
+    pas = held["passive"]
+    rows = [held[key][lab] for lab in labels]
+    wk = [r["wk_rms_acc"] / pas[lab]["wk_rms_acc"] for r, lab in zip(rows, labels, strict=True)]
+    ty = [r["rms_tyre"] / pas[lab]["rms_tyre"] for r, lab in zip(rows, labels, strict=True)]
+    return {
+        "wk": max(wk),
+        "tyre": max(ty),
+        "travel": max(r["peak_travel"] for r in rows),
+        "stable": all(r["stable"] for r in rows),
+        "saturated": max(r["saturated"] for r in rows),
+    }
+
+
+def report(c, s, select, ch, held, stress, mc, n, out: Path, mc_passive: dict) -> None:
+    ev = c["evaluation"]
+    L = [
+        "# A load-scheduled design from a body accelerometer and a deflection sensor (S2)",
+        "",
+        "Written by `python experiments/buildable_scheduled.py` (the spec and the other designs:",
+        "[buildable_design.md](buildable_design.md)). The S2 sampled-data LQG trusting its sensors is",
+        "stable only for plants between about 0.6 and 1.05 times its design mass, so no single one covers",
+        "150-400 kg; a load estimate picks one from a bank designed on a geometric grid of body masses.",
+        "",
+        f"**The load estimate** (a measurement with its own error): m_hat = ms (1 + e), e ~ U(-{s['error']:g}, "
+        f"{s['error']:g}) per car and drive, from the static deflection through a slow filter that has",
+        "settled before the drive (constant over a rollout). Not modelled: the schedule switching while the",
+        "load changes on the move.",
+        "",
+        f"**The bank**: `h2bound.sampled_controller` (sensors {s['sensors']}, 1 kHz ZOH, 20 Hz actuator, the",
+        f"10 um ADC step) at m_j = {s['grid_low']:g} x {1 + s['grid_step']:g}^j kg ({len(bank_masses(s))} designs,",
+        f"{s['grid_low']:g}-{bank_masses(s)[-1]:.0f} kg); in use: the entry nearest to m_hat,",
+        "`bias_steps` grid steps heavier.",
+        "",
+    ]
+    n_c = len(select)
+    n_stable = sum(1 for r in select.values() if r["max_radius"] < 1)
+    L.append(
+        f"**Choice** ({n_c} candidates over r_force {s['r_force']}, noise_scale {s['noise_scale']}, q_tyre scale "
+        f"{s['q_tyre_scale']}, bias steps {s['bias_steps']}; {n_stable} stable for every ms in 150-400 kg on the "
+        f"2.5-kg grid and every e on {s['errors_checked']} points of [-{s['error']:g}, {s['error']:g}]):"
+    )
+    if ch is None:
+        L += ["", "No candidate met the constraints: no schedule is reported.", ""]
+        write_text(out, "\n".join(L) + "\n")
+        return
+    L.append(
+        f"r_force = {ch['r_force']:g}, noise_scale = {ch['noise_scale']:g}, q_tyre x {ch['q_tyre_scale']:g}, "
+        f"bias = {ch['bias_steps']} steps ({100 * ((1 + s['grid_step']) ** ch['bias_steps'] - 1):.0f} % heavier); "
+        f"max spectral radius over (ms, e) {ch['max_radius']:.6f}; on the design road at the target masses "
+        f"with e = +-{s['error']:g}: worst Wk {ch['wk']:.3f}, tyre {ch['tyre']:.3f} x passive, peak travel "
+        f"{ch['travel']:.3f} m."
+    )
+    cases = [(cl, sp, ms) for cl in ev["classes"] for sp in ev["speeds"] for ms in ev["masses"]]
+    labels = [f"{cl}|{sp:g}|{ms:g}" for cl, sp, ms in cases]
+    L += [
+        "",
+        "## Results",
+        "",
+        "(a) stability: spectral radius of the sampled loop, worst over ms in 150-400 kg (2.5 kg) and e;",
+        "60-s ISO D 30 m/s rollouts at 150 and 400 kg with e = +-err. (b) held-out roads (ISO B, C, D at",
+        "10, 20, 30 m/s, the same roads and passive rollouts as the other designs) at "
+        + ", ".join(f"{m:g}" for m in ev["masses"])
+        + " kg, each with e = -err and +err: worst ratios. (c) Monte Carlo ms ~ U(150, 400), e ~ U(-err, err)",
+        f"(n = {n}, ISO C 20 m/s, the other designs' masses, roads and noise sample for sample).",
+        "",
+        "| design | max radius | ISO D 60 s bounded / time at 3 kN | held-out worst Wk / tyre / peak travel [m] "
+        "| MC diverged | MC Wk p50 / p95 | MC tyre p50 / p95 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    results = {}
+    for delay in (False, True):
+        st = stress[str(delay)]
+        ro = st["rollouts"].values()
+        bounded = all(r["stable"] for r in ro)
+        sat = max(r["saturated"] for r in ro)
+        w = [_worst(held, f"{delay}|{e:+g}", labels) for e in (-s["error"], s["error"])]
+        hw = {k: max(x[k] for x in w) for k in ("wk", "tyre", "travel", "saturated")}
+        rec = mc[str(delay)]
+        arr = bd._mc_arrays(rec, n)
+        pas = bd._mc_arrays(mc_passive, n)
+        ok = arr["stable"].astype(bool)
+        rw = arr["wk_rms_acc"][ok] / pas["wk_rms_acc"][ok]
+        rt = arr["rms_tyre"][ok] / pas["rms_tyre"][ok]
+        name = "S2 scheduled" + (" (delay)" if delay else "")
+        L.append(
+            f"| {name} | {st['max_radius']:.6f} | {'yes' if bounded else 'NO'} / {100 * sat:.2f} % | "
+            f"{hw['wk']:.3f} / {hw['tyre']:.3f} / {hw['travel']:.3f} | {int((~ok).sum())} of {ok.size} | "
+            f"{np.median(rw):.3f} / {np.percentile(rw, 95):.3f} | {np.median(rt):.3f} / {np.percentile(rt, 95):.3f} |"
+        )
+        results[name] = dict(max_radius=st["max_radius"], heldout=hw, mc_diverged=int((~ok).sum()), mc_n=int(ok.size))
+        results[name] |= dict(
+            mc_wk=[float(np.median(rw)), float(np.percentile(rw, 95))],
+            mc_tyre=[float(np.median(rt)), float(np.percentile(rt, 95))],
+        )
+    L += [
+        "",
+        "Targets (issue 17, S2): radius < 1 over 150-400 kg; held-out Wk <= 0.86, tyre <= 1.0, peak travel",
+        "<= 0.12 m; 0 Monte Carlo divergences. The continuous-time bound of these sensors with the mass",
+        "known (buildable_design.md): 0.823 (r_force 0.1), 0.857 (r_force 1).",
+        "",
+        "Provenance: " + ", ".join(f"{k} {v}" for k, v in provenance(config=s)["versions"].items()),
+    ]
+    write_text(out, "\n".join(L) + "\n")
+    return results
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default=str(bd.REPO / "configs" / "buildable.toml"))
+    ap.add_argument("--out", default=str(bd.REPO / "runs" / "buildable"))
+    ap.add_argument("--report", default=str(bd.REPO / "docs" / "buildable_scheduled.md"))
+    ap.add_argument("--mc-n", type=int, default=None)
+    ap.add_argument("--only", default=",".join(STEPS))
+    args = ap.parse_args(argv)
+    steps = set(args.only.split(","))
+    c = bd.load_config(Path(args.config))
+    s = sched_cfg(c)
+    cache = bd.Cache(Path(args.out))
+    bounds = cache.get("bounds")
+    if not bounds or not cache.get("select") or not cache.get("heldout") or not cache.get("montecarlo"):
+        raise SystemExit("run experiments/buildable_design.py first (bounds, select, heldout, montecarlo)")
+    memo: dict = {}
+
+    def banks(rf, ns, qs, delay):
+        k = (rf, ns, qs, delay)
+        if k not in memo:
+            memo.clear()  # one bank at a time in memory
+            memo[k] = build_bank(c, bounds, s, rf, ns, qs, delay)
+        return memo[k]
+
+    select = select_step(c, cache, bounds, s, banks) if "select" in steps else cache.get("schedule_select")
+    ch = chosen(c, s, select)
+    if ch is None:
+        print("no schedule met the constraints")
+        report(c, s, select, None, None, None, None, 0, Path(args.report), {})
+        return 1
+    print("chosen:", ch)
+    held = heldout_step(c, cache, s, ch, banks) if "heldout" in steps else cache.get("schedule_heldout")
+    stress = stress_step(c, cache, s, ch, banks) if "stress" in steps else cache.get("schedule_stress")
+    n = int(args.mc_n if args.mc_n is not None else 2000)
+    mc = montecarlo_step(c, cache, s, ch, banks, n) if "montecarlo" in steps else cache.get("schedule_montecarlo")
+    if "report" in steps:
+        mc_passive = cache.get("montecarlo")["passive|False"]
+        have = sum(len(v["wk_rms_acc"]) for v in mc_passive["chunks"].values())
+        if have < n:
+            raise SystemExit(f"the passive Monte Carlo has {have} samples < {n}: run buildable_design.py --mc-n {n}")
+        res = report(c, s, select, ch, held, stress, mc, n, Path(args.report), mc_passive)
+        print(res)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
