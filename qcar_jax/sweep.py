@@ -697,6 +697,9 @@ def run_sweep(
             write_json(out / "summary.json", summary)
             write_text(out / "summary.md", summary_markdown(cfg, summary))
             _write_csv(out / "summary.csv", summary)
+            from .tables import write_table
+
+            write_table(out)  # results.csv (+ results.parquet): one row per rollout
             if report:
                 from .sweep_plots import sweep_figures
 
