@@ -111,6 +111,7 @@ nav:
       - Batched evaluation: api/evaluate.md
       - Tuning: api/tune.md
       - Sweeps: api/sweep.md
+      - Sweep results as a table: api/tables.md
       - Parameters by name: api/params.md
       - H2 bound: api/h2bound.md
       - python-control interop: api/interop.md
