@@ -91,6 +91,7 @@ nav:
       - Digital results: digital_results.md
       - Sensor bounds: sensor_bounds.md
       - A design you could build: buildable_design.md
+      - The load-scheduled design (S2): buildable_scheduled.md
   - How it is tested: testing.md
   - Code layout: layout.md
   - API reference:

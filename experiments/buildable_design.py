@@ -843,7 +843,7 @@ def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None) -> list[str]:
             line += (
                 f" Its sampled LQG trusting the sensors is stable only for {rk['range'][0]:g}-{rk['range'][1]:g} kg: "
                 "robustness to the unknown mass needs the filter to trust them less (noise_scale), which costs most of the gain "
-                "(the unknown mass limits it; a load estimate, not used here, is the next step)."
+                "(the unknown mass limits it; with a load estimate: [the load-scheduled design](buildable_scheduled.md))."
             )
         else:
             line += (

@@ -68,7 +68,12 @@ def sched_cfg(c: dict) -> dict:
         noise_scale=[1.0, 3.0],
         q_tyre_scale=[1.0, 1.3, 1.6],
         bias_steps=[0, 2, 4, 6],
+        q_travel=[None],  # None: the bound's travel weight for that r_force
         errors_checked=5,
+        rough_road={"road_class": "D", "speed": 20.0, "T": 20.0},
+        rough_masses=[180.0, 260.0],
+        rough_saturated_max=0.05,
+        delay_grid={},  # overrides of the candidate lists for the delayed loop
     )
     given = c.get("schedule", {})
     unknown = sorted(set(given) - set(s))
@@ -99,27 +104,38 @@ def bank_index(s: dict, m_hat: np.ndarray, bias_steps: int) -> np.ndarray:
     return j
 
 
-def build_bank(c: dict, bounds: dict, s: dict, rf: float, ns: float, qs: float, delay: bool):
-    """The bank's controllers, stacked into one pytree (leading axis: the bank entry)."""
+def design_kwargs(c: dict, bounds: dict, s: dict, rf: float, ns: float, qs: float, qt, delay: bool) -> dict:
+    """The keyword arguments of h2bound.sampled_controller (all but the car) of a bank (JSON-able)."""
     b = bd._bound_row(bounds, s["sensors"], rf)
     B = c["bound"]
-    ctrls = []
-    for m in bank_masses(s):
-        ctrl = hb.sampled_controller(
-            NOMINAL.replace(ms=float(m)),
-            bd.sensor_tuple(c, s["sensors"]),
-            b["q_tyre"] * qs,
-            rf,
-            band=bd.band(B["speed"]),
-            Ts=c["spec"]["Ts"],
-            delay=delay,
-            actuator_hz=c["spec"]["actuator_hz"],
-            w_road=hb.iso_road_intensity(B["road_class"], B["speed"]),
-            q_travel=b["q_travel"],
-            quant_step=c["spec"]["quant_step"],
-            noise_scale=ns,
-        )
-        ctrls.append(ctrl.replace(label=""))
+    return dict(
+        sensors=[list(x) for x in bd.sensor_tuple(c, s["sensors"])],
+        q_tyre=float(b["q_tyre"] * qs),
+        r_force=float(rf),
+        band=list(bd.band(B["speed"])),
+        Ts=float(c["spec"]["Ts"]),
+        delay=bool(delay),
+        actuator_hz=float(c["spec"]["actuator_hz"]),
+        w_road=float(hb.iso_road_intensity(B["road_class"], B["speed"])),
+        q_travel=float(b["q_travel"] if qt is None else qt),
+        quant_step=float(c["spec"]["quant_step"]),
+        noise_scale=float(ns),
+    )
+
+
+def bank_entry(kw: dict, ms: float):
+    """Bank entry designed at body mass ``ms`` from :func:`design_kwargs`' arguments."""
+    kw = dict(kw)
+    sensors = tuple((str(n), float(r)) for n, r in kw.pop("sensors"))
+    q_tyre, r_force = kw.pop("q_tyre"), kw.pop("r_force")
+    kw["band"] = tuple(kw["band"])
+    return hb.sampled_controller(NOMINAL.replace(ms=float(ms)), sensors, q_tyre, r_force, **kw).replace(label="")
+
+
+def build_bank(c: dict, bounds: dict, s: dict, rf: float, ns: float, qs: float, qt, delay: bool):
+    """The bank's controllers, stacked into one pytree (leading axis: the bank entry)."""
+    kw = design_kwargs(c, bounds, s, rf, ns, qs, qt, delay)
+    ctrls = [bank_entry(kw, m) for m in bank_masses(s)]
     return jax.tree.map(lambda *a: jnp.stack(a), *ctrls)
 
 
@@ -177,8 +193,29 @@ def stability(c, s, bank, bias_steps, delay) -> dict:
     return {"max_radius": float(r.max()), "worst_ms": float(M.ravel()[np.argmax(r)]), "radius_by_ms": r.max(1).tolist()}
 
 
-def cand_key(rf, ns, qs, b, delay) -> str:
-    return f"{delay}|{rf:g}|{ns:g}|{qs:g}|{b}"
+def cand_key(rf, ns, qs, b, delay, qt=None) -> str:
+    return f"{delay}|{rf:g}|{ns:g}|{qs:g}|{b}" + ("" if qt is None else f"|qt{qt:g}")
+
+
+def tag(ch: dict) -> str:
+    """The cache key part of a chosen schedule (a different choice is evaluated afresh)."""
+    qt = ch.get("q_travel")
+    return f"{ch['r_force']:g}|{ch['noise_scale']:g}|{ch['q_tyre_scale']:g}|{ch['bias_steps']}" + (
+        "" if qt is None else f"|qt{qt:g}"
+    )
+
+
+def bank_of(banks, ch: dict, delay: bool):
+    return banks(ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay)
+
+
+def _pm_cases(c, s, road: dict, seed_offset: int, masses) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every mass with e = -err, then with e = +err, on one seeded road: masses, errors, road samples."""
+    key = jax.random.PRNGKey(c["spec"]["seed"] + seed_offset)
+    zr1 = bd._iso_batch([key], road["road_class"], road["speed"], road["T"])
+    m = np.array(masses, dtype=float)
+    errors = np.concatenate([np.full(len(m), -s["error"]), np.full(len(m), s["error"])])
+    return np.concatenate([m, m]), errors, np.repeat(zr1, 2 * len(m), axis=0)
 
 
 def select_step(c, cache, bounds, s, banks) -> dict:
@@ -188,55 +225,72 @@ def select_step(c, cache, bounds, s, banks) -> dict:
     L = c["lqg"]
     sel = cache.get("select")
     pas = sel["passive"]
-    dr = L["design_road"]
-    zr1 = bd._iso_batch([jax.random.PRNGKey(c["spec"]["seed"] + 100)], dr["road_class"], dr["speed"], dr["T"])
-    tm = np.array(L["design_masses"], dtype=float)
-    masses = np.concatenate([tm, tm])
-    errors = np.concatenate([np.full(len(tm), -s["error"]), np.full(len(tm), s["error"])])
-    zr = np.repeat(zr1, len(masses), axis=0)
-    keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 101), len(tm))
+    masses, errors, zr = _pm_cases(c, s, L["design_road"], 100, L["design_masses"])
+    keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 101), len(L["design_masses"]))
     keys = jnp.concatenate([keys, keys])
     pw, pt = np.tile(np.asarray(pas["wk_rms_acc"]), 2), np.tile(np.asarray(pas["rms_tyre"]), 2)
-    grid_ = [
-        (rf, ns, qs, b)
-        for rf in s["r_force"]
-        for ns in s["noise_scale"]
-        for qs in s["q_tyre_scale"]
-        for b in s["bias_steps"]
-    ]
-    for rf, ns, qs, b in tqdm(grid_, desc="schedule candidates", disable=None):
-        key = cand_key(rf, ns, qs, b, False)
-        if key in done:
+    # a rough design road (not held out): the peak travel and the time at the force limit
+    r_masses, r_errors, zr_r = _pm_cases(c, s, s["rough_road"], 102, s["rough_masses"])
+    r_keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 103), len(r_masses))
+    grid_ = []
+    for delay in (False, True):
+        g = s | (s["delay_grid"] if delay else {})  # the delayed loop's own candidates
+        grid_ += [
+            (rf, ns, qs, qt, b, delay)
+            for rf in g["r_force"]
+            for ns in g["noise_scale"]
+            for qs in g["q_tyre_scale"]
+            for qt in g["q_travel"]
+            for b in g["bias_steps"]
+        ]
+    for rf, ns, qs, qt, b, delay in tqdm(grid_, desc="schedule candidates", disable=None):
+        key = cand_key(rf, ns, qs, b, delay, qt)
+        if key in done and (done[key]["max_radius"] >= 1.0 or "rough_travel" in done[key]):
             continue
-        bank = banks(rf, ns, qs, False)
-        row = {"r_force": rf, "noise_scale": ns, "q_tyre_scale": qs, "bias_steps": b} | stability(c, s, bank, b, False)
+        bank = banks(rf, ns, qs, qt, delay)
+        row = {"r_force": rf, "noise_scale": ns, "q_tyre_scale": qs, "q_travel": qt, "bias_steps": b, "delay": delay}
+        row |= stability(c, s, bank, b, delay)
         row.pop("radius_by_ms")
         if row["max_radius"] < 1.0:
-            r = run_costs(c, s, bank, b, False, masses, errors, zr, keys, 1.0)
+            r = run_costs(c, s, bank, b, delay, masses, errors, zr, keys, 1.0)
             row["stable"] = bool(np.all(r["stable"] > 0.5))
             row["wk"] = float(np.max(r["wk_rms_acc"] / pw))
             row["tyre"] = float(np.max(r["rms_tyre"] / pt))
             row["travel"] = float(np.max(r["peak_travel"]))
             row["saturated"] = float(np.max(r["saturated"]))
+            rough = run_costs(c, s, bank, b, delay, r_masses, r_errors, zr_r, r_keys, 1.0)
+            row["stable"] = row["stable"] and bool(np.all(rough["stable"] > 0.5))
+            row["rough_travel"] = float(np.max(rough["peak_travel"]))
+            row["rough_saturated"] = float(np.max(rough["saturated"]))
         done[key] = row
         cache.put("schedule_select", done)
     return done
 
 
-def chosen(c, s, select: dict) -> dict | None:
+def chosen(c, s, select: dict, delay: bool = False) -> dict | None:
+    """The eligible candidate with the lowest worst-case Wk on the design road. A rough road may
+    put the command at the force limit for a while (rough_saturated_max of the time): a limit
+    cycle is excluded by the spectral radius over every (ms, e), not by the saturation."""
     L = c["lqg"]
+    travel_max = c["evaluation"]["peak_travel_max"]
     ok = [
         r
         for r in select.values()
-        if r.get("stable") and r["tyre"] <= L["tyre_max"] and r["travel"] <= L["travel_max"] and r["saturated"] < 0.01
+        if r.get("delay", False) == delay
+        and r.get("stable")
+        and "rough_travel" in r
+        and r["tyre"] <= L["tyre_max"]
+        and r["travel"] <= L["travel_max"]
+        and r["saturated"] < bd.SAT_LIMIT
+        and r["rough_travel"] <= travel_max
+        and r["rough_saturated"] <= s["rough_saturated_max"]
     ]
     return min(ok, key=lambda r: r["wk"]) if ok else None
 
 
-def heldout_step(c, cache, s, ch, banks) -> dict:
+def heldout_step(c, cache, s, chs, banks) -> dict:
     """The held-out roads and masses of experiments/buildable_design.py, each at e = -err and +err."""
     done = cache.get("schedule_heldout")
-    held = cache.get("heldout")
     ev = c["evaluation"]
     key0 = jax.random.PRNGKey(c["spec"]["seed"] + 3)
     cases = [(cl, sp, ms) for cl in ev["classes"] for sp in ev["speeds"] for ms in ev["masses"]]
@@ -250,19 +304,19 @@ def heldout_step(c, cache, s, ch, banks) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 4), len(cases))
     labels = [f"{cl}|{sp:g}|{ms:g}" for cl, sp, ms in cases]
     for delay in (False, True):
+        ch = chs[delay]
         for e in (-s["error"], s["error"]):
-            key = f"{delay}|{e:+g}"
+            key = f"{tag(ch)}|{delay}|{e:+g}"
             if key in done:
                 continue
-            bank = banks(ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay)
+            bank = bank_of(banks, ch, delay)
             r = run_costs(c, s, bank, ch["bias_steps"], delay, masses, np.full(len(cases), e), zr, keys, ev["t_start"])
             done[key] = bd._pack(r, labels)
             cache.put("schedule_heldout", done)
-    done["passive"] = held["passive"]
     return done
 
 
-def stress_step(c, cache, s, ch, banks) -> dict:
+def stress_step(c, cache, s, chs, banks) -> dict:
     done = cache.get("schedule_stress")
     st = c["stress"]
     key0 = jax.random.PRNGKey(c["spec"]["seed"] + 1)
@@ -274,10 +328,11 @@ def stress_step(c, cache, s, ch, banks) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 2), len(tm))
     keys = jnp.concatenate([keys, keys])
     for delay in (False, True):
-        key = str(delay)
+        ch = chs[delay]
+        key = f"{tag(ch)}|{delay}"
         if key in done:
             continue
-        bank = banks(ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay)
+        bank = bank_of(banks, ch, delay)
         stab = stability(c, s, bank, ch["bias_steps"], delay)
         r = run_costs(c, s, bank, ch["bias_steps"], delay, masses, errors, zrb, keys, 1.0)
         done[key] = {
@@ -292,7 +347,7 @@ def stress_step(c, cache, s, ch, banks) -> dict:
     return done
 
 
-def montecarlo_step(c, cache, s, ch, banks, n: int) -> dict:
+def montecarlo_step(c, cache, s, chs, banks, n: int) -> dict:
     """ms ~ U(150, 400) (the masses, roads and noise keys of experiments/buildable_design.py's Monte
     Carlo, sample for sample) and e ~ U(-err, err); the passive car's rollouts are that study's."""
     mc = c["montecarlo"]
@@ -302,12 +357,33 @@ def montecarlo_step(c, cache, s, ch, banks, n: int) -> dict:
     errors = np.random.default_rng(c["spec"]["seed"] + 8).uniform(-s["error"], s["error"], n)
     key0 = jax.random.PRNGKey(c["spec"]["seed"] + 6)
     chunk = int(mc["chunk"])
+    # the passive car: the study's chunks where it has them (the same samples), the rest computed here
+    study = cache.get("montecarlo").get("passive|False", {"chunk": chunk, "chunks": {}})
+    pas = done.get("passive", {"chunk": chunk, "chunks": {}})
+    for i0 in tqdm(range(0, n, chunk), desc="passive Monte Carlo", disable=None):
+        if str(i0) in pas["chunks"]:
+            continue
+        if study.get("chunk") == chunk and str(i0) in study["chunks"]:
+            pas["chunks"][str(i0)] = study["chunks"][str(i0)]
+        else:
+            idx = np.arange(i0, min(i0 + chunk, n))
+            zr = bd._iso_batch([jax.random.fold_in(key0, int(i)) for i in idx], mc["road_class"], mc["speed"], mc["T"])
+            keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(c["spec"]["seed"] + 7), int(i)) for i in idx])
+            r = bd.rollout_costs(c, None, None, "zoh", False, masses[idx], zr, keys, 1.0, passive=True)
+            pas["chunks"][str(i0)] = {
+                k2: np.asarray(v).tolist()
+                for k2, v in r.items()
+                if k2 in ("wk_rms_acc", "rms_tyre", "stable", "saturated", "peak_travel")
+            }
+        done["passive"] = pas
+        cache.put("schedule_montecarlo", done)
     for delay in (False, True):
-        rec = done.get(str(delay), {"chunk": chunk, "chunks": {}})
+        ch = chs[delay]
+        rec = done.get(f"{tag(ch)}|{delay}", {"chunk": chunk, "chunks": {}})
         bank = None
         todo = [i for i in range(0, n, chunk) if str(i) not in rec["chunks"]]
         for i0 in tqdm(todo, desc=f"scheduled Monte Carlo, delay={delay}", disable=None):
-            bank = bank if bank is not None else banks(ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay)
+            bank = bank if bank is not None else bank_of(banks, ch, delay)
             idx = np.arange(i0, min(i0 + chunk, n))
             zr = bd._iso_batch([jax.random.fold_in(key0, int(i)) for i in idx], mc["road_class"], mc["speed"], mc["T"])
             keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(c["spec"]["seed"] + 7), int(i)) for i in idx])
@@ -317,7 +393,7 @@ def montecarlo_step(c, cache, s, ch, banks, n: int) -> dict:
                 for k2, v in r.items()
                 if k2 in ("wk_rms_acc", "rms_tyre", "stable", "saturated", "peak_travel")
             }
-            done[str(delay)] = rec
+            done[f"{tag(ch)}|{delay}"] = rec
             cache.put("schedule_montecarlo", done)
     return done
 
@@ -336,7 +412,8 @@ def _worst(held: dict, key: str, labels: list[str]) -> dict:
     }
 
 
-def report(c, s, select, ch, held, stress, mc, n, out: Path, mc_passive: dict) -> None:
+def report(c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict) -> dict | None:
+    ch = None if chs is None else chs[False]
     ev = c["evaluation"]
     L = [
         "# A load-scheduled design from a body accelerometer and a deflection sensor (S2)",
@@ -361,20 +438,43 @@ def report(c, s, select, ch, held, stress, mc, n, out: Path, mc_passive: dict) -
     n_stable = sum(1 for r in select.values() if r["max_radius"] < 1)
     L.append(
         f"**Choice** ({n_c} candidates over r_force {s['r_force']}, noise_scale {s['noise_scale']}, q_tyre scale "
-        f"{s['q_tyre_scale']}, bias steps {s['bias_steps']}; {n_stable} stable for every ms in 150-400 kg on the "
-        f"2.5-kg grid and every e on {s['errors_checked']} points of [-{s['error']:g}, {s['error']:g}]):"
+        f"{s['q_tyre_scale']}, q_travel {s['q_travel']}, bias steps {s['bias_steps']} (earlier grids' candidates "
+        "kept in the cache count too); "
+        f"{n_stable} stable for every ms in 150-400 kg on the 2.5-kg grid and every e on {s['errors_checked']} "
+        f"points of [-{s['error']:g}, {s['error']:g}]; eligible: tyre <= {c['lqg']['tyre_max']:g} x passive and peak "
+        f"travel <= {c['lqg']['travel_max']:g} m on the design road, peak travel <= "
+        f"{c['evaluation']['peak_travel_max']:g} m and at most {100 * s['rough_saturated_max']:g} % of the time "
+        "at the force limit "
+        f"on a rough design road (ISO {s['rough_road']['road_class']} at {s['rough_road']['speed']:g} m/s, "
+        f"{', '.join(f'{m:g}' for m in s['rough_masses'])} kg, e = +-err); the lowest worst-case Wk wins):"
     )
     if ch is None:
         L += ["", "No candidate met the constraints: no schedule is reported.", ""]
         write_text(out, "\n".join(L) + "\n")
         return
+    qt_text = "the bound's" if ch.get("q_travel") is None else f"{ch['q_travel']:g}"
     L.append(
         f"r_force = {ch['r_force']:g}, noise_scale = {ch['noise_scale']:g}, q_tyre x {ch['q_tyre_scale']:g}, "
+        f"q_travel = {qt_text}, "
+        f"rough-road peak travel {ch['rough_travel']:.3f} m, "
         f"bias = {ch['bias_steps']} steps ({100 * ((1 + s['grid_step']) ** ch['bias_steps'] - 1):.0f} % heavier); "
         f"max spectral radius over (ms, e) {ch['max_radius']:.6f}; on the design road at the target masses "
         f"with e = +-{s['error']:g}: worst Wk {ch['wk']:.3f}, tyre {ch['tyre']:.3f} x passive, peak travel "
         f"{ch['travel']:.3f} m."
     )
+    d = chs[True]
+    if d is ch:
+        L.append(
+            "With the one-sample delay no candidate was eligible (the delayed loop's grid: "
+            f"{s['delay_grid'] or 'the same'}); the same parameters are reported, as they are."
+        )
+    else:
+        L.append(
+            f"With the one-sample delay, its own choice (grid {s['delay_grid'] or 'the same'}): r_force = "
+            f"{d['r_force']:g}, noise_scale = {d['noise_scale']:g}, q_tyre x {d['q_tyre_scale']:g}, q_travel = "
+            f"{d.get('q_travel')}, bias = {d['bias_steps']} steps; max radius {d['max_radius']:.6f}; design road worst "
+            f"Wk {d['wk']:.3f}, tyre {d['tyre']:.3f}; rough-road peak travel {d['rough_travel']:.3f} m."
+        )
     cases = [(cl, sp, ms) for cl in ev["classes"] for sp in ev["speeds"] for ms in ev["masses"]]
     labels = [f"{cl}|{sp:g}|{ms:g}" for cl, sp, ms in cases]
     L += [
@@ -388,19 +488,21 @@ def report(c, s, select, ch, held, stress, mc, n, out: Path, mc_passive: dict) -
         + " kg, each with e = -err and +err: worst ratios. (c) Monte Carlo ms ~ U(150, 400), e ~ U(-err, err)",
         f"(n = {n}, ISO C 20 m/s, the other designs' masses, roads and noise sample for sample).",
         "",
-        "| design | max radius | ISO D 60 s bounded / time at 3 kN | held-out worst Wk / tyre / peak travel [m] "
+        "| design | max radius | ISO D 60 s bounded / time at 3 kN "
+        "| held-out worst Wk / tyre / peak travel [m] / time at 3 kN "
         "| MC diverged | MC Wk p50 / p95 | MC tyre p50 / p95 |",
         "|---|---|---|---|---|---|---|",
     ]
     results = {}
     for delay in (False, True):
-        st = stress[str(delay)]
+        ch = chs[delay]
+        st = stress[f"{tag(ch)}|{delay}"]
         ro = st["rollouts"].values()
         bounded = all(r["stable"] for r in ro)
         sat = max(r["saturated"] for r in ro)
-        w = [_worst(held, f"{delay}|{e:+g}", labels) for e in (-s["error"], s["error"])]
+        w = [_worst(held, f"{tag(ch)}|{delay}|{e:+g}", labels) for e in (-s["error"], s["error"])]
         hw = {k: max(x[k] for x in w) for k in ("wk", "tyre", "travel", "saturated")}
-        rec = mc[str(delay)]
+        rec = mc[f"{tag(ch)}|{delay}"]
         arr = bd._mc_arrays(rec, n)
         pas = bd._mc_arrays(mc_passive, n)
         ok = arr["stable"].astype(bool)
@@ -409,7 +511,8 @@ def report(c, s, select, ch, held, stress, mc, n, out: Path, mc_passive: dict) -
         name = "S2 scheduled" + (" (delay)" if delay else "")
         L.append(
             f"| {name} | {st['max_radius']:.6f} | {'yes' if bounded else 'NO'} / {100 * sat:.2f} % | "
-            f"{hw['wk']:.3f} / {hw['tyre']:.3f} / {hw['travel']:.3f} | {int((~ok).sum())} of {ok.size} | "
+            f"{hw['wk']:.3f} / {hw['tyre']:.3f} / {hw['travel']:.3f} / {100 * hw['saturated']:.1f} % | "
+            f"{int((~ok).sum())} of {ok.size} | "
             f"{np.median(rw):.3f} / {np.percentile(rw, 95):.3f} | {np.median(rt):.3f} / {np.percentile(rt, 95):.3f} |"
         )
         results[name] = dict(max_radius=st["max_radius"], heldout=hw, mc_diverged=int((~ok).sum()), mc_n=int(ok.size))
@@ -418,6 +521,10 @@ def report(c, s, select, ch, held, stress, mc, n, out: Path, mc_passive: dict) -
             mc_tyre=[float(np.median(rt)), float(np.percentile(rt, 95))],
         )
     L += [
+        "",
+        "Time at 3 kN: the worst rollout (ISO D at 30 m/s, rougher than any road the choice used). Every",
+        "(ms, e) has a stable linearised loop (max radius < 1), so a saturated stretch there is the actuator's",
+        "limit on that road, not a limit cycle; the no-delay design (r_force 0.1) is the one that asks for it.",
         "",
         "Targets (issue 17, S2): radius < 1 over 150-400 kg; held-out Wk <= 0.86, tyre <= 1.0, peak travel",
         "<= 0.12 m; 0 Monte Carlo divergences. The continuous-time bound of these sensors with the mass",
@@ -429,12 +536,55 @@ def report(c, s, select, ch, held, stress, mc, n, out: Path, mc_passive: dict) -
     return results
 
 
+def write_schedule_json(c, s, bounds, chs, results, path: Path) -> None:
+    """The shipped schedule (configs/buildable_scheduled.json): how to rebuild each bank entry
+    (h2bound.sampled_controller's arguments), the rule that picks one, the digital settings, results."""
+    from qcar_jax.io import write_json
+
+    out = {}
+    for delay in (False, True):
+        ch = chs[delay]
+        dig = {
+            "Ts": c["spec"]["Ts"],
+            "method": "zoh",
+            "delay": delay,
+            "actuator_hz": c["spec"]["actuator_hz"],
+            "umax": c["spec"]["umax"],
+            "quant_step": c["spec"]["quant_step"],
+            "seed": c["spec"]["seed"],
+        }
+        for sig, rms in c["sensors"][s["sensors"]].items():
+            dig[bd.SENSOR_NOISE[sig]] = float(rms)
+        name = "S2_scheduled" + ("_delay" if delay else "")
+        out[name] = {
+            "bank": {
+                "masses": "grid_low * (1 + grid_step) ** j, j = 0 .. n - 1 [kg]",
+                "grid_low": s["grid_low"],
+                "grid_step": s["grid_step"],
+                "n": len(bank_masses(s)),
+                "sampled_controller": design_kwargs(
+                    c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay
+                ),
+            },
+            "rule": {
+                "load_estimate": f"m_hat = ms (1 + e), |e| <= {s['error']:g}",
+                "index": "round(log(m_hat / grid_low) / log(1 + grid_step)) + bias_steps",
+                "bias_steps": ch["bias_steps"],
+                "error": s["error"],
+            },
+            "digital": dig,
+            "results": results.get("S2 scheduled" + (" (delay)" if delay else "")),
+        }
+    write_json(path, out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", default=str(bd.REPO / "configs" / "buildable.toml"))
     ap.add_argument("--out", default=str(bd.REPO / "runs" / "buildable"))
     ap.add_argument("--report", default=str(bd.REPO / "docs" / "buildable_scheduled.md"))
     ap.add_argument("--mc-n", type=int, default=None)
+    ap.add_argument("--designs-json", default=str(bd.REPO / "configs" / "buildable_scheduled.json"))
     ap.add_argument("--only", default=",".join(STEPS))
     args = ap.parse_args(argv)
     steps = set(args.only.split(","))
@@ -446,11 +596,11 @@ def main(argv=None) -> int:
         raise SystemExit("run experiments/buildable_design.py first (bounds, select, heldout, montecarlo)")
     memo: dict = {}
 
-    def banks(rf, ns, qs, delay):
-        k = (rf, ns, qs, delay)
+    def banks(rf, ns, qs, qt, delay):
+        k = (rf, ns, qs, qt, delay)
         if k not in memo:
             memo.clear()  # one bank at a time in memory
-            memo[k] = build_bank(c, bounds, s, rf, ns, qs, delay)
+            memo[k] = build_bank(c, bounds, s, rf, ns, qs, qt, delay)
         return memo[k]
 
     select = select_step(c, cache, bounds, s, banks) if "select" in steps else cache.get("schedule_select")
@@ -459,17 +609,17 @@ def main(argv=None) -> int:
         print("no schedule met the constraints")
         report(c, s, select, None, None, None, None, 0, Path(args.report), {})
         return 1
-    print("chosen:", ch)
-    held = heldout_step(c, cache, s, ch, banks) if "heldout" in steps else cache.get("schedule_heldout")
-    stress = stress_step(c, cache, s, ch, banks) if "stress" in steps else cache.get("schedule_stress")
+    # the delayed loop: its own choice if one is eligible, else the same parameters (reported as they are)
+    chs = {False: ch, True: chosen(c, s, select, True) or ch}
+    print("chosen:", chs)
+    held = heldout_step(c, cache, s, chs, banks) if "heldout" in steps else cache.get("schedule_heldout")
+    held["passive"] = cache.get("heldout")["passive"]  # the other designs' passive rollouts (same roads)
+    stress = stress_step(c, cache, s, chs, banks) if "stress" in steps else cache.get("schedule_stress")
     n = int(args.mc_n if args.mc_n is not None else 2000)
-    mc = montecarlo_step(c, cache, s, ch, banks, n) if "montecarlo" in steps else cache.get("schedule_montecarlo")
+    mc = montecarlo_step(c, cache, s, chs, banks, n) if "montecarlo" in steps else cache.get("schedule_montecarlo")
     if "report" in steps:
-        mc_passive = cache.get("montecarlo")["passive|False"]
-        have = sum(len(v["wk_rms_acc"]) for v in mc_passive["chunks"].values())
-        if have < n:
-            raise SystemExit(f"the passive Monte Carlo has {have} samples < {n}: run buildable_design.py --mc-n {n}")
-        res = report(c, s, select, ch, held, stress, mc, n, Path(args.report), mc_passive)
+        res = report(c, s, select, chs, held, stress, mc, n, Path(args.report), mc["passive"])
+        write_schedule_json(c, s, bounds, chs, res, Path(args.designs_json))
         print(res)
     return 0
 

@@ -49,3 +49,52 @@ def test_bad_digital_entries_name_the_field():
         digital_from_json({"Ts": 1e-3, "colour": 1}, "S9.digital")
     with pytest.raises(ValueError, match="no design 'nope'"):
         load_design_file(FILE, "nope")
+
+
+SCHEDULED = FILE.parent / "buildable_scheduled.json"
+
+
+def _bank_entry(entry: dict, ms_hat: float):
+    """The bank entry the shipped rule picks for a load estimate ms_hat, rebuilt from its arguments."""
+    import math
+
+    from qcar_jax import h2bound
+
+    bank, rule = entry["bank"], entry["rule"]
+    j = round(math.log(ms_hat / bank["grid_low"]) / math.log1p(bank["grid_step"])) + rule["bias_steps"]
+    assert 0 <= j < bank["n"]
+    kw = dict(bank["sampled_controller"])
+    sensors = tuple((n, r) for n, r in kw.pop("sensors"))
+    q_tyre, r_force = kw.pop("q_tyre"), kw.pop("r_force")
+    kw["band"] = tuple(kw["band"])
+    design_ms = bank["grid_low"] * (1 + bank["grid_step"]) ** j
+    return h2bound.sampled_controller(CAR.replace(ms=design_ms), sensors, q_tyre, r_force, **kw)
+
+
+def test_the_load_scheduled_design_is_stable_where_it_says_at_the_corners():
+    """configs/buildable_scheduled.json (experiments/buildable_scheduled.py): each bank entry the
+    rule picks for the extreme loads and load-estimate errors, rebuilt from the stored arguments,
+    closes a stable sampled loop with the plant it meets, exactly when the study says it is stable
+    over the whole range; a 2-s rough-road rollout of the heaviest case stays bounded."""
+    entries = json.loads(SCHEDULED.read_text())
+    assert entries["S2_scheduled"]["results"]["max_radius"] < 1.0  # the claim of the no-delay design
+    for name, entry in entries.items():
+        err = entry["rule"]["error"]
+        dig = digital_from_json(entry["digital"])
+        plain = dig.replace(key=None, noise_rms_acc=0.0, noise_rms_travel=0.0)
+        claimed = entry["results"]["max_radius"] < 1.0
+        radii = []
+        for ms, e in ((150.0, -err), (150.0, err), (216.75, 0.0), (400.0, -err), (400.0, err)):
+            ctrl = _bank_entry(entry, ms * (1 + e))
+            radii.append(float(sampled_spectral_radius(CAR.replace(ms=ms), CAR, ctrl, None, plain)))
+        if claimed:
+            assert max(radii) < 1.0, (name, radii)
+            assert max(radii) <= entry["results"]["max_radius"] + 1e-9  # the corners are inside the checked grid
+        else:
+            assert max(radii) <= entry["results"]["max_radius"] + 1e-9, (name, radii)
+    entry = entries["S2_scheduled"]
+    ctrl = _bank_entry(entry, 400.0 * (1 - entry["rule"]["error"]))
+    dig = digital_from_json(entry["digital"])
+    rough = roads.iso8608(jax.random.PRNGKey(5), road_class="D", speed=30.0, duration=2.0)
+    traj, _ = simulate_samples(CAR.replace(ms=400.0), ctrl, rough, dig, T=2.0, nominal=CAR)
+    assert bool(traj.stable[()])

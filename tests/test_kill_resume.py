@@ -155,6 +155,7 @@ def _sweep(tmp_path, n, plan):
     assert not list((tmp_path / "killed" / "chunks").glob(".chunk_*"))  # no temporary file left behind
 
 
+@pytest.mark.slow  # 300 s on 2 cores; in CI: test_tune's in-process kill and the sweep's SIGKILLs below
 def test_tune_killed_twice_resumes_bit_identical(tmp_path):
     _tune(tmp_path, steps=10, plan=K.kill_plan(seed=1, n=2, max_events=2), report=False)
 

@@ -235,6 +235,7 @@ print(json.dumps({{"devices": len(jax.devices())}}))
 """
 
 
+@pytest.mark.slow  # 210 s; in CI tests/test_distributed.py checks 1 vs 4 host devices (and 2 processes) bit for bit
 def test_four_host_devices_give_identical_results(tmp_path):
     outs = {}
     for nd in (1, 4):
