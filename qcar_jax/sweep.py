@@ -907,7 +907,7 @@ def summary_markdown(cfg: SweepConfig, summary: dict[str, Any]) -> str:
         L.append(
             f"This call: {run['rollouts_this_call']} rollouts in {run['wall_s_this_call']:.1f} s on {run['devices']} "
             f"{run['device_kind']} device(s), chunks of {run['chunk_size']}: "
-            f"{run['scenario_s_per_wall_s']:.0f} simulated s per wall s."
+            f"{run['scenario_s_per_wall_s']:.3g} simulated s per wall s."
         )
     return "\n".join(L) + "\n"
 
