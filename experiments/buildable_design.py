@@ -96,6 +96,16 @@ def digital_for(c: dict, sensors: str | None, method: str, delay: bool, key=None
     return Digital(**kw)
 
 
+def digital_json(c: dict, sensors: str, method: str, delay: bool) -> dict:
+    """:func:`digital_for`'s settings as a design file stores them (params.digital_from_json's form)."""
+    s = c["spec"]
+    dig = {"Ts": s["Ts"], "method": method, "delay": delay, "actuator_hz": s["actuator_hz"], "umax": s["umax"]}
+    dig |= {"quant_step": s["quant_step"], "seed": s["seed"]}
+    for sig, rms in c["sensors"][sensors].items():
+        dig[SENSOR_NOISE[sig]] = float(rms)
+    return dig
+
+
 def band(speed: float) -> tuple[float, float]:
     return (0.011 * speed, 2.83 * speed)  # the iso8608 generator's spatial band times the speed [Hz]
 
@@ -759,17 +769,7 @@ def report(
             if nm not in des:
                 continue
             d = des[nm]
-            dig = {
-                "Ts": c["spec"]["Ts"],
-                "method": d["method"],
-                "delay": delay,
-                "actuator_hz": c["spec"]["actuator_hz"],
-                "umax": c["spec"]["umax"],
-                "quant_step": c["spec"]["quant_step"],
-                "seed": c["spec"]["seed"],
-            }
-            for sig, rms in c["sensors"][sname].items():
-                dig[SENSOR_NOISE[sig]] = float(rms)
+            dig = digital_json(c, sname, d["method"], delay)
             best[sname + ("_delay" if delay else "")] = {
                 "design": design_to_json(d["ctrl"].scheme, d["ctrl"]),
                 "digital": dig,

@@ -544,17 +544,7 @@ def write_schedule_json(c, s, bounds, chs, results, path: Path) -> None:
     out = {}
     for delay in (False, True):
         ch = chs[delay]
-        dig = {
-            "Ts": c["spec"]["Ts"],
-            "method": "zoh",
-            "delay": delay,
-            "actuator_hz": c["spec"]["actuator_hz"],
-            "umax": c["spec"]["umax"],
-            "quant_step": c["spec"]["quant_step"],
-            "seed": c["spec"]["seed"],
-        }
-        for sig, rms in c["sensors"][s["sensors"]].items():
-            dig[bd.SENSOR_NOISE[sig]] = float(rms)
+        dig = bd.digital_json(c, s["sensors"], "zoh", delay)
         name = "S2_scheduled" + ("_delay" if delay else "")
         out[name] = {
             "bank": {
