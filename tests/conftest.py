@@ -3,11 +3,42 @@ programs released before the process runs out of memory mappings."""
 
 import gc
 import os
+import subprocess
+import sys
 
-import jax
-import pytest
+# XLA:CPU's fusion emitters (the MLIR kernel generators, its default) compile this project's
+# programs about twice as slowly as the classic LLVM emitters (measured 2026-12-17, jax 0.10.2:
+# a 3-s tuning gradient 6.0 -> 3.1 s of XLA compile; tests/test_rollout_costs.py +
+# test_stability.py 281 -> 156 s), and a test spends about half its time compiling. The suite
+# runs with the classic emitters (results equal to rounding; the package itself keeps XLA's
+# default, which runs a batched rollout ~1.3x faster). Set before jax is imported (XLA reads
+# XLA_FLAGS when its backend starts) and inherited by the xdist workers and every subprocess
+# the tests start. A jaxlib that does not know the flag would abort on it, so it is probed in
+# a child process first. QCAR_JAX_TEST_XLA_DEFAULTS=1 keeps XLA's defaults.
+FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
-import qcar_jax  # noqa: F401  (turns on float64)
+
+def _use_fast_compile_flag() -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get("QCAR_JAX_TEST_XLA_DEFAULTS") == "1" or "xla_cpu_use_fusion_emitters" in flags:
+        return
+    with_flag = (flags + " " + FAST_COMPILE_FLAG).strip()
+    probe = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"
+    try:
+        env = dict(os.environ, XLA_FLAGS=with_flag, JAX_PLATFORMS="cpu")
+        ok = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, timeout=300).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        ok = False
+    if ok:
+        os.environ["XLA_FLAGS"] = with_flag
+
+
+_use_fast_compile_flag()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import qcar_jax  # noqa: F401, E402  (turns on float64)
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -25,7 +25,8 @@ TIMEOUT = 600.0  # [s] per subprocess: generous, the shared test machine can be 
 def env(devices: int = 1) -> dict[str, str]:
     e = dict(os.environ)
     e["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + ([e["PYTHONPATH"]] if e.get("PYTHONPATH") else []))
-    e["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    # appended: the suite's own XLA flags (tests/conftest.py) hold in every subprocess too
+    e["XLA_FLAGS"] = (e.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
     e["JAX_PLATFORMS"] = "cpu"
     return e
 

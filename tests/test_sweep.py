@@ -240,7 +240,10 @@ def test_four_host_devices_give_identical_results(tmp_path):
     outs = {}
     for nd in (1, 4):
         out = tmp_path / f"d{nd}"
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={nd}")
+        env = dict(
+            os.environ,
+            XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={nd}").strip(),
+        )
         code = SHARD_SCRIPT.format(tests=str(ROOT / "tests"), out=str(out))
         r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
         assert json.loads(r.stdout.strip().splitlines()[-1])["devices"] == nd
