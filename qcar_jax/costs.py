@@ -33,7 +33,7 @@ import numpy as np
 
 from .integrators import balance
 from .model import QuarterCar, check_range
-from .simulate import Trajectory, check_checkpoint
+from .simulate import Trajectory, check_checkpoint, check_unroll
 
 __all__ = [
     "GRAVITY",
@@ -532,6 +532,7 @@ def rollout_costs(
     digital: Any = None,
     limits: CostLimits | None = None,
     checkpoint: bool = True,
+    unroll: int = 1,
 ) -> dict[str, jax.Array]:
     """:func:`all_costs` of ``simulate(car, params, road, ...)``, reduced inside the rollout's scan.
 
@@ -543,7 +544,8 @@ def rollout_costs(
     ``t >= t_start`` as :func:`window` does. With ``limits`` the result also holds
     ``"penalties"``, what :func:`limit_penalties` returns (its soft peaks as streaming
     log-sum-exps; the penalties' window starts at ``limits.t_start``).
-    ``checkpoint`` (static): chunked checkpointing of the scan for reverse mode.
+    ``checkpoint`` (static): chunked checkpointing of the scan for reverse mode; ``unroll``
+    (static): ``lax.scan`` unrolling, as in :func:`qcar_jax.simulate`.
     """
     from .inputs import check_inputs
 
@@ -552,18 +554,17 @@ def rollout_costs(
         raise ValueError(f"limits must be a qcar_jax.costs.CostLimits or None, got {type(limits).__name__}")
     ctrl, nominal, steps = check_inputs(car, params, road, scheme, T, nominal, save_dt, dt, m, digital)
     check_checkpoint(checkpoint)
-    checkpoint = bool(checkpoint)
+    kw = dict(checkpoint=bool(checkpoint), unroll=check_unroll(unroll))
     if digital is not None:
         from .digital import rollout_digital
 
         n_save, k, n_sub, h = steps
         red = CostReducer(save_dt=k * (n_sub * h), t_start=float(t_start), limits=limits)
-        return rollout_digital(
-            car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h, reducer=red, checkpoint=checkpoint
-        )
+        kw |= dict(n_save=n_save, k=k, n_sub=n_sub, h=h, reducer=red)
+        return rollout_digital(car, nominal, ctrl, road, digital, **kw)
     n_save, n_sub, h = steps
     red = CostReducer(save_dt=n_sub * h, t_start=float(t_start), limits=limits)
-    return _rollout_costs(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, reducer=red, checkpoint=checkpoint)
+    return _rollout_costs(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, reducer=red, **kw)
 
 
 @functools.partial(jax.jit, static_argnames=("n_save", "n_sub", "h", "reducer", "checkpoint", "unroll"))

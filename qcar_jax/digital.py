@@ -377,7 +377,7 @@ def measurement_rows(car: QuarterCar, measures: tuple[str, ...], npl: int) -> ja
     return jnp.stack(rows) if rows else jnp.zeros((0, npl))
 
 
-@partial(jax.jit, static_argnames=("n_save", "k", "n_sub", "h", "diagnostics", "reducer", "checkpoint"))
+@partial(jax.jit, static_argnames=("n_save", "k", "n_sub", "h", "diagnostics", "reducer", "checkpoint", "unroll"))
 def rollout_digital(
     car,
     nominal,
@@ -392,13 +392,15 @@ def rollout_digital(
     diagnostics=False,
     reducer: Reducer | None = None,
     checkpoint: bool = True,
+    unroll: int = 1,
 ):
     """The digital loop of plant ``car`` and ANY controller family ``ctrl`` (its realisation discretised).
 
     Returns a :class:`Trajectory` (and with ``diagnostics`` the :class:`Samples`), or with
     ``reducer`` (static, see :func:`qcar_jax.rollout.drive`) what it makes of the saved
     samples inside the scan, the same loop body. ``checkpoint`` (static): chunked
-    ``jax.checkpoint`` of the scan for reverse mode.
+    ``jax.checkpoint`` of the scan for reverse mode; ``unroll`` (static): ``lax.scan``
+    unrolling of the loop over save intervals (the same values).
 
     What it reads: the family's ``measures`` sampled every Ts. Noise, bias and the ADC
     step act on the position sensors zs and zu; velocities and the road height (the
@@ -538,7 +540,7 @@ def rollout_digital(
             raise ValueError("rollout_digital: diagnostics need the stored samples (no reducer)")
         first["samples"] = jnp.zeros((k, 5))  # a placeholder, dropped below
     carry0 = (carry0, jnp.array(0, dtype=jnp.int32))
-    outs = drive(save_step, carry0, None, n_save, first, car=car, reducer=reducer, checkpoint=checkpoint)
+    outs = drive(save_step, carry0, None, n_save, first, car=car, reducer=reducer, checkpoint=checkpoint, unroll=unroll)
     if reducer is not None:
         return outs
     samples = outs.pop("samples", None)

@@ -43,6 +43,7 @@ def simulate(
     m: int = 4,
     digital: Any = None,
     checkpoint: bool = True,
+    unroll: int = 1,
 ) -> Trajectory:
     """Roll out the closed loop from rest.
 
@@ -80,19 +81,23 @@ def simulate(
       checkpoint: reverse-mode memory control (static): the scan runs in chunks of
         ~sqrt(n) steps, each ``jax.checkpoint``-ed (memory ~ sqrt(n), one extra forward
         pass in the backward one); False: a plain scan (reverse mode stores every step).
+      unroll: ``lax.scan`` unrolling of the loop over save intervals (static, an int >= 1;
+        the same values). Unrolling lowers the per-step loop overhead that dominates an
+        unbatched rollout (one 15-s cost-only rollout: ~2x faster at 8 on a 2-core CPU,
+        see docs/benchmarks.md), at a longer compile; batched rollouts gain little.
 
     Returns:
       :class:`Trajectory` on t = 0, save_dt, ..., T.
     """
     ctrl, nominal, steps = check_inputs(car, poles, road, scheme, T, nominal, save_dt, dt, m, digital)
     check_checkpoint(checkpoint)
+    unroll = check_unroll(unroll)
+    kw = dict(checkpoint=bool(checkpoint), unroll=unroll)
     if digital is not None:
         n_save, k, n_sub, h = steps
-        return rollout_digital(
-            car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h, checkpoint=bool(checkpoint)
-        )
+        return rollout_digital(car, nominal, ctrl, road, digital, n_save=n_save, k=k, n_sub=n_sub, h=h, **kw)
     n_save, n_sub, h = steps
-    return _simulate_controller(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, checkpoint=bool(checkpoint))
+    return _simulate_controller(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, **kw)
 
 
 def check_checkpoint(checkpoint: Any) -> None:
@@ -101,14 +106,21 @@ def check_checkpoint(checkpoint: Any) -> None:
         raise ValueError(f"checkpoint must be True or False, got {checkpoint!r}")
 
 
+def check_unroll(unroll: Any) -> int:
+    """``unroll`` as an int, or ``ValueError`` unless it is a whole number >= 1 (static: it changes the program)."""
+    if isinstance(unroll, (bool, np.bool_)) or not isinstance(unroll, (int, np.integer)) or unroll < 1:
+        raise ValueError(f"unroll must be a whole number >= 1 (lax.scan unrolling), got {unroll!r}")
+    return int(unroll)
+
+
 def check_params(scheme: str, poles: Any, nominal: QuarterCar, m: int = 4) -> None:
     """``ValueError`` unless ``poles`` is what ``scheme`` takes (and, for LQR / LQG, solvable)."""
     _check_params(scheme, poles, nominal, m)
 
 
-@partial(jax.jit, static_argnames=("n_save", "n_sub", "h", "checkpoint"))
-def _simulate_controller(car, nominal, ctrl, road, *, n_save, n_sub, h, checkpoint=True) -> Trajectory:
-    return rollout(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, checkpoint=checkpoint)
+@partial(jax.jit, static_argnames=("n_save", "n_sub", "h", "checkpoint", "unroll"))
+def _simulate_controller(car, nominal, ctrl, road, *, n_save, n_sub, h, checkpoint=True, unroll=1) -> Trajectory:
+    return rollout(car, nominal, ctrl, road, n_save=n_save, n_sub=n_sub, h=h, checkpoint=checkpoint, unroll=unroll)
 
 
 @partial(jax.jit, static_argnames=("scheme", "n_save", "n_sub", "h", "m", "checkpoint", "reducer"))

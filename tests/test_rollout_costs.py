@@ -194,3 +194,24 @@ def test_no_recompile_for_new_values():
     b = rollout_costs(CAR, SLOW, q.roads.bump(0.02, 0.08, 0.1), **kw)
     assert _rollout_costs._cache_size() == before
     assert float(a["rms_acc"]) != float(b["rms_acc"])  # different results from the one program
+
+
+@pytest.mark.parametrize("digital", [None, Digital(Ts=5e-4, method="zoh")], ids=["continuous", "digital"])
+def test_unrolled_scan_gives_the_same_rollout_and_costs(digital):
+    """unroll (static) changes only how the scan is emitted: the Trajectory and the cost-only
+    result equal unroll = 1's (3 does not divide the 300 save steps' chunks of 15 or 20, so
+    lax.scan's remainder path runs too); a bad value is named."""
+    kw = dict(scheme="model", T=0.3, digital=digital, nominal=NOM)
+    a, b = (q.simulate(CAR, SLOW, ROAD, unroll=u, **kw) for u in (1, 3))
+    for name in ("zs", "zu", "u", "zs_ddot", "disturbance_hat"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-12 * np.max(np.abs(x)), err_msg=name)
+    c1, c3 = (rollout_costs(CAR, SLOW, ROAD, t_start=0.05, limits=LIMITS, unroll=u, **kw) for u in (1, 3))
+    for k, v in jax.tree_util.tree_leaves_with_path(c1):
+        w = dict(jax.tree_util.tree_leaves_with_path(c3))[k]
+        assert abs(float(w) - float(v)) <= 1e-12 * abs(float(v)) + 1e-300, (k, float(v), float(w))
+    for bad in (0, 1.5, True, "4"):
+        with pytest.raises(ValueError, match="unroll"):
+            q.simulate(CAR, SLOW, ROAD, unroll=bad, **kw)
+        with pytest.raises(ValueError, match="unroll"):
+            rollout_costs(CAR, SLOW, ROAD, unroll=bad, **kw)
