@@ -14,10 +14,12 @@ import sys
 # default, which runs a batched rollout ~1.3x faster). Set before jax is imported (XLA reads
 # XLA_FLAGS when its backend starts) and inherited by the xdist workers and every subprocess
 # the tests start. A jaxlib that does not know the flag would abort on it, so it is probed in
-# a child process first. QCAR_JAX_TEST_XLA_DEFAULTS=1 keeps XLA's defaults. LLVM's backend
-# optimisation level 0 as well: test_rollout_costs + test_stability 177 -> 124 s more, though
-# the compiled rollout runs ~2.8x slower (a test mostly compiles).
-FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+# a child process first. QCAR_JAX_TEST_XLA_DEFAULTS=1 keeps XLA's defaults. Not used:
+# --xla_backend_optimization_level=0 (measured on a fresh clone: .ci/run 25.6 -> 16.5 min, but
+# it changed ill-conditioned results by up to 1e-6 relative: Extended.from_poles against the
+# chapter's loop 7e-6 where the test asks 1e-8, the smooth stability measure against SciPy, a
+# FixedOrder tuning gradient against finite differences; 4 failures).
+FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
 def _use_fast_compile_flag() -> None:
