@@ -181,7 +181,7 @@ SMALL = {
         "tuning.validate_every=1",
         "tuning.checkpoint_every=1",
     ],
-    "sweep": ["sweep.n=4", "sweep.chunk_size=2", "sweep.T=1.0"],
+    "sweep": ["sweep.n=4", "sweep.chunk_size=2", "sweep.T=1.0", "sweep.t_start=0.1"],  # t_start below the cut T
 }
 
 
