@@ -75,34 +75,69 @@ def scheme_figures(active: Any, passive: Any | None, scheme: str, out: Path, fir
     if scheme in BASELINES:  # no disturbance estimate to plot
         return paths + _force_figure(a, label, out, scheme, n)
 
-    fig, ax = plt.subplots(figsize=(8, 3.6))
+    fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(8, 5.4), sharex=True, height_ratios=(3, 2))
     ax.plot(a.t, a.disturbance, color="0.3", lw=2.0, label="actual")
     ax.plot(a.t, a.disturbance_hat, "--", color="C3", lw=1.2, label="estimated")
-    ax.set(xlabel="t [s]", ylabel="[kg m/s^4]", title=f"Fig. {n}: {_DIST_NAME.get(scheme, 'perturbation')}, {label}")
+    ax.set(ylabel="[kg m/s^4]", title=f"Fig. {n}: {_DIST_NAME.get(scheme, 'perturbation')}, {label}")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right")
+    _limit_startup(ax, a.t, a.disturbance, a.disturbance_hat)
+    _error_axis(ax_e, a.t, a.disturbance - a.disturbance_hat, "[kg m/s^4]")
+    ax_e.set_xlabel("t [s]")
     path = out / f"fig{n:02d}_{scheme}_disturbance.png"
     _save(fig, path)
     paths.append(path)
     n += 1
 
-    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    fig, axes = plt.subplots(4, 2, figsize=(11, 8), sharex=True)
     names = ["L", "L'", "L''", "L'''"]
     units = ["kg m", "kg m/s", "kg m/s^2", "kg m/s^3"]
-    for k, ax in enumerate(axes):
+    for k in range(4):
+        ax = axes[k, 0]
         ax.plot(a.t, a.flat[:, k], color="0.3", lw=2.0, label="actual")
         ax.plot(a.t, a.flat_hat[:, k], "--", color="C3", lw=1.2, label="estimated")
         ax.set_ylabel(f"{names[k]} [{units[k]}]")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right")
-    axes[0].set_title(f"Fig. {n}: flat output and its derivatives, {label}")
-    axes[-1].set_xlabel("t [s]")
+        _limit_startup(ax, a.t, a.flat[:, k], a.flat_hat[:, k])
+        _error_axis(axes[k, 1], a.t, a.flat[:, k] - a.flat_hat[:, k], f"[{units[k]}]")
+    axes[0, 0].legend(loc="upper right")
+    fig.suptitle(f"Fig. {n}: flat output and its derivatives, {label}")
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
     path = out / f"fig{n:02d}_{scheme}_flat_output.png"
     _save(fig, path)
     paths.append(path)
     n += 1
 
     return paths + _force_figure(a, label, out, scheme, n)
+
+
+def _error_axis(ax: Any, t: np.ndarray, err: np.ndarray, unit: str) -> None:
+    """The estimation error (actual - estimated) on its own axis, start-up peak off scale."""
+    ax.plot(t, err, color="C3", lw=1.0)
+    ax.axhline(0.0, color="0.5", lw=0.6)
+    ax.set_ylabel(f"error {unit}")
+    ax.grid(alpha=0.3)
+    _limit_startup(ax, t, err)
+
+
+def _limit_startup(ax: Any, t: np.ndarray, *ys: np.ndarray, settle: float = 0.02) -> None:
+    """Keep a start-up peak from compressing the scale: where the curves' peak exceeds 1.5x their
+    peak after the first ``settle`` of the horizon, the y-range covers the later part and the
+    start-up peak is named on the axis instead of drawn to scale."""
+    later = t >= t[0] + settle * (t[-1] - t[0])
+    if not np.any(later) or not np.any(~later):
+        return
+    lo = min(float(np.min(y[later])) for y in ys)
+    hi = max(float(np.max(y[later])) for y in ys)
+    span = hi - lo
+    peak_y = max(ys, key=lambda y: float(np.max(np.abs(y))))
+    i = int(np.argmax(np.abs(peak_y)))
+    if span <= 0 or lo - 0.5 * span <= peak_y[i] <= hi + 0.5 * span:
+        return
+    ax.set_ylim(lo - 0.1 * span, hi + 0.1 * span)
+    note = f"start-up peak {peak_y[i]:.3g} at t = {t[i]:.3g} s (off scale)"
+    ax.text(0.01, 0.95, note, transform=ax.transAxes, va="top", fontsize=8, color="C3")
 
 
 def _force_figure(a: Any, label: str, out: Path, scheme: str, n: int) -> list[Path]:
