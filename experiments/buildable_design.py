@@ -591,19 +591,24 @@ def report(
         "# A design you could build: 1 kHz, noisy sensors, 150-400 kg",
         "",
         "Produced by `python experiments/buildable_design.py` from `configs/buildable.toml` (provenance at the end).",
-        f"Spec: controller sampled every {c['spec']['Ts'] * 1e3:g} ms, first-order {c['spec']['actuator_hz']:g} Hz actuator,",
-        f"{c['spec']['umax'] / 1e3:g} kN saturation, {c['spec']['quant_step'] * 1e6:g} um ADC step on position channels;",
+        f"Spec: controller sampled every {c['spec']['Ts'] * 1e3:g} ms, first-order {c['spec']['actuator_hz']:g} Hz "
+        "actuator,",
+        f"{c['spec']['umax'] / 1e3:g} kN saturation, {c['spec']['quant_step'] * 1e6:g} um ADC step on position "
+        "channels;",
         "sensor sets "
         + "; ".join(f"{n}: " + ", ".join(f"{s} {r:g}" for s, r in ch.items()) for n, ch in c["sensors"].items())
         + " (RMS white noise, m or m/s^2). One controller per design for the 216.75-kg car; the plant's body",
-        f"mass {c['spec']['mass_range'][0]:g}-{c['spec']['mass_range'][1]:g} kg, unknown to the controller (no load estimate is used).",
+        f"mass {c['spec']['mass_range'][0]:g}-{c['spec']['mass_range'][1]:g} kg, unknown to the controller (no load "
+        "estimate is used).",
         "",
         "## The bound, and what ignoring the sampling costs",
         "",
         "`h2bound.sensor_bound`: the lowest Wk comfort (x passive) of any controller with these sensors, in continuous",
-        f"time, the mass known, RMS tyre load = passive and RMS travel <= {B['travel_rms_max'] * 1e3:g} mm on ISO {B['road_class']} at {B['speed']:g} m/s. A cheap force",
+        f"time, the mass known, RMS tyre load = passive and RMS travel <= {B['travel_rms_max'] * 1e3:g} mm on ISO "
+        f"{B['road_class']} at {B['speed']:g} m/s. A cheap force",
         "(small r_force) lowers it by commanding several kN RMS that the 20 Hz actuator filters; the H2-optimal",
-        f"continuous controller at that point (`h2bound.sensor_controller`), run at {c['spec']['Ts'] * 1e3:g} ms (ZOH), has this largest",
+        f"continuous controller at that point (`h2bound.sensor_controller`), run at {c['spec']['Ts'] * 1e3:g} ms "
+        "(ZOH), has this largest",
         "sampled-loop spectral radius over the mass grid (>= 1: unstable at some mass):",
         "",
         "| sensors | r_force | bound Wk x passive | RMS command [N] | radius | radius, delay |",
@@ -625,15 +630,19 @@ def report(
         "",
         "`h2bound.sampled_controller`: discrete LQR + Kalman filter of the design model discretised at Ts (exact",
         "ZOH cost and noise), delay-aware where the command is applied one sample late. Chosen on a design road",
-        f"(ISO {Lq['design_road']['road_class']} at {Lq['design_road']['speed']:g} m/s, not a held-out one) at {', '.join(f'{m:g}' for m in Lq['design_masses'])} kg: the lowest",
-        f"worst-case Wk ratio among candidates stable over the whole mass grid with tyre <= {Lq['tyre_max']:g} and peak travel",
-        f"<= {Lq['travel_max']:g} m. `noise_scale` > 1 makes the filter trust the sensors less (robustness to the unknown mass).",
+        f"(ISO {Lq['design_road']['road_class']} at {Lq['design_road']['speed']:g} m/s, not a held-out one) at "
+        f"{', '.join(f'{m:g}' for m in Lq['design_masses'])} kg: the lowest",
+        f"worst-case Wk ratio among candidates stable over the whole mass grid with tyre <= {Lq['tyre_max']:g} and "
+        "peak travel",
+        f"<= {Lq['travel_max']:g} m. `noise_scale` > 1 makes the filter trust the sensors less (robustness to the "
+        "unknown mass).",
         "",
-        "| sensors | delay | r_force | noise_scale | q_tyre x | max radius | worst Wk | worst tyre | peak travel | chosen |",
+        "| sensors | delay | r_force | noise_scale | q_tyre x | max radius | worst Wk | worst tyre | peak travel | "
+        "chosen |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     chosen = {(sn, d): chosen_lqg(c, select, sn, d) for sn in c["sensors"] for d in (False, True)}
-    for key, row in sorted((k, r) for k, r in select.items() if k not in SELECT_META):
+    for _key, row in sorted((k, r) for k, r in select.items() if k not in SELECT_META):
         mark = "**yes**" if chosen.get((row["sensors"], row["delay"])) is row else ""
         perf = f"{row['wk']:.3f} | {row['tyre']:.3f} | {row['travel']:.3f}" if "wk" in row else "- | - | -"
         L.append(
@@ -657,12 +666,15 @@ def report(
         "",
         "## (a) Stability over the mass range",
         "",
-        f"Largest spectral radius of the linearised sampled loop over {c['spec']['mass_range'][0]:g}-{c['spec']['mass_range'][1]:g} kg (step {c['spec']['mass_step']:g} kg),",
-        f"and {c['stress']['T']:g}-s rollouts on ISO {c['stress']['road_class']} at {c['stress']['speed']:g} m/s at {' and '.join(f'{m:g}' for m in c['stress']['masses'])} kg with the fraction of samples whose",
+        "Largest spectral radius of the linearised sampled loop over "
+        f"{c['spec']['mass_range'][0]:g}-{c['spec']['mass_range'][1]:g} kg (step {c['spec']['mass_step']:g} kg),",
+        f"and {c['stress']['T']:g}-s rollouts on ISO {c['stress']['road_class']} at {c['stress']['speed']:g} m/s at "
+        f"{' and '.join(f'{m:g}' for m in c['stress']['masses'])} kg with the fraction of samples whose",
         "command is clipped at the saturation (a bounded rollout with the command pinned at the limit is a",
         "limit cycle, not a working loop).",
         "",
-        "| design | sensors | delay | max radius | stable over the range | ISO D rollouts at the two masses (fraction of commands clipped) |",
+        "| design | sensors | delay | max radius | stable over the range | ISO D rollouts at the two masses (fraction "
+        "of commands clipped) |",
         "|---|---|---|---|---|---|",
     ]
 
@@ -687,11 +699,13 @@ def report(
         "",
         "## (b) Held-out roads",
         "",
-        f"Fresh ISO 8608 {', '.join(ev['classes'])} at {', '.join(f'{s:g}' for s in ev['speeds'])} m/s ({ev['T']:g} s, costs from {ev['t_start']:g} s),",
+        f"Fresh ISO 8608 {', '.join(ev['classes'])} at {', '.join(f'{s:g}' for s in ev['speeds'])} m/s ({ev['T']:g} s, "
+        f"costs from {ev['t_start']:g} s),",
         "ratios to the passive car on the same road and mass. Worst case over the nine roads per mass;",
         f"targets: tyre <= 1.0, peak travel <= {ev['peak_travel_max']:g} m, Wk <= 0.92 (S1) / 0.86 (S2).",
         "",
-        f"A rollout whose command is clipped more than {SAT_LIMIT:.0%} of the time is marked (clipped: that fraction): bounded by",
+        f"A rollout whose command is clipped more than {SAT_LIMIT:.0%} of the time is marked (clipped: that fraction): "
+        "bounded by",
         "the saturation, not a working loop. Last column: diverged / clipped rollouts of the 36.",
         "",
         "| design | delay | "
@@ -729,7 +743,9 @@ def report(
     L += ["", "## (c) Monte Carlo of the body mass", ""]
     if mc:
         L += [
-            f"ms ~ U({c['spec']['mass_range'][0]:g}, {c['spec']['mass_range'][1]:g}) kg, ISO {c['montecarlo']['road_class']} at {c['montecarlo']['speed']:g} m/s, {c['montecarlo']['T']:g} s, each sample its own road and noise.",
+            f"ms ~ U({c['spec']['mass_range'][0]:g}, {c['spec']['mass_range'][1]:g}) kg, "
+            f"ISO {c['montecarlo']['road_class']} at {c['montecarlo']['speed']:g} m/s, "
+            f"{c['montecarlo']['T']:g} s, each sample its own road and noise.",
             "",
             "| design | delay | n | diverged | Wk p50 / p95 | tyre p50 / p95 | saturated (mean) |",
             "|---|---|---|---|---|---|---|",
@@ -833,21 +849,27 @@ def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None) -> list[str]:
             continue
         r0 = bounds[f"{sname}|0.0001"]
         line = (
-            f"- **{sname}**: the bound {b0['aw_ratio']:.3f} needs a {b0['u_cmd'] / 1e3:.1f} kN RMS command (far past the "
-            f"{c['spec']['umax'] / 1e3:g} kN saturation; its continuous controller run at {c['spec']['Ts'] * 1e3:g} ms has "
-            f"sampled-loop radius {r0['radius|False']:.8f}, {r0['radius|True']:.4g} with a delay); at a force weight the "
+            f"- **{sname}**: the bound {b0['aw_ratio']:.3f} needs a {b0['u_cmd'] / 1e3:.1f} kN RMS command (far past "
+            "the "
+            f"{c['spec']['umax'] / 1e3:g} kN saturation; its continuous controller run at {c['spec']['Ts'] * 1e3:g} ms "
+            "has "
+            f"sampled-loop radius {r0['radius|False']:.8f}, {r0['radius|True']:.4g} with a delay); at a force weight "
+            "the "
             f"saturation allows ({b1['u_cmd']:.0f} N RMS) the bound is {b1['aw_ratio']:.3f}."
         )
         rk = (ranges or {}).get(f"{sname}|0.1")
         if rk and rk["range"] != list(c["spec"]["mass_range"]):
             line += (
                 f" Its sampled LQG trusting the sensors is stable only for {rk['range'][0]:g}-{rk['range'][1]:g} kg: "
-                "robustness to the unknown mass needs the filter to trust them less (noise_scale), which costs most of the gain "
-                "(the unknown mass limits it; with a load estimate: [the load-scheduled design](buildable_scheduled.md))."
+                "robustness to the unknown mass needs the filter to trust them less (noise_scale), which costs most of "
+                "the gain "
+                "(the unknown mass limits it; with a load estimate: [the load-scheduled "
+                "design](buildable_scheduled.md))."
             )
         else:
             line += (
-                " Its sampled LQG is stable over the whole range as designed; the margin to the target goes to the tyre "
+                " Its sampled LQG is stable over the whole range as designed; the margin to the target goes to the "
+                "tyre "
                 "weight that keeps the tyre load <= 1 at every mass and road, and the peak travel on the roughest road "
                 "(ISO D at 30 m/s) is what the design does not hold."
             )

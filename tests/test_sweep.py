@@ -2,12 +2,12 @@
 
 import copy
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import jax
+import killing as K
 import numpy as np
 import pytest
 
@@ -240,10 +240,7 @@ def test_four_host_devices_give_identical_results(tmp_path):
     outs = {}
     for nd in (1, 4):
         out = tmp_path / f"d{nd}"
-        env = dict(
-            os.environ,
-            XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={nd}").strip(),
-        )
+        env = K.env(nd)  # the suite's XLA flags plus nd host devices
         code = SHARD_SCRIPT.format(tests=str(ROOT / "tests"), out=str(out))
         r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
         assert json.loads(r.stdout.strip().splitlines()[-1])["devices"] == nd
