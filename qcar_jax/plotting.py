@@ -137,7 +137,8 @@ def _limit_startup(ax: Any, t: np.ndarray, *ys: np.ndarray, settle: float = 0.02
         return
     ax.set_ylim(lo - 0.1 * span, hi + 0.1 * span)
     note = f"start-up peak {peak_y[i]:.3g} at t = {t[i]:.3g} s (off scale)"
-    ax.text(0.01, 0.95, note, transform=ax.transAxes, va="top", fontsize=8, color="C3")
+    box = dict(facecolor="white", alpha=0.8, edgecolor="none", pad=1.0)  # readable over the curve
+    ax.text(0.01, 0.95, note, transform=ax.transAxes, va="top", fontsize=8, color="C3", bbox=box)
 
 
 def _force_figure(a: Any, label: str, out: Path, scheme: str, n: int) -> list[Path]:
