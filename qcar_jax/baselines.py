@@ -188,6 +188,12 @@ class KalmanNoise:
         check_range("KalmanNoise.iso8608 sample_dt", sample_dt, low=0.0, unit="s")
         w = 2 * math.pi**2 * ISO8608_CLASSES[road_class.upper()] * 0.1**2 * float(speed)
         v = float(position_rms) ** 2 * float(sample_dt)
+        if not 0.0 < v < math.inf or not 0.0 < w < math.inf:
+            raise ValueError(
+                f"KalmanNoise.iso8608 position_rms = {float(position_rms):g}, sample_dt = {float(sample_dt):g}, "
+                f"speed = {float(speed):g}: the noise intensities (v = position_rms^2 sample_dt = {v:g}, "
+                f"w_road = {w:g}) must be positive and finite"
+            )
         return cls(w_road=w, v_zs=v, v_zu=v, w_force=w_force)
 
     def replace(self, **changes: Any) -> KalmanNoise:
@@ -389,5 +395,7 @@ def check_baseline(scheme: str, params: Any, nominal: QuarterCar, name: str = "p
             raise ValueError(
                 "KalmanNoise: the Kalman filter has no stabilising solution for this nominal car "
                 f"(margin {margin:.2g}): a mode on the imaginary axis is not excited by the process noise; "
-                "increase KalmanNoise.w_road or KalmanNoise.w_force" + _overflow(margin)
+                "increase KalmanNoise.w_road or KalmanNoise.w_force, or bring the sensor noise "
+                f"KalmanNoise.v_zs = {float(params.noise.v_zs):g} / v_zu = {float(params.noise.v_zu):g} "
+                "nearer to it" + _overflow(margin)
             )

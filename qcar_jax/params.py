@@ -120,7 +120,7 @@ def design_to_json(scheme: str, params: Any) -> dict[str, Any]:
     if isinstance(params, Extended):
         d.update(m=params.m, lowpass=params.lowpass, reference=params.reference)
     if isinstance(params, FixedOrder):
-        d.update(n_real=params.n_real, n_pair=params.n_pair)
+        d.update(n_real=params.n_real, n_pair=params.n_pair, measures=list(params.measures))
     return d
 
 
@@ -152,7 +152,10 @@ def design_from_json(d: dict[str, Any], where: str = "design") -> tuple[str, Any
         if structure == "discrete_state_space":
             return scheme, DiscreteStateSpace.from_json(d.get("matrices", {}), f"{where}.matrices")
         if structure == "fixed_order":
-            fo = FixedOrder.zeros(int(d.get("n_real", 0)), int(d.get("n_pair", 0)))
+            meas = d.get("measures", ["zs", "zu"])
+            if not isinstance(meas, list | tuple) or not all(isinstance(x, str) for x in meas):
+                raise ValueError(f"{where}.measures = {meas!r}: allowed a list of signal names")
+            fo = FixedOrder.zeros(int(d.get("n_real", 0)), int(d.get("n_pair", 0)), measures=tuple(meas))
             return scheme, fo.with_flat(v).replace()
         if structure == "baseline":
             if scheme == "lqg":

@@ -353,31 +353,21 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
         validation_size=v_size,
         validation_seed=v_seed,
         raw=data,
-        digital=_parse_digital_for(data, dt, scheme, poles),
+        digital=parse_digital(data["digital"], dt) if "digital" in data else None,
         road_interp=road_interp,
     )
 
 
-def _parse_digital_for(data: dict[str, Any], dt: float, scheme: str, params: Any) -> Any:
-    if "digital" not in data:
-        return None
-    if not isinstance(params, Poles):
-        raise ValueError(
-            f"digital: the sampled-data loop is tuned for the chapter's poles only "
-            f"(tuning.scheme = {scheme!r}, structure {type(params).__name__}); remove [digital]"
-        )
-    return parse_digital(data["digital"], dt)
-
-
-_FIXED_ORDER_KEYS = {"n_real", "n_pair", "rate", "wn", "zeta", "B", "D"}
+_FIXED_ORDER_KEYS = {"n_real", "n_pair", "rate", "wn", "zeta", "B", "D", "measures"}
 
 
 def parse_fixed_order(table: dict[str, Any]) -> Any:
     """The ``[fixed_order]`` table: a :class:`~qcar_jax.controllers.FixedOrder` to start from.
 
     ``n_real`` / ``n_pair`` (default 1, 1): the order n = n_real + 2 n_pair; ``rate``, ``wn``
-    [rad/s], ``zeta`` (0 < zeta < 1): every initial pole; ``B`` (n x 2 list) and ``D`` (2 numbers)
-    the initial gains (default zero: the passive car).
+    [rad/s], ``zeta`` (0 < zeta < 1): every initial pole; ``measures`` (default ["zs", "zu"]):
+    the p signals read; ``B`` (n x p list) and ``D`` (p numbers) the initial gains, in the
+    controller's reference units (default zero: the passive car).
     """
     from .controllers import FixedOrder
 
@@ -390,6 +380,11 @@ def parse_fixed_order(table: dict[str, Any]) -> Any:
             raise ValueError(f"fixed_order.{k} = {kw[k]:g}: allowed range is (0, inf) rad/s")
     if "zeta" in kw and not 0 < kw["zeta"] < 1:
         raise ValueError(f"fixed_order.zeta = {kw['zeta']:g}: allowed range is (0, 1)")
+    if "measures" in table:
+        meas = table["measures"]
+        if not isinstance(meas, list) or not meas or not all(isinstance(x, str) for x in meas):
+            raise ValueError(f"fixed_order.measures = {meas!r}: allowed a non-empty list of signal names")
+        kw["measures"] = tuple(meas)
     try:
         fo = FixedOrder.zeros(n_real, n_pair, **kw)
     except ValueError as e:

@@ -321,3 +321,184 @@ def test_fixed_order_config_bad_input_names_the_field(table, match):
 
     with pytest.raises(ValueError, match=match):
         T.parse_tune_config(_tiny_fixed_order_config(**table))
+
+
+# ---------------------------------------------------------------------------
+# FixedOrder: reference units, any measured signals, built from an LTI design
+
+
+def _tf(A, B, C, D, s):
+    A, B, C, D = (np.asarray(x, dtype=complex) for x in (A, B, C, D))
+    return C @ np.linalg.solve(s * np.eye(A.shape[0]) - A, B) + D
+
+
+def _fo_tf(fo, s):
+    r = fo.realisation(CAR)
+    return _tf(r.A, np.asarray(r.By) @ np.asarray(r.Cy), r.C, np.asarray(r.D) @ np.asarray(r.Cy), s)
+
+
+def _random_stable(rng, n, p, spread=30.0):
+    A = rng.normal(size=(n, n)) * spread
+    A = A - (np.max(np.linalg.eigvals(A).real) + 5.0) * np.eye(n)
+    return A, rng.normal(size=(n, p)) * 1e4, rng.normal(size=n), rng.normal(size=p) * 1e4
+
+
+def test_fixed_order_gains_are_in_reference_units():
+    """A unit B entry of a real mode is its DC gain of 1 kN per reference unit (1 cm; 1 m/s^2 for
+    the accelerometer), a unit D entry the same as a feed-through: the transfer function at s = 0."""
+    fo = C.FixedOrder(log_rate=[np.log(7.0)], log_wn=[], zeta_logit=[], B=[[0.3, -0.2]], D=[0.05, 0.1])
+    np.testing.assert_allclose(_fo_tf(fo, 0.0).real, [1e5 * (0.3 + 0.05), 1e5 * (-0.2 + 0.1)], rtol=1e-12)
+    acc = fo.replace(measures=("zs_ddot", "travel"))
+    np.testing.assert_allclose(_fo_tf(acc, 0.0).real, [1e3 * (0.3 + 0.05), 1e5 * (-0.2 + 0.1)], rtol=1e-12)
+    # a pair's DC gain: its two rows, the second through the rotation of its block
+    pair = C.FixedOrder(log_rate=[], log_wn=[np.log(50.0)], zeta_logit=[0.0], B=[[1.0, 0.0], [0.0, 0.0]], D=[0, 0])
+    np.testing.assert_allclose(_fo_tf(pair, 0.0).real[0], 1e5 * 0.5 * 1.0, rtol=1e-12)  # zeta 0.5: s^2 / wn^2 = 1/4
+
+
+@pytest.mark.parametrize("measures", [("zs", "zu"), ("zs_ddot", "travel")])
+def test_fixed_order_from_lti_has_the_transfer_function(measures):
+    rng = np.random.default_rng(3)
+    A, B, Cc, D = _random_stable(rng, 7, 2)
+    fo = C.FixedOrder.from_lti(A, B, Cc, D, measures=measures)
+    assert fo.measures == measures and fo.n_real + 2 * fo.n_pair == 7
+    for w in (0.0, 1.0, 30.0, 300.0, 3e3):
+        want = _tf(A, B, Cc, D, 1j * w)
+        np.testing.assert_allclose(_fo_tf(fo, 1j * w), want, rtol=0, atol=1e-10 * np.max(np.abs(want)))
+
+
+def test_fixed_order_balanced_truncation_keeps_its_error_bound():
+    """|H - H_r| <= 2 (sum of the dropped Hankel singular values), in reference units, at every
+    frequency; and the bound is nearly reached (a truncation that dropped too much would fail)."""
+    from qcar_jax.controllers.fixed_order import U_REF, Y_REF, hankel_singular_values
+
+    rng = np.random.default_rng(5)
+    A, B, Cc, D = _random_stable(rng, 8, 2)
+    hsv = hankel_singular_values(A, B * Y_REF, Cc / U_REF)
+    assert np.all(np.diff(hsv) <= 0)
+    freqs = np.logspace(-1, 4, 300)
+    for order in (3, 5):
+        fo = C.FixedOrder.from_lti(A, B, Cc, D, order=order)
+        k = fo.n_real + 2 * fo.n_pair
+        assert k in (order, order + 1)
+        err = max(np.max(np.abs(_tf(A, B, Cc, D, 1j * w) - _fo_tf(fo, 1j * w))) * Y_REF / U_REF for w in freqs)
+        bound = 2 * hsv[k:].sum()
+        assert err <= bound * (1 + 1e-6), (order, err, bound)
+        assert err >= hsv[k] * 0.5, (order, err, hsv[k])  # at least about the first dropped value
+
+
+def test_fixed_order_from_discrete_inverts_tustin():
+    """A discrete controller with its own command input (an LQG's form) -> FixedOrder -> the
+    digital loop's "tustin" discretisation: the same z-domain transfer function from the samples
+    to the command (Bu closed with the unsaturated command)."""
+    from qcar_jax.digital import discrete_controller
+
+    rng = np.random.default_rng(7)
+    Ts, n = 1e-3, 6
+    Ac, Bc, Cc, Dc = _random_stable(rng, n, 2, spread=100.0)
+    Ad = sl.expm(Ac * Ts)
+    Bu = rng.normal(size=n) * 1e-4
+    dss = C.DiscreteStateSpace(Ad=Ad - np.outer(Bu, Cc), Bu=Bu, By=Bc * Ts, C=Cc, D=Dc, Ts=Ts, measures=("zs", "zu"))
+    fo = C.FixedOrder.from_discrete(dss)
+    dc = discrete_controller(fo.realisation(CAR), Ts, "tustin")
+    A2, B2 = Ad, Bc * Ts + np.outer(Bu, Dc)  # Bu closed: Ad - Bu C + Bu C
+    for theta in (0.01, 0.3, 1.0, 2.5):
+        z = np.exp(1j * theta)
+        want = _tf(A2, B2, Cc, Dc, z)
+        F, Cm, By, Dy, Dd, Cy = (np.asarray(x) for x in (dc.F, dc.C, dc.By, dc.Dy, dc.Dd, dc.Cy))
+        got = (_tf(dc.Ad, By, F @ Cm, F @ Dy + Dd, z)) @ Cy
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * np.max(np.abs(want)))
+
+
+def test_fixed_order_from_lti_bad_input_names_the_call():
+    rng = np.random.default_rng(0)
+    A, B, Cc, D = _random_stable(rng, 4, 2)
+    with pytest.raises(ValueError, match=r"FixedOrder\.from_lti: A has eigenvalues with real part >= 0"):
+        C.FixedOrder.from_lti(-A, B, Cc, D)
+    with pytest.raises(ValueError, match=r"FixedOrder\.from_lti: shapes"):
+        C.FixedOrder.from_lti(A, B[:, :1], Cc, D)
+    with pytest.raises(ValueError, match=r"FixedOrder\.from_lti order = 0"):
+        C.FixedOrder.from_lti(A, B, Cc, D, order=0)
+    with pytest.raises(ValueError, match=r"FixedOrder\.measures: 'zq'"):
+        FO.replace(measures=("zs", "zq"))
+
+
+def test_fixed_order_from_an_accelerometer_runs_as_its_state_space():
+    """FixedOrder(measures=(zs_ddot, travel)) in the digital loop (actuator, noise, quantisation)
+    equals a StateSpace holding the same matrices: the measured signals and their noise go
+    through one code path."""
+    fo = FO.replace(measures=("zs_ddot", "travel"), B=np.asarray(FO.B) * [[1e-2, 1.0]], D=[-0.2, 0.05])
+    r = fo.realisation(CAR)
+    ss = C.StateSpace(
+        A=r.A,
+        Bu=r.Bu,
+        By=np.asarray(r.By) @ np.asarray(r.Cy),
+        C=r.C,
+        D=np.asarray(r.D) @ np.asarray(r.Cy),
+        measures=fo.measures,
+    )
+    dig = Digital(
+        Ts=1e-3,
+        actuator_hz=20.0,
+        umax=3000.0,
+        noise_rms_acc=0.02,
+        noise_rms_travel=1e-4,
+        quant_step=1e-5,
+        key=jax.random.PRNGKey(4),
+    )
+    road = q.roads.iso8608(jax.random.PRNGKey(2), "C", 20.0, 2.0)
+    a = q.simulate(CAR, fo, road, T=2.0, digital=dig)
+    b = q.simulate(CAR, ss, road, T=2.0, digital=dig)
+    assert float(jnp.max(jnp.abs(a.u))) > 50.0  # an active controller, not the passive car
+    np.testing.assert_allclose(np.asarray(a.zs), np.asarray(b.zs), rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(a.u), np.asarray(b.u), rtol=1e-9, atol=1e-9)
+
+
+def test_fixed_order_design_file_keeps_its_measures():
+    from qcar_jax.params import design_from_json, design_to_json
+
+    fo = FO.replace(measures=("zs_ddot", "travel"))
+    d = design_to_json("fixed_order", fo)
+    assert d["measures"] == ["zs_ddot", "travel"]
+    scheme, back = design_from_json(d)
+    assert scheme == "fixed_order" and back.measures == fo.measures
+    np.testing.assert_array_equal(np.asarray(back.B), np.asarray(fo.B))
+
+
+def test_fixed_order_tunes_in_the_digital_loop_from_an_accelerometer():
+    """[digital] with tuning.scheme = "fixed_order" (any structure tunes as built): a FixedOrder
+    reading a noisy accelerometer and deflection sensor at 1 kHz through the 20 Hz actuator; the
+    tuner's gradient vs central differences."""
+    from qcar_jax import tune as T
+
+    d = _tiny_fixed_order_config(
+        n_real=1,
+        n_pair=1,
+        rate=20.0,
+        wn=40.0,
+        zeta=0.6,
+        measures=["zs_ddot", "travel"],
+        B=[[0.005, -0.1], [0.002, 0.05], [0.0, 0.02]],
+        D=[-0.2, 0.05],
+    )
+    d["tuning"]["dt"] = 1e-3
+    d["digital"] = {"rate_hz": 1000.0, "actuator_hz": 20.0, "noise_rms_acc": 0.02, "noise_rms_travel": 1e-4, "seed": 1}
+    cfg = T.parse_tune_config(d)
+    assert cfg.poles.measures == ("zs_ddot", "travel") and cfg.digital is not None
+    tuner = T.Tuner(cfg)
+    batch, passive = tuner.batch(0)
+    theta = np.asarray(tuner.params.theta0())
+    _, out, g = tuner.value_and_grad(jnp.asarray(theta), batch, passive)
+    assert bool(np.all(np.asarray(out["costs"]["stable"]) > 0.5))
+    names = tuner.params.names
+    pick = ("log_rate1", "B1_2", "D1", "D2")
+    idx = [names.index(k) for k in pick]
+    fd = []
+    for i in idx:
+        e = np.zeros_like(theta)
+        e[i] = 1e-5
+        fd.append(
+            (float(tuner.value(theta + e, batch, passive)[0]) - float(tuner.value(theta - e, batch, passive)[0])) / 2e-5
+        )
+    fd, gi = np.array(fd), np.asarray(g)[idx]
+    err = np.abs(gi - fd) / np.maximum(np.abs(fd), 1e-3 * np.max(np.abs(fd)))
+    assert np.max(err) < 2e-3, dict(zip(pick, err, strict=True))

@@ -939,6 +939,16 @@ FOUND = [
         ),
         r"KalmanNoise: .*overflow",
     ),
+    (  # a sensor noise 1e89 times below the other's: the filter's Riccati equation has no solution
+        lambda: q.baselines.check_baseline(
+            "lqg", LQG(LQRWeights.default(), KalmanNoise(1.0, 1e-100, 1e-11)), q.QuarterCar.paper()
+        ),
+        r"KalmanNoise: .*no stabilising solution.*KalmanNoise\.v_zs = 1e-100",
+    ),
+    (  # position_rms^2 underflows to 0: the message named KalmanNoise.v_zs, not what was given
+        lambda: KalmanNoise.iso8608("C", 20.0, position_rms=1e-170),
+        r"KalmanNoise\.iso8608 position_rms = 1e-170.*must be positive and finite",
+    ),
     (lambda: config_mod.parse_config(_sim_with("simulation", T=NAN)), r"simulation\.T = nan: must be a finite"),
     (lambda: config_mod.parse_config(_sim_with("simulation", save_dt=2)), r"simulation\.save_dt = 2 is out of range"),
     (lambda: config_mod.parse_config(_sim_with("simulation", dt=5e-324)), r"simulation\.dt = 4\.94066e-324 s"),

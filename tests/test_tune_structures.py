@@ -80,10 +80,6 @@ def test_extended_config_spreads_the_roots_and_bounds_the_linear_parameters():
             r"tuning\.free: c_ground = 0 is tuned in log space",
         ),
         (tiny(scheme="passive"), r"tuning\.scheme = 'passive'"),
-        (
-            tiny("extended", digital={"rate_hz": 1000.0}),
-            r"digital: the sampled-data loop is tuned for the chapter's poles only",
-        ),
     ],
 )
 def test_bad_structure_configs_name_the_field(d, match):
