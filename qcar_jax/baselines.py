@@ -379,12 +379,22 @@ def check_baseline(scheme: str, params: Any, nominal: QuarterCar, name: str = "p
             margin = _margin(*_lqr_problem_jit(nominal, w))
             if not margin > HAMILTONIAN_TOL:
                 zero = [f"LQRWeights.{k}" for k in ("q_acc", "q_tyre", "q_travel") if float(getattr(w, k)) == 0]
+                vals = {k: float(getattr(w, k)) for k in ("q_acc", "q_tyre", "q_travel", "r_force")}
+                pos = [v for v in vals.values() if v > 0]
+                spread = (
+                    "; the weights are "
+                    + ", ".join(f"LQRWeights.{k} = {v:g}" for k, v in vals.items())
+                    + ": more than 1e8 apart, the problem is too ill-conditioned to solve"
+                    if pos and max(pos) > 1e8 * min(pos)
+                    else ""
+                )
                 raise ValueError(
                     "LQRWeights: the LQR problem has no stabilising solution for this nominal car "
                     f"(Hamiltonian eigenvalues on the imaginary axis, margin {margin:.2g}): a lightly damped "
                     "mode is not stabilisable or not seen by the cost"
                     + _overflow(margin)
                     + (f"; make {' or '.join(zero)} > 0" if zero else "")
+                    + spread
                 )
     if scheme == "lqg" and _concrete_scalars(params.noise, nominal):
         A, _, C, W, V = (np.asarray(x) for x in _kalman_problem_jit(nominal, params.noise))

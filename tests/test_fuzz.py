@@ -945,6 +945,12 @@ FOUND = [
         ),
         r"KalmanNoise: .*no stabilising solution.*KalmanNoise\.v_zs = 1e-100",
     ),
+    (  # weights 6e14 apart: the message named no field
+        lambda: q.baselines.check_baseline(
+            "lqr", LQRWeights(q_acc=1.0, q_tyre=0.3, q_travel=5815626907524.0, r_force=0.01), q.QuarterCar.paper()
+        ),
+        r"LQRWeights: the LQR problem has no stabilising solution.*LQRWeights\.q_travel = 5\.81563e\+12",
+    ),
     (  # position_rms^2 underflows to 0: the message named KalmanNoise.v_zs, not what was given
         lambda: KalmanNoise.iso8608("C", 20.0, position_rms=1e-170),
         r"KalmanNoise\.iso8608 position_rms = 1e-170.*must be positive and finite",
