@@ -329,8 +329,8 @@ def build_road(spec: dict[str, Any], T: float, base_dir: Path | str = ".") -> An
         return roads_mod.bump(**params)
     if kind == "iso8608":
         seed = params.pop("seed")
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise ValueError(f"road.seed = {seed!r}: must be a non-negative integer")
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+            raise ValueError(f"road.seed = {seed!r}: must be an integer in [0, 2**63)")
         road_class = params.pop("road_class")
         speed = params.pop("speed")
         return roads_mod.iso8608(jax.random.PRNGKey(seed), road_class, speed, T, **params)

@@ -413,7 +413,14 @@ def iso8608(
     check_range("iso8608 dt", dt, low=0.0, unit="s")
     check_range("iso8608 waviness", waviness, low=0.0, unit="")
     check_range("iso8608 n_min", n_min, low=0.0, unit="cycles/m")
-    check_range("iso8608 n_max", n_max, low=float(n_min), unit="cycles/m")
+    check_range("iso8608 n_max", n_max, low=0.0, unit="cycles/m")
+    # plain floats from here (a huge TOML integer would overflow a jitted int64 argument)
+    speed, duration, dt, waviness = float(speed), float(duration), float(dt), float(waviness)
+    n_min, n_max, fade_in = float(n_min), float(n_max), float(fade_in)
+    if not n_min < n_max:
+        raise ValueError(f"iso8608 n_min = {n_min:g}, n_max = {n_max:g} cycles/m: allowed only n_min < n_max")
+    if not dt <= duration:
+        raise ValueError(f"iso8608 dt = {dt:g} s: allowed range is (0, duration = {duration:g}] s")
     check_range("iso8608 fade_in", fade_in, low=0.0, low_inclusive=True, unit="s")
     gd0 = ISO8608_CLASSES[road_class.upper()] if gd_n0 is None else gd_n0
     check_range("iso8608 gd_n0", gd0, low=0.0, unit="m^3")
@@ -432,6 +439,11 @@ def iso8608(
     n_samples = int(np.ceil(duration / dt - 1e-9)) + 1
     n_fft = int(2 ** np.ceil(np.log2(max(2 * n_samples, 16))))
     dx = speed * dt  # spatial sample spacing [m]
+    if not (dx > 0.0 and np.isfinite(1.0 / (n_fft * dx))):
+        raise ValueError(
+            f"iso8608 speed = {speed:g} m/s, dt = {dt:g} s: the spatial sample spacing speed * dt = {dx:g} m "
+            "is too small to resolve (it underflows)"
+        )
     dn = 1.0 / (n_fft * dx)  # frequency resolution [cycles/m]
     k = jnp.arange(n_fft // 2 + 1)
     n = k * dn

@@ -945,6 +945,22 @@ FOUND = [
         ),
         r"KalmanNoise: .*no stabilising solution.*KalmanNoise\.v_zs = 1e-100",
     ),
+    (  # a huge integer n_min: the message named only n_max
+        lambda: roads.iso8608(jax.random.PRNGKey(0), "C", 20.0, 0.5, n_min=2**63),
+        r"iso8608 n_min = 9\.22337e\+18, n_max = 2\.83 cycles/m: allowed only n_min < n_max",
+    ),
+    (  # a huge integer dt: OverflowError inside jax
+        lambda: roads.iso8608(jax.random.PRNGKey(0), "C", 20.0, 0.5, dt=2**63),
+        r"iso8608 dt = 9\.22337e\+18 s: allowed range is \(0, duration = 0\.5\] s",
+    ),
+    (  # speed * dt underflows: ZeroDivisionError
+        lambda: roads.iso8608(jax.random.PRNGKey(0), "C", 5e-324, 0.5),
+        r"iso8608 speed = 4\.94066e-324 m/s, dt = 0\.001 s: the spatial sample spacing",
+    ),
+    (  # a seed beyond uint64 / int64: OverflowError in PRNGKey
+        lambda: config_mod.build_road({"kind": "iso8608", "seed": 2**63, "road_class": "C", "speed": 20.0}, 1.0),
+        r"road\.seed = 9223372036854775808: must be an integer in \[0, 2\*\*63\)",
+    ),
     (  # weights 6e14 apart: the message named no field
         lambda: q.baselines.check_baseline(
             "lqr", LQRWeights(q_acc=1.0, q_tyre=0.3, q_travel=5815626907524.0, r_force=0.01), q.QuarterCar.paper()
