@@ -365,7 +365,8 @@ def parse_fixed_order(table: dict[str, Any]) -> Any:
     """The ``[fixed_order]`` table: a :class:`~qcar_jax.controllers.FixedOrder` to start from.
 
     ``n_real`` / ``n_pair`` (default 1, 1): the order n = n_real + 2 n_pair; ``rate``, ``wn``
-    [rad/s], ``zeta`` (0 < zeta < 1): every initial pole; ``measures`` (default ["zs", "zu"]):
+    [rad/s], ``zeta`` (0 < zeta < 1): the initial poles, one number for every mode or a list of one
+    per mode (distinct poles: gradient steps cannot split a repeated one); ``measures`` (default ["zs", "zu"]):
     the p signals read; ``B`` (n x p list) and ``D`` (p numbers) the initial gains, in the
     controller's reference units (default zero: the passive car).
     """
@@ -374,12 +375,24 @@ def parse_fixed_order(table: dict[str, Any]) -> Any:
     _check_keys(table, "fixed_order", set(), _FIXED_ORDER_KEYS)
     n_real = _int(table, "n_real", "fixed_order", 0) if "n_real" in table else 1
     n_pair = _int(table, "n_pair", "fixed_order", 0) if "n_pair" in table else 1
-    kw = {k: _number(table, k, "fixed_order") for k in ("rate", "wn", "zeta") if k in table}
-    for k in ("rate", "wn"):
-        if k in kw and not kw[k] > 0:
-            raise ValueError(f"fixed_order.{k} = {kw[k]:g}: allowed range is (0, inf) rad/s")
-    if "zeta" in kw and not 0 < kw["zeta"] < 1:
-        raise ValueError(f"fixed_order.zeta = {kw['zeta']:g}: allowed range is (0, 1)")
+    per_mode = {}  # rate, wn, zeta: one number for every mode, or a list of one per mode
+    for k, count in (("rate", n_real), ("wn", n_pair), ("zeta", n_pair)):
+        if k not in table:
+            continue
+        v = table[k]
+        if isinstance(v, list):
+            if len(v) != count:
+                raise ValueError(f"fixed_order.{k} = {v!r}: a list needs {count} numbers (one per mode)")
+            vals = [_number({k: x}, k, "fixed_order") for x in v]
+        else:
+            vals = [_number(table, k, "fixed_order")] * count
+        for x in vals:
+            if k in ("rate", "wn") and not x > 0:
+                raise ValueError(f"fixed_order.{k} = {x:g}: allowed range is (0, inf) rad/s")
+            if k == "zeta" and not 0 < x < 1:
+                raise ValueError(f"fixed_order.zeta = {x:g}: allowed range is (0, 1)")
+        per_mode[k] = vals
+    kw = {}
     if "measures" in table:
         meas = table["measures"]
         if not isinstance(meas, list) or not meas or not all(isinstance(x, str) for x in meas):
@@ -389,6 +402,16 @@ def parse_fixed_order(table: dict[str, Any]) -> Any:
         fo = FixedOrder.zeros(n_real, n_pair, **kw)
     except ValueError as e:
         raise ValueError(f"fixed_order: {e}") from None
+    modes = {}
+    if "rate" in per_mode:
+        modes["log_rate"] = np.log(per_mode["rate"])
+    if "wn" in per_mode:
+        modes["log_wn"] = np.log(per_mode["wn"])
+    if "zeta" in per_mode:
+        z = np.asarray(per_mode["zeta"])
+        modes["zeta_logit"] = np.log(z / (1 - z))
+    if modes:
+        fo = fo.replace(**modes)
     gains = {k: table[k] for k in ("B", "D") if k in table}
     return fo.replace(**gains) if gains else fo
 

@@ -502,3 +502,17 @@ def test_fixed_order_tunes_in_the_digital_loop_from_an_accelerometer():
     fd, gi = np.array(fd), np.asarray(g)[idx]
     err = np.abs(gi - fd) / np.maximum(np.abs(fd), 1e-3 * np.max(np.abs(fd)))
     assert np.max(err) < 2e-3, dict(zip(pick, err, strict=True))
+
+
+def test_fixed_order_table_takes_a_pole_per_mode():
+    """[fixed_order] rate / wn / zeta: one number for every mode, or a list with one per mode."""
+    from qcar_jax import tune as T
+
+    fo = T.parse_fixed_order({"n_real": 2, "n_pair": 2, "rate": [0.5, 4.0], "wn": [8.0, 60.0], "zeta": 0.5})
+    np.testing.assert_allclose(np.exp(np.asarray(fo.log_rate)), [0.5, 4.0], rtol=1e-12)
+    np.testing.assert_allclose(np.exp(np.asarray(fo.log_wn)), [8.0, 60.0], rtol=1e-12)
+    np.testing.assert_allclose(1 / (1 + np.exp(-np.asarray(fo.zeta_logit))), [0.5, 0.5], rtol=1e-12)
+    with pytest.raises(ValueError, match=r"fixed_order\.wn = \[8\.0\]: a list needs 2 numbers"):
+        T.parse_fixed_order({"n_pair": 2, "wn": [8.0]})
+    with pytest.raises(ValueError, match=r"fixed_order\.zeta = 1\.5: allowed range is \(0, 1\)"):
+        T.parse_fixed_order({"n_pair": 2, "zeta": [0.5, 1.5]})
