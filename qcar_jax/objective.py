@@ -124,7 +124,10 @@ class Objective:
                 raise ValueError(f"objective.weights.{k}: unknown cost (allowed: {', '.join(WEIGHTABLE)})")
             check_range(f"objective.weights.{k}", v, low=0.0, low_inclusive=True)
         if not w or all(v == 0 for _, v in w):
-            raise ValueError("objective.weights: at least one weight must be positive")
+            raise ValueError(
+                f"objective.weights = {dict(w)}: at least one weight must be positive "
+                f"(weightable costs: {', '.join(WEIGHTABLE)})"
+            )
         for name in ("penalty_force", "penalty_rattle", "penalty_lift_off", "stability_weight", "divergence_penalty"):
             check_range(f"objective.{name}", getattr(self, name), low=0.0, low_inclusive=True)
         check_range("objective.stability_margin", self.stability_margin, low=0.0)

@@ -945,6 +945,10 @@ FOUND = [
         ),
         r"KalmanNoise: .*no stabilising solution.*KalmanNoise\.v_zs = 1e-100",
     ),
+    (  # every weight deleted: the message named neither of them
+        lambda: q.objective.Objective(weights={}),
+        r"objective\.weights = \{\}: at least one weight must be positive \(weightable costs: .*wk_rms_acc",
+    ),
     (  # a huge integer n_min: the message named only n_max
         lambda: roads.iso8608(jax.random.PRNGKey(0), "C", 20.0, 0.5, n_min=2**63),
         r"iso8608 n_min = 9\.22337e\+18, n_max = 2\.83 cycles/m: allowed only n_min < n_max",
