@@ -411,7 +411,10 @@ def check_tune_config(data: dict[str, Any], names: set[str]) -> None:
     cfg = expect_value_error_naming(lambda: tune.parse_tune_config(data), names, TUNE_RELATED)
     if cfg is None:
         return
-    _finite_tree((cfg.car, cfg.nominal, cfg.poles, cfg.digital), "car / nominal / params / digital")
+    _finite_tree((cfg.car, cfg.nominal, cfg.poles), "car / nominal / params")
+    if cfg.digital is not None:  # (umax = inf is allowed: no saturation)
+        d = cfg.digital
+        _finite_tree([d.Ts, d.noise_rms_zs, d.noise_rms_zu, d.quant_step, d.bias_zs, d.bias_zu], "digital")
     assert math.isfinite(cfg.T) and math.isfinite(cfg.dt) and 0 < cfg.dt <= cfg.T
     for _, lo, hi in cfg.bounds:
         assert math.isfinite(lo) and math.isfinite(hi) and lo < hi
