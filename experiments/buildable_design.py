@@ -27,6 +27,7 @@ step in the output directory (rerun to resume); the report is written atomically
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -56,6 +57,7 @@ SENSOR_NOISE = {"zs": "noise_rms_zs", "zu": "noise_rms_zu", "travel": "noise_rms
 SELECT_META = ("passive", "design_masses", "design_road")
 SAT_LIMIT = 0.01  # a rollout clipped more often than this is a saturation-held limit cycle
 STEPS = ("select", "stability", "stress", "heldout", "montecarlo", "report")
+TUNED = ("LQG", "FixedOrder")  # the designs made for the spec (cache keys name their parameters; Monte Carlo)
 
 
 # ---------------------------------------------------------------------------------------- config
@@ -139,7 +141,7 @@ def _radii(ctrl, digital, masses):
 def dkey(name: str, d: dict, delay: bool) -> str:
     """A cache key of a design and delay setting (an LQG design's key names its weights, so a
     different choice is computed afresh)."""
-    return f"{name}|{delay}" + (f"|{d['note']}" if name.startswith("LQG") else "")
+    return f"{name}|{delay}" + (f"|{d['note']}" if name.startswith(TUNED) else "")
 
 
 def mass_grid(c: dict) -> np.ndarray:
@@ -340,7 +342,51 @@ def chosen_lqg(c: dict, select: dict, sname: str, delay: bool) -> dict | None:
     return best
 
 
-def designs(c: dict, bounds: dict, select: dict) -> dict[str, dict]:
+def fixed_order_sets(c: dict) -> list[str]:
+    return list(c.get("fixed_order", {}).get("sensor_sets", []))
+
+
+_ROUGH_DEFAULT = [{"road_class": "D", "speed": 10.0, "T": 20.0}]  # buildable_fixed_order.py's default
+
+
+def _rough(d: dict) -> list:
+    return d.get("rough_roads", _ROUGH_DEFAULT)
+
+
+def _rough_words(d: dict) -> str:
+    return ", ".join(f"{r['road_class']} {r['speed']:g} m/s" for r in _rough(d))
+
+
+def fixed_order_designs(c: dict, fixed: dict) -> dict[str, dict]:
+    """The tuned FixedOrder designs of experiments/buildable_fixed_order.py (``fixed``: sensor set ->
+    its cache), one per sensor set and delay setting: the lowest loss (under the whole spec) among
+    the tuned starts whose loop is stable on the grid."""
+    out: dict[str, dict] = {}
+    method = c.get("fixed_order", {}).get("method", "tustin")
+    for sname, cache in fixed.items():
+        for delay in (False, True):
+            recs = [r for r in cache.get("tune", {}).values() if r.get("delay") == delay and "best_spec" in r]
+            recs = [r for r in recs if r["best_spec"]["max_radius"] < 1.0]
+            # losses compare only under one objective: the records tuned with today's rough roads
+            same = [r for r in recs if _rough(r) == _rough(c.get("fixed_order", {}))]
+            recs = same or recs
+            if not recs:
+                continue
+            r = min(recs, key=lambda r: r["best_spec"]["loss"])
+            _, ctrl = design_from_json(r["design"])
+            digest = hashlib.sha256(json.dumps(r["design"], sort_keys=True).encode()).hexdigest()[:10]
+            start = "a hand start" if r.get("hand") else "the reduced LQG"
+            out[f"FixedOrder {sname}" + (" (delay)" if delay else "")] = dict(
+                ctrl=ctrl,
+                sensors=sname,
+                method=method,
+                delays=(delay,),
+                note=f"order {r['order']}, {start} tuned by L-BFGS ({method}, design {digest})",
+            )
+    return out
+
+
+def designs(c: dict, bounds: dict, select: dict, fixed: dict | None = None) -> dict[str, dict]:
     """name -> {controller, sensors, method, note}."""
     out: dict[str, dict] = {}
     for sname in c["sensors"]:
@@ -352,6 +398,7 @@ def designs(c: dict, bounds: dict, select: dict) -> dict[str, dict]:
             out[f"LQG {sname}" + (" (delay)" if delay else "")] = dict(
                 ctrl=ctrl, sensors=sname, method="zoh", delays=(delay,), note=ctrl.label
             )
+    out |= fixed_order_designs(c, fixed or {})
     s1 = "S1" if "S1" in c["sensors"] else None
     paper = q.Poles.paper()
     out["chapter (7)+(14)"] = dict(
@@ -543,7 +590,7 @@ def montecarlo_step(c, cache, des, n: int):
     masses = rng.uniform(lo, hi, n)
     key0 = jax.random.PRNGKey(c["spec"]["seed"] + 6)
     chunk = int(mc["chunk"])
-    names = ["passive"] + [nm for nm in des if nm.startswith("LQG")]
+    names = ["passive"] + [nm for nm in des if nm.startswith(TUNED)]
     for name in names:
         for delay in (False,) if name == "passive" else des[name].get("delays", (False, True)):
             key = "passive|False" if name == "passive" else dkey(name, des[name], delay)
@@ -583,7 +630,7 @@ def _mc_arrays(rec: dict, n: int) -> dict[str, np.ndarray]:
 
 
 def report(
-    c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_json: Path, n_mc: int, ranges=None
+    c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_json: Path, n_mc: int, ranges=None, fixed=None
 ) -> None:
     ev = c["evaluation"]
     B = c["bound"]
@@ -662,6 +709,7 @@ def report(
             sn, rf = key.split("|")
             rng_ = f"{r['range'][0]:g}-{r['range'][1]:g}" if r["stable_at_nominal"] else "unstable at the nominal mass"
             L.append(f"| {sn} | {rf} | {rng_} |")
+    L += _fixed_order_section(c, fixed or {}, des)
     L += [
         "",
         "## (a) Stability over the mass range",
@@ -715,6 +763,7 @@ def report(
     ]
     pas = held["passive"]
     summary = {}
+    worst_road: dict[str, tuple[float, str]] = {}  # design -> (peak travel, road label) of its worst held-out road
     for name, d in des.items():
         for delay in d.get("delays", (False, True)):
             h = held[dkey(name, d, delay)]
@@ -729,6 +778,9 @@ def report(
                 wk = max(h[lab]["wk_rms_acc"] / pas[lab]["wk_rms_acc"] for lab in good)
                 ty = max(h[lab]["rms_tyre"] / pas[lab]["rms_tyre"] for lab in good)
                 tr = max(h[lab]["peak_travel"] for lab in good)
+                worst = max(good, key=lambda lab: h[lab]["peak_travel"])
+                if tr > worst_road.get(f"{name}|{delay}", (0.0, ""))[0]:
+                    worst_road[f"{name}|{delay}"] = (tr, worst)
                 sat = max(h[lab]["saturated"] for lab in good)
                 pinned += sum(h[lab]["saturated"] > SAT_LIMIT for lab in good)
                 cells.append(f"{wk:.3f} / {ty:.3f} / {tr:.3f}" + (f" (clipped {sat:.2f})" if sat > SAT_LIMIT else ""))
@@ -776,13 +828,13 @@ def report(
         "",
     ]
     at = L.index("## The bound, and what ignoring the sampling costs")
-    L[at:at] = _brief(c, des, bounds, stab, summary, mc, n_mc, ranges)[1:] + [""]
+    L[at:at] = _brief(c, des, bounds, stab, summary, mc, n_mc, ranges, worst_road)[1:] + [""]
     write_text(out_md, "\n".join(L))
     best = {}
     for sname in c["sensors"]:
         for delay in (False, True):
-            nm = f"LQG {sname}" + (" (delay)" if delay else "")
-            if nm not in des:
+            nm = best_design(c, des, summary, sname, delay)
+            if nm is None:
                 continue
             d = des[nm]
             dig = digital_json(c, sname, d["method"], delay)
@@ -790,15 +842,131 @@ def report(
                 "design": design_to_json(d["ctrl"].scheme, d["ctrl"]),
                 "digital": dig,
                 "heldout_worst": summary.get(f"{nm}|{delay}"),
+                "name": nm,
                 "note": d["note"],
             }
     write_json(out_json, best)
 
 
+def _fixed_order_section(c: dict, fixed: dict, des: dict) -> list[str]:
+    """The FixedOrder study (experiments/buildable_fixed_order.py): the LQG reduced, then tuned."""
+    if not any(f.get("tune") or f.get("reduce") for f in fixed.values()):
+        return []
+    s = c.get("fixed_order", {})
+    yes = {True: "yes", False: "no"}
+    L = [
+        "",
+        "## FixedOrder: a tunable LTI block under the spec",
+        "",
+        "`python experiments/buildable_fixed_order.py`. Where the sensor set's chosen sampled LQG is open-loop",
+        "stable (S1), it is mapped to continuous time by the exact inverse of the bilinear map and cut by",
+        'balanced truncation (`FixedOrder.from_discrete(lqg, order=n)`); run as `"tustin"`, the full order has the',
+        "LQG's transfer function. Scored on the LQG's design road at its design masses (worst Wk, tyre) and, for",
+        "the travel, also on a rough design road (ISO D at 10 m/s, a seed of its own; peak over both):",
+        "",
+        "| sensors | delay | order | max radius 150-400 kg | worst Wk | worst tyre | peak travel [m] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for sname, f in fixed.items():
+        for r in sorted(f.get("reduce", {}).values(), key=lambda r: (r["delay"], r.get("n") or 10**6)):
+            n = r.get("n", r.get("order"))
+            if "error" in r:
+                L.append(f"| {sname} | {yes[r['delay']]} | {n} | {r['error']} | | | |")
+                continue
+            perf = "- | - | -"
+            if "worst_wk" in r:
+                perf = f"{r['worst_wk']:.3f} | {r['worst_tyre']:.3f} | {r['peak_travel']:.3f}"
+            full = " (full)" if r.get("order") is None else ""
+            L.append(f"| {sname} | {yes[r['delay']]} | {n}{full} | {r['max_radius']:.8f} | {perf} |")
+    for name, d in des.items():
+        if not name.startswith("LQG") or d["sensors"] not in fixed or fixed[d["sensors"]].get("reduce"):
+            continue
+        k = d["ctrl"]
+        A2 = np.asarray(k.Ad) + np.outer(np.asarray(k.Bu), np.asarray(k.C))
+        sp = np.log(np.linalg.eigvals(A2).astype(complex)) / float(k.Ts)
+        bad = sorted({complex(round(x.real, 1), round(abs(x.imag), 1)) for x in sp if x.real >= 0}, key=abs)
+        if bad:
+            st = s.get("starts", {}).get(d["sensors"], {})
+            L += [
+                "",
+                f"`{name}` cannot be a start: it is open-loop unstable (poles at "
+                + ", ".join(f"{x.real:g}" + (f" +- {x.imag:g}j" if x.imag else "") for x in bad)
+                + " rad/s), and FixedOrder's poles are stable for every parameter value. "
+                f"{d['sensors']} starts from a hand-made FixedOrder of order "
+                f"{int(st.get('n_real', 1)) + 2 * int(st.get('n_pair', 1))} instead "
+                "(`[fixed_order.starts]`: an accelerometer skyhook).",
+            ]
+    L += [
+        "",
+        "Then L-BFGS (optax, zoom line search) through the digital, noisy, saturated rollouts (reverse mode) on",
+        "the design road and the rough design roads of each row (travel below: the peak over them):",
+        f"the soft maximum of the Wk ratio over the design masses, plus penalties for a tyre ratio over "
+        f"{s.get('tyre_max', 0.99):g}, a travel peak",
+        f"over {s.get('travel_max', 0.10):g} m and a sampled loop not stable at any mass of a 25-kg grid; the "
+        "best point stable on the full grid is kept.",
+        "The tuning rollouts leave out the ADC step (its rounding makes the loss piecewise constant for the line",
+        "search); start and result below are scored under the whole spec:",
+        "",
+        "| sensors | delay | start (order) | rough design roads (ISO) | iterations | "
+        "start: worst Wk / tyre / travel / radius | tuned: worst Wk / tyre / travel / radius |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def cell(h):
+        return f"{h['worst_wk']:.3f} / {h['worst_tyre']:.3f} / {h['peak_travel']:.3f} / {h['max_radius']:.8f}"
+
+    for sname, f in fixed.items():
+        for r in sorted(f.get("tune", {}).values(), key=lambda r: (r["delay"], str(r["order"]))):
+            what = f"{'hand' if r.get('hand') else 'LQG'} ({r['order']})"
+            if "error" in r:
+                L.append(f"| {sname} | {yes[r['delay']]} | {what} | | {r['error']} | | |")
+                continue
+            if "best_spec" not in r:
+                continue
+            best = r["best_spec"] if r["best_spec"]["max_radius"] < 1.0 else None
+            L.append(
+                f"| {sname} | {yes[r['delay']]} | {what} | {_rough_words(r)} | {len(r['history']) - 1} | "
+                f"{cell(r['start_spec'])} | {cell(best) if best else 'no stable point'} |"
+            )
+    L += [
+        "",
+        "The design of each sensor set and delay setting with the lowest loss is scored below as",
+        "`FixedOrder <set>` like every other design.",
+    ]
+    return L
+
+
 TARGET_WK = {"S1": 0.92, "S2": 0.86}
 
 
-def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None) -> list[str]:
+def best_design(c: dict, des: dict, summary: dict, sname: str, delay: bool) -> str | None:
+    """The design for ``sname`` (one made for the spec) with the most of the held-out limits met
+    (tyre <= 1, peak travel <= the limit, every rollout bounded), then the lowest worst Wk ratio."""
+    best, key = None, None
+    for name, d in des.items():
+        if not name.startswith(TUNED) or d["sensors"] != sname or d.get("delays", (False, True))[0] != delay:
+            continue
+        sm = summary.get(f"{name}|{delay}")
+        if not sm:
+            continue
+        wk = max(v["wk"] for v in sm.values())
+        ok = [
+            max(v["tyre"] for v in sm.values()) <= 1.0,
+            max(v["travel"] for v in sm.values()) <= c["evaluation"]["peak_travel_max"],
+            sum(v["diverged"] for v in sm.values()) == 0,
+        ]
+        k = (-sum(ok), wk)
+        if key is None or k < key:
+            best, key = name, k
+    return best
+
+
+def _road_words(label: str) -> str:
+    cls, speed, _ = label.split("|")
+    return f"ISO {cls} at {speed} m/s"
+
+
+def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None, worst_road=None) -> list[str]:
     """The results in brief: per LQG design, the targets of issue 17 met or not, with the numbers."""
     L = [
         "",
@@ -809,7 +977,7 @@ def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None) -> list[str]:
         "|---|---|---|---|---|---|",
     ]
     for name, d in des.items():
-        if not name.startswith("LQG"):
+        if not name.startswith(TUNED):
             continue
         delay = d["delays"][0]
         st = stab.get(dkey(name, d, delay), {})
@@ -869,9 +1037,26 @@ def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None) -> list[str]:
         else:
             line += (
                 " Its sampled LQG is stable over the whole range as designed; the margin to the target goes to the "
-                "tyre "
-                "weight that keeps the tyre load <= 1 at every mass and road, and the peak travel on the roughest road "
-                "(ISO D at 30 m/s) is what the design does not hold."
+                "tyre weight that keeps the tyre load <= 1 at every mass and road."
+            )
+            tr, lab = (worst_road or {}).get(f"LQG {sname}|False", (0.0, ""))
+            if tr > c["evaluation"]["peak_travel_max"]:
+                line += (
+                    f" Its peak travel ({tr:.3f} m, on {_road_words(lab)}) is what it does not hold: the H2 design has "
+                    "no travel weight at this force weight, so on slow rough roads the body floats over long "
+                    "wavelengths."
+                )
+        fo = summary.get(f"FixedOrder {sname}|False")
+        lq = summary.get(f"LQG {sname}|False")
+        if fo and lq:
+
+            def worst(sm, k):
+                return max(v[k] for v in sm.values())
+
+            line += (
+                f" The tuned FixedOrder ({des[f'FixedOrder {sname}']['note'].split(',')[0]}): held-out worst Wk "
+                f"{worst(fo, 'wk'):.3f} / tyre {worst(fo, 'tyre'):.3f} / travel {worst(fo, 'travel'):.3f} m against "
+                f"the LQG's {worst(lq, 'wk'):.3f} / {worst(lq, 'tyre'):.3f} / {worst(lq, 'travel'):.3f} m."
             )
         L.append(line)
     return L
@@ -911,14 +1096,17 @@ def main(argv=None) -> int:
     print("the sampled-data LQG candidates (radius over the mass grid, the design road)", flush=True)
     select = select_step(c, cache, bounds) if "select" in steps else cache.get("select")
     ranges = ranges_step(c, cache, bounds) if "select" in steps else cache.get("ranges")
-    des = designs(c, bounds, select)
+    fixed = {sname: cache.get(f"fixed_order_{sname}") for sname in fixed_order_sets(c)}
+    des = designs(c, bounds, select, fixed)
     stab = stability_step(c, cache, des) if "stability" in steps else cache.get("stability")
     stress = stress_step(c, cache, des) if "stress" in steps else cache.get("stress")
     held = heldout_step(c, cache, des) if "heldout" in steps else cache.get("heldout")
     n = int(args.mc_n if args.mc_n is not None else c["montecarlo"]["n"])
     mc = montecarlo_step(c, cache, des, n)[0] if "montecarlo" in steps else cache.get("montecarlo")
     if "report" in steps:
-        report(c, des, bounds, select, stab, stress, held, mc, Path(args.report), Path(args.designs_json), n, ranges)
+        report(
+            c, des, bounds, select, stab, stress, held, mc, Path(args.report), Path(args.designs_json), n, ranges, fixed
+        )
         print(f"wrote {args.report} and {args.designs_json}")
     return 0
 
