@@ -828,7 +828,7 @@ def report(
         "",
     ]
     at = L.index("## The bound, and what ignoring the sampling costs")
-    L[at:at] = _brief(c, des, bounds, stab, summary, mc, n_mc, ranges, worst_road)[1:] + [""]
+    L[at:at] = _brief(c, des, bounds, stab, summary, mc, n_mc, ranges, worst_road)[1:] + [""] + USING
     write_text(out_md, "\n".join(L))
     best = {}
     for sname in c["sensors"]:
@@ -934,6 +934,32 @@ def _fixed_order_section(c: dict, fixed: dict, des: dict) -> list[str]:
         "`FixedOrder <set>` like every other design.",
     ]
     return L
+
+
+USING = [
+    "## Using the designs",
+    "",
+    "`configs/buildable_design.json` holds the best design per sensor set and delay setting (`S1`, `S1_delay`,",
+    "`S2`, `S2_delay`: the most held-out limits met, then the lowest worst Wk), each with its digital settings",
+    "(`Digital`'s keyword arguments, `seed` for the noise key). Load one and run it as built, here on a",
+    "300-kg body the controller does not know:",
+    "",
+    "```python",
+    "import jax",
+    "import qcar_jax as q",
+    "from qcar_jax.params import load_design_file",
+    "",
+    'ctrl, dig = load_design_file("configs/buildable_design.json", "S1")',
+    "car = q.QuarterCar.paper()",
+    'road = q.roads.iso8608(jax.random.PRNGKey(0), "C", 20.0, 3.0)',
+    "tr = q.simulate(car.replace(ms=300.0), ctrl, road, T=3.0, nominal=car, digital=dig)",
+    "print(type(ctrl).__name__, bool(tr.stable), float(q.costs.wk_rms_acceleration(tr, t_start=1.0)))",
+    "```",
+    "",
+    'Sweeps and Monte Carlo take them as `designs.files` entries `"buildable_design.json#S1"`',
+    "(`configs/mc_buildable.toml`).",
+    "",
+]
 
 
 TARGET_WK = {"S1": 0.92, "S2": 0.86}
