@@ -192,3 +192,15 @@ def test_design_json_bad_input():
         design_from_json({"scheme": "model", "structure": "x", "values": {}})
     with pytest.raises(ValueError, match=r"design\.values: .*structure 'poles'"):
         design_from_json({"scheme": "model", "structure": "poles", "values": {"wc": 1.0}})
+
+
+def test_digital_tuning_takes_every_structure():
+    """A [digital] table with the extended structure or a baseline (it was refused for all but the
+    chapter's poles) is accepted and carried by the config (the digital tuning gradient itself:
+    tests/test_controllers.py, FixedOrder from an accelerometer)."""
+    for d in (
+        tiny("extended", digital={"rate_hz": 1000.0, "actuator_hz": 20.0}),
+        tiny(scheme="lqr", lqr=dict(LQR_T), digital={"rate_hz": 1000.0}),
+    ):
+        cfg = T.parse_tune_config(d)
+        assert cfg.digital is not None and cfg.digital.Ts == pytest.approx(1e-3)
