@@ -45,7 +45,10 @@ def tiny(**over) -> dict:
         (lambda d: d["tuning"].update(stepz=3), r"tuning\.stepz: unknown key"),
         (lambda d: d.update(extra={}), r"config\.extra: unknown key"),
         (lambda d: d["objective"]["weights"].update(wk_rms_acc=-1.0), r"objective\.weights\.wk_rms_acc"),
-        (lambda d: d["objective"].update(weights={"rms_acc": 0.0}), r"objective\.weights: at least one"),
+        (
+            lambda d: d["objective"].update(weights={"rms_acc": 0.0}),
+            r"objective\.weights = \{.rms_acc.: 0\.0\}: at least one weight must be positive",
+        ),
         (lambda d: d["objective"]["weights"].update(comfort=1.0), r"objective\.weights\.comfort: unknown cost"),
         (lambda d: d["objective"].update(force_limit=-5.0), r"force_limit"),
         (lambda d: d["objective"].update(penalty_force=-1.0), r"objective\.penalty_force"),
