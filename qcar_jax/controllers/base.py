@@ -30,7 +30,7 @@ from typing import ClassVar, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..loop import ClosedLoop, assemble
+from ..loop import SAMPLED_SIGNALS, ClosedLoop, assemble
 from ..model import QuarterCar
 
 __all__ = ["Realisation", "AbstractController"]
@@ -91,6 +91,18 @@ class AbstractController:
     def order(self, nominal: QuarterCar) -> int:
         """Number of controller states."""
         return int(jax.eval_shape(lambda n: self.realisation(n).A, nominal).shape[0])
+
+
+def check_measures(owner: str, meas) -> tuple[str, ...]:
+    """A controller's ``measures`` validated (a non-empty tuple of distinct :data:`SAMPLED_SIGNALS`)."""
+    if isinstance(meas, str) or not isinstance(meas, tuple | list) or not meas:
+        raise ValueError(f"{owner}.measures = {meas!r}; allowed: a non-empty tuple of {', '.join(SAMPLED_SIGNALS)}")
+    for name in meas:
+        if name not in SAMPLED_SIGNALS:
+            raise ValueError(f"{owner}.measures: {name!r}; allowed: one of {', '.join(SAMPLED_SIGNALS)}")
+    if len(set(meas)) != len(meas):
+        raise ValueError(f"{owner}.measures = {tuple(meas)!r}: a signal is repeated")
+    return tuple(meas)
 
 
 def zeros_realisation(n_meas: int) -> Realisation:

@@ -38,7 +38,7 @@ import numpy as np
 from ..integrators import balance
 from ..loop import N_PLANT, SAMPLED_SIGNALS
 from ..model import QuarterCar, pytree_dataclass
-from .base import AbstractController, Realisation
+from .base import AbstractController, Realisation, check_measures
 
 __all__ = ["FixedOrder", "U_REF", "Y_REF", "Y_REFS", "hankel_singular_values"]
 
@@ -151,17 +151,7 @@ class FixedOrder(AbstractController):
     scheme: ClassVar[str] = "fixed_order"
 
     def __post_init__(self) -> None:
-        meas = self.measures
-        if isinstance(meas, str) or not isinstance(meas, tuple | list) or not meas:
-            raise ValueError(
-                f"FixedOrder.measures = {meas!r}; allowed: a non-empty tuple of {', '.join(SAMPLED_SIGNALS)}"
-            )
-        for name in meas:
-            if name not in Y_REFS:
-                raise ValueError(f"FixedOrder.measures: {name!r}; allowed: one of {', '.join(SAMPLED_SIGNALS)}")
-        if len(set(meas)) != len(meas):
-            raise ValueError(f"FixedOrder.measures = {tuple(meas)!r}: a signal is repeated")
-        object.__setattr__(self, "measures", tuple(meas))
+        object.__setattr__(self, "measures", check_measures("FixedOrder", self.measures))
         p = len(self.measures)
         lr = _array("log_rate", self.log_rate, None, 1)
         lw = _array("log_wn", self.log_wn, None, 1)

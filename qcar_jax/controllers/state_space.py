@@ -25,9 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..loop import N_PLANT, SAMPLED_SIGNALS
+from ..loop import N_PLANT
 from ..model import QuarterCar, pytree_dataclass
-from .base import AbstractController, Realisation
+from .base import AbstractController, Realisation, check_measures
 
 __all__ = ["StateSpace", "DiscreteStateSpace"]
 
@@ -65,24 +65,14 @@ class StateSpace(AbstractController):
     scheme: ClassVar[str] = "state_space"
 
     def __post_init__(self) -> None:
-        meas = self.measures
-        if isinstance(meas, str) or not isinstance(meas, tuple | list) or not meas:
-            raise ValueError(
-                f"StateSpace.measures = {meas!r}; allowed: a non-empty tuple of {', '.join(SAMPLED_SIGNALS)}"
-            )
-        for name in meas:
-            if name not in SAMPLED_SIGNALS:
-                raise ValueError(f"StateSpace.measures: {name!r}; allowed: one of {', '.join(SAMPLED_SIGNALS)}")
-        if len(set(meas)) != len(meas):
-            raise ValueError(f"StateSpace.measures = {tuple(meas)!r}: a signal is repeated")
-        object.__setattr__(self, "measures", tuple(meas))
+        object.__setattr__(self, "measures", check_measures("StateSpace", self.measures))
         if not isinstance(self.label, str):
             raise ValueError(f"StateSpace.label = {self.label!r}; allowed: a string")
         A = self.A
         n = int(np.shape(A)[0]) if np.ndim(A) == 2 else -1
         if n < 1:
             raise ValueError(f"StateSpace.A: shape {np.shape(A)}; allowed: (n, n) with n >= 1")
-        p = len(meas)
+        p = len(self.measures)
         S = jnp.zeros((n, N_PLANT)) if self.S is None else self.S
         for name, v, shape in (
             ("A", A, (n, n)),
