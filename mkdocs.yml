@@ -81,6 +81,7 @@ nav:
   - python-control interop: interop.md
   - How it integrates a stiff loop: integration.md
   - Claims vs measured: claims.md
+  - Configuration reference: config_reference.md
   - Benchmarks:
       - Summary: benchmarks-summary.md
       - Full report: benchmarks.md
@@ -121,4 +122,5 @@ nav:
       - Integrator: api/integrators.md
       - Comparing designs: api/compare.md
       - Configuration: api/config.md
+      - Configuration schema: api/schema.md
       - Files: api/io.md

@@ -36,6 +36,7 @@ import jax
 import numpy as np
 
 from . import roads as roads_mod
+from . import schema
 from .baselines import BASELINES, LQG, KalmanNoise, LQRWeights, Skyhook
 from .closed_loop import check_scheme
 from .gains import M_MAX
@@ -45,22 +46,18 @@ __all__ = ["RunConfig", "load_config", "parse_config", "build_road", "PAPER_CONF
 
 _CAR_FIELDS = tuple(f.name for f in dataclasses.fields(QuarterCar))
 _POLE_FIELDS = tuple(f.name for f in dataclasses.fields(Poles))
-_ROAD_KEYS = {
-    "paper": ({"kind"}, {"scale"}),
-    "sine": ({"kind", "amplitude", "frequency"}, {"phase"}),
-    "bump": ({"kind", "height", "start", "length"}, set()),
-    "iso8608": ({"kind", "road_class", "speed", "seed"}, {"dt", "waviness", "n_min", "n_max", "fade_in", "interp"}),
-    "samples": ({"kind", "file"}, {"interp"}),
+# The key sets, defaults and choices come from the schema (qcar_jax/schema.py, which also writes
+# docs/config_reference.md); tests/test_schema.py holds the checks below to it.
+_ROAD_KEYS = {  # kind -> (required, optional)
+    t.tag[1]: schema.keys("road", "simulate", t.tag[1]) for t in schema.TABLES if t.path == "road"
 }
-_SIM_REQUIRED = {"schemes", "T"}
-_SIM_OPTIONAL = {"save_dt", "dt", "m"}
-_TOP = {"car", "poles", "road", "simulation"}
-_TOP_OPTIONAL = {"nominal", "meta", "skyhook", "lqr", "kalman", "extended"}
+_SIM_REQUIRED, _SIM_OPTIONAL = schema.keys("simulation")
+_TOP, _TOP_OPTIONAL = schema.keys("config", "simulate")
 # baseline parameter tables: (required keys, optional keys, class)
 _BASELINE_TABLES = {
-    "skyhook": ({"c_sky"}, {"c_ground"}, Skyhook),
-    "lqr": ({"q_acc", "q_tyre", "q_travel", "r_force"}, set(), LQRWeights),
-    "kalman": ({"w_road", "v_zs", "v_zu"}, {"w_force"}, KalmanNoise),
+    "skyhook": (*schema.keys("skyhook"), Skyhook),
+    "lqr": (*schema.keys("lqr"), LQRWeights),
+    "kalman": (*schema.keys("kalman"), KalmanNoise),
 }
 _SCHEME_TABLES = {"skyhook": ("skyhook",), "skyhook_semi": ("skyhook",), "lqr": ("lqr",), "lqg": ("lqr", "kalman")}
 
@@ -138,26 +135,11 @@ def parse_poles(pol_t: dict[str, Any], where: str = "poles") -> Poles:
     return Poles(**{k: _number(pol_t, k, where) for k in _POLE_FIELDS})
 
 
-_EXTENDED_KEYS = {
-    "wc",
-    "zc",
-    "wo",
-    "zo",
-    "po",
-    "kappa",
-    "lowpass",
-    "w_xi",
-    "reference",
-    "lam_s",
-    "w_lo",
-    "lam_u",
-    "w_hi",
-    "spread",
-}
+_EXTENDED_KEYS = schema.table("extended").optional()
 # Repeated roots stay repeated under gradient descent (the gradient of a symmetric product is
 # symmetric), so the extended structure starts from the chapter's roots spread by this
 # relative amount unless its roots are given ([extended] spread = 0 keeps them repeated).
-SPREAD = 0.1
+SPREAD = schema.default("extended", "spread")
 
 
 def parse_extended(table: dict[str, Any], poles: Poles, m: int) -> Any:
@@ -231,9 +213,9 @@ def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
     T = _number(sim, "T", "simulation")
     if T <= 0:
         raise ValueError(f"simulation.T = {T:g}: allowed range is (0, inf) s")
-    save_dt = _number(sim, "save_dt", "simulation") if "save_dt" in sim else 1e-3
+    save_dt = _number(sim, "save_dt", "simulation") if "save_dt" in sim else schema.default("simulation", "save_dt")
     dt = _number(sim, "dt", "simulation") if "dt" in sim else None
-    m = sim.get("m", 4)
+    m = sim.get("m", schema.default("simulation", "m"))
     if isinstance(m, bool) or not isinstance(m, int) or not 2 <= m <= M_MAX:
         raise ValueError(f"simulation.m = {m!r}: allowed: integer >= 2 (at most {M_MAX})")
     from .simulate import _steps

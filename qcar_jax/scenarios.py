@@ -34,17 +34,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import roads as roads_mod
+from . import schema
 from .model import QuarterCar
 
 __all__ = ["Distribution", "RoadOption", "ScenarioSpec", "Batch", "draw", "CAR_FIELDS"]
 
 CAR_FIELDS = tuple(f.name for f in dataclasses.fields(QuarterCar))
+# each distribution's parameters, in order (the schema's perturb.<field> tables)
 _DIST_PARAMS = {
-    "fixed": ("value",),
-    "uniform": ("low", "high"),
-    "normal": ("mean", "std"),
-    "lognormal": ("median", "sigma"),
-    "truncnormal": ("mean", "std", "low", "high"),
+    t.tag[1]: tuple(k.name for k in t.keys if k.name != "dist") for t in schema.TABLES if t.path == "perturb.<field>"
 }
 
 
@@ -138,10 +136,8 @@ class RoadOption:
     lengths: tuple[float, ...] = ()
     start: float = 1.0
 
-    _KEYS = {
-        "paper": set(),
-        "iso8608": {"classes", "speeds"},
-        "bump": {"heights", "lengths", "start"},
+    _KEYS = {  # each kind's keys but kind (the schema's scenarios.roads[] tables)
+        t.tag[1]: {k.name for k in t.keys if k.name != "kind"} for t in schema.TABLES if t.path == "scenarios.roads[]"
     }
 
     @classmethod
@@ -187,7 +183,7 @@ class RoadOption:
             return cls(kind)
         if kind == "iso8608":
             return cls(kind, classes=lst("classes", road_class), speeds=lst("speeds", positive))
-        start = _num(f"{where}.start", table.get("start", 1.0))
+        start = _num(f"{where}.start", table.get("start", schema.default("scenarios.roads[]", "start", tag="bump")))
         if start < 0:
             raise ValueError(f"{where}.start = {start:g}: allowed range is [0, inf) s")
         return cls(kind, heights=lst("heights", nonzero), lengths=lst("lengths", positive), start=start)
@@ -214,6 +210,8 @@ class ScenarioSpec:
         for k in table:
             if k not in ("roads", "perturb"):
                 raise ValueError(f"{where}.{k}: unknown key (allowed: perturb, roads)")
+        if "roads" not in table:
+            raise ValueError(f"{where}.roads: missing key (a non-empty list of road tables)")
         roads = table.get("roads")
         if not isinstance(roads, list) or not roads:
             raise ValueError(f"{where}.roads: must be a non-empty list of road tables")

@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import schema
 from .config import _check_keys, _number, apply_overrides, parse_cars, parse_poles, read_toml
 from .costs import COST_NAMES
 from .evaluate import _rollout
@@ -59,20 +60,7 @@ from .stability import closed_loop_abscissa
 __all__ = ["SweepConfig", "parse_sweep_config", "load_sweep_config", "run_sweep", "load_results", "POLE_NAMES"]
 
 POLE_NAMES = tuple(f.name for f in dataclasses.fields(Poles))
-_SWEEP_KEYS = {
-    "kind",
-    "n",
-    "seed",
-    "chunk_size",
-    "T",
-    "dt",
-    "m",
-    "flat_mass",
-    "t_start",
-    "rattle_space",
-    "force_limit",
-    "road_interp",
-}
+_SWEEP_KEYS = set().union(*schema.keys("sweep")) - {"perturb", "grid"}  # qcar_jax/schema.py
 RECORDED = tuple(COST_NAMES) + ("stable", "saturated", "alpha", "over_force", "over_rattle", "lifts_off")
 
 
@@ -154,11 +142,11 @@ def _tuned_poles(base_dir: Path, path: Any) -> dict[str, dict[str, float]]:
 def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> SweepConfig:
     """Validate a parsed TOML dictionary (errors name the key and the allowed values)."""
     base_dir = Path(base_dir)
-    _check_keys(data, "config", {"car", "sweep", "roads", "designs"}, {"nominal", "meta", "digital"})
+    _check_keys(data, "config", *schema.keys("config", "sweep"))
     car, nominal = parse_cars(data)
 
     sw = data["sweep"]
-    _check_keys(sw, "sweep", {"kind", "seed"}, (_SWEEP_KEYS - {"kind", "seed"}) | {"perturb", "grid"})
+    _check_keys(sw, "sweep", *schema.keys("sweep"))
     kind = sw["kind"]
     if kind not in ("grid", "montecarlo"):
         raise ValueError(f"sweep.kind = {kind!r}: allowed one of grid, montecarlo")
@@ -166,37 +154,37 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"sweep.seed = {seed!r}: allowed: integer >= 0")
 
-    def integer(key: str, default: int, low: int) -> int:
-        v = sw.get(key, default)
+    def integer(key: str, low: int) -> int:
+        v = sw.get(key, schema.default("sweep", key))
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
             raise ValueError(f"sweep.{key} = {v!r}: allowed: integer >= {low}")
         return v
 
-    def number(key: str, default: float, low: float, inclusive: bool = False) -> float:
-        v = _number(sw, key, "sweep") if key in sw else default
+    def number(key: str, low: float, inclusive: bool = False) -> float:
+        v = _number(sw, key, "sweep") if key in sw else schema.default("sweep", key)
         if v < low or (v == low and not inclusive):
             raise ValueError(f"sweep.{key} = {v:g}: allowed range is {'[' if inclusive else '('}{low:g}, inf)")
         return v
 
-    chunk = integer("chunk_size", 256, 1)
-    T = number("T", 15.0, 0.0)
-    dt = number("dt", 1e-3, 0.0)
+    chunk = integer("chunk_size", 1)
+    T = number("T", 0.0)
+    dt = number("dt", 0.0)
     if dt > T / 2 or not T / dt <= MAX_STEPS or abs(round(T / dt) * dt - T) > 1e-9 * T:
         raise ValueError(f"sweep.dt = {dt:g}: T = {T:g} s must be a whole multiple of dt (and dt <= T / 2)")
-    m = integer("m", 4, 2)
+    m = integer("m", 2)
     if m > M_MAX:
         raise ValueError(f"sweep.m = {m!r}: allowed: integer >= 2 (at most {M_MAX})")
-    flat_mass = sw.get("flat_mass", "nominal")
-    if flat_mass not in ("nominal", "true"):
+    flat_mass = sw.get("flat_mass", schema.default("sweep", "flat_mass"))
+    if flat_mass not in schema.choices("sweep", "flat_mass"):
         raise ValueError(f"sweep.flat_mass = {flat_mass!r}: allowed one of nominal, true")
-    road_interp = sw.get("road_interp", "bspline")
+    road_interp = sw.get("road_interp", schema.default("sweep", "road_interp"))
     if road_interp not in INTERPOLATIONS:
         raise ValueError(f"sweep.road_interp = {road_interp!r}: allowed one of {', '.join(INTERPOLATIONS)}")
-    t_start = number("t_start", 0.5, 0.0, inclusive=True)
+    t_start = number("t_start", 0.0, inclusive=True)
     if t_start >= T:
         raise ValueError(f"sweep.t_start = {t_start:g}: must be below sweep.T = {T:g} s")
-    rattle = number("rattle_space", 0.12, 0.0)
-    force = number("force_limit", 3000.0, 0.0)
+    rattle = number("rattle_space", 0.0)
+    force = number("force_limit", 0.0)
     digital = None
     if "digital" in data:
         from .tune import parse_digital
@@ -210,7 +198,7 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
     if kind == "montecarlo":
         if "grid" in sw:
             raise ValueError("sweep.grid: only for kind = 'grid' (use sweep.perturb for montecarlo)")
-        n = integer("n", 1000, 1)
+        n = integer("n", 1)
         pt = sw.get("perturb", {})
         if not isinstance(pt, dict) or not pt:
             raise ValueError("sweep.perturb: montecarlo needs at least one field = {dist = ...}")
@@ -260,7 +248,7 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         raise ValueError("designs: must be a table (schemes and poles, and/or files)")
     # poles under the chapter's schemes, and/or design files (a sweep of design files alone needs no poles)
     required = {"schemes", "poles"} if "files" not in des_t or "poles" in des_t or "schemes" in des_t else set()
-    _check_keys(des_t, "designs", required, {"schemes", "poles", "tuned_file", "passive", "files"})
+    _check_keys(des_t, "designs", required, schema.table("designs").optional())
     schemes = des_t.get("schemes", [])
     if required and (
         not isinstance(schemes, list) or not schemes or any(s not in ("model", "lumped") for s in schemes)
@@ -268,9 +256,9 @@ def parse_sweep_config(data: dict[str, Any], base_dir: Path | str = ".") -> Swee
         raise ValueError(f"designs.schemes = {schemes!r}: a non-empty list of model, lumped")
     tuned = _tuned_poles(base_dir, des_t.get("tuned_file"))
     designs: list[Design] = []
-    if not isinstance(des_t.get("passive", True), bool):
+    if not isinstance(des_t.get("passive", schema.default("designs", "passive")), bool):
         raise ValueError(f"designs.passive = {des_t['passive']!r}: allowed true or false")
-    if des_t.get("passive", True):
+    if des_t.get("passive", schema.default("designs", "passive")):
         designs.append(Design("passive", "passive", tuple(_paper_poles().items())))
     poles_t = des_t["poles"] if required else {}
     if required and (not isinstance(poles_t, dict) or not poles_t):
@@ -423,17 +411,17 @@ def _road_spec(where: str, t: Any) -> RoadSpec:
     if "name" in t and (not isinstance(t["name"], str) or not t["name"]):
         raise ValueError(f"{where}.name = {t['name']!r}: must be a non-empty string")
     if kind == "paper":
-        _check_keys(t, where, {"kind"}, {"name"})
-        return RoadSpec(name=t.get("name", "paper road"), kind="paper")
+        _check_keys(t, where, *schema.keys("roads[]", "sweep", "paper"))
+        return RoadSpec(name=t.get("name", schema.default("roads[]", "name", "sweep", "paper")), kind="paper")
     if kind == "iso8608":
-        _check_keys(t, where, {"kind", "road_class", "speed"}, {"name", "seed"})
+        _check_keys(t, where, *schema.keys("roads[]", "sweep", "iso8608"))
         c = t["road_class"]
         if not isinstance(c, str) or c.upper() not in ISO8608_CLASSES:
             raise ValueError(f"{where}.road_class = {c!r}: allowed one of A, B, C, D, E, F, G, H")
         v = _number(t, "speed", where)
         if v <= 0:
             raise ValueError(f"{where}.speed = {v:g}: allowed range is (0, inf) m/s")
-        seed = t.get("seed", 0)
+        seed = t.get("seed", schema.default("roads[]", "seed", "sweep", "iso8608"))
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"{where}.seed = {seed!r}: allowed: integer >= 0")
         return RoadSpec(

@@ -50,10 +50,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from . import schema
 from .baselines import BASELINES
 from .closed_loop import check_scheme
 from .config import (
-    _BASELINE_TABLES,
     _check_keys,
     _number,
     _parse_baselines,
@@ -77,41 +77,14 @@ __all__ = ["TuneConfig", "parse_tune_config", "load_tune_config", "run_tune", "P
 
 POLE_NAMES = tuple(f.name for f in dataclasses.fields(Poles))
 _CAR_FIELDS = tuple(f.name for f in dataclasses.fields(QuarterCar))
-_OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
-_SCHEDULES = ("constant", "cosine", "exponential")
-_TUNING_KEYS = {
-    "scheme",
-    "steps",
-    "batch_size",
-    "seed",
-    "T",
-    "dt",
-    "m",
-    "free",
-    "validate_every",
-    "checkpoint_every",
-    "gradient",
-    "structure",
-    "road_interp",
-}
-_SCHEMES = ("model", "lumped") + BASELINES + ("fixed_order",)
+# Key sets, defaults and choices: the schema (qcar_jax/schema.py, docs/config_reference.md).
+_OPTIMIZERS = schema.choices("optimizer", "name")
+_SCHEDULES = schema.choices("optimizer", "schedule")
+_TUNING_KEYS = set().union(*schema.keys("tuning")) - {"bounds"}
+_SCHEMES = schema.choices("tuning", "scheme")
 
-_OPT_KEYS = {"name", "learning_rate", "schedule", "decay_rate", "warmup_steps", "clip_norm"}
-_OBJ_KEYS = {
-    "weights",
-    "t_start",
-    "rattle_space",
-    "force_limit",
-    "penalty_force",
-    "penalty_rattle",
-    "penalty_lift_off",
-    "stability_margin",
-    "stability_weight",
-    "stability_measure",
-    "stability_eps",
-    "divergence_penalty",
-    "power_scale",
-}
+_OPT_KEYS = schema.table("optimizer").optional()
+_OBJ_KEYS = set().union(*schema.keys("objective"))
 
 
 # ---------------------------------------------------------------------------
@@ -187,23 +160,22 @@ def _int(table: dict, key: str, where: str, low: int) -> int:
     return v
 
 
+def _num_or_default(table: dict, key: str, where: str) -> float:
+    """``table[key]`` as a number, or the schema's default for ``where.key``."""
+    return _number(table, key, where) if key in table else schema.default(where, key, "tune")
+
+
+def _int_or_default(table: dict, key: str, where: str, low: int) -> int:
+    """``table[key]`` as an integer >= ``low``, or the schema's default for ``where.key``."""
+    return _int(table, key, where, low) if key in table else schema.default(where, key, "tune")
+
+
 def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
     """Validate a parsed TOML dictionary; errors name the key and the allowed values."""
-    _check_keys(
-        data,
-        "config",
-        {"car", "tuning", "objective", "scenarios"},
-        {"nominal", "meta", "optimizer", "validation", "digital", "poles", "extended", "fixed_order"}
-        | set(_BASELINE_TABLES),
-    )
+    _check_keys(data, "config", *schema.keys("config", "tune"))
     car, nominal = parse_cars(data)
     tun = data["tuning"]
-    _check_keys(
-        tun,
-        "tuning",
-        {"scheme", "steps", "batch_size", "seed"},
-        _TUNING_KEYS - {"scheme", "steps", "batch_size", "seed"} | {"bounds"},
-    )
+    _check_keys(tun, "tuning", *schema.keys("tuning"))
     scheme = tun["scheme"]
     if scheme not in _SCHEMES:
         raise ValueError(f"tuning.scheme = {scheme!r}: allowed one of {', '.join(_SCHEMES)}")
@@ -211,15 +183,15 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
     steps = _int(tun, "steps", "tuning", 0)
     batch_size = _int(tun, "batch_size", "tuning", 1)
     seed = _int(tun, "seed", "tuning", 0)
-    T = _number(tun, "T", "tuning") if "T" in tun else 10.0
+    T = _num_or_default(tun, "T", "tuning")
     if T <= 0:
         raise ValueError(f"tuning.T = {T:g}: allowed range is (0, inf) s")
-    dt = _number(tun, "dt", "tuning") if "dt" in tun else 1e-3
+    dt = _num_or_default(tun, "dt", "tuning")
     if not 0 < dt <= T / 2 or not T / dt <= MAX_STEPS or abs(round(T / dt) * dt - T) > 1e-9 * T:
         raise ValueError(
             f"tuning.dt = {dt:g}: allowed: 0 < dt <= T / 2 with T a whole multiple of dt (at most 2**31 - 1 steps)"
         )
-    m = _int(tun, "m", "tuning", 2) if "m" in tun else 4
+    m = _int_or_default(tun, "m", "tuning", 2)
     if m > M_MAX:
         raise ValueError(f"tuning.m = {m!r}: allowed: integer >= 2 (at most {M_MAX})")
     poles = _initial_params(data, scheme, m, nominal)
@@ -236,13 +208,13 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
                 f"tuning.free: {f} = {init[f]:g} is tuned in log space and must start > 0 "
                 "(give it a positive initial value or leave it out of tuning.free)"
             )
-    validate_every = _int(tun, "validate_every", "tuning", 1) if "validate_every" in tun else 10
-    checkpoint_every = _int(tun, "checkpoint_every", "tuning", 1) if "checkpoint_every" in tun else 10
-    road_interp = tun.get("road_interp", "bspline")
-    if road_interp not in ("linear", "bspline"):
+    validate_every = _int_or_default(tun, "validate_every", "tuning", 1)
+    checkpoint_every = _int_or_default(tun, "checkpoint_every", "tuning", 1)
+    road_interp = tun.get("road_interp", schema.default("tuning", "road_interp"))
+    if road_interp not in schema.choices("tuning", "road_interp"):
         raise ValueError(f"tuning.road_interp = {road_interp!r}: allowed one of linear, bspline")
-    gradient = tun.get("gradient", "reverse")
-    if gradient not in ("reverse", "forward"):
+    gradient = tun.get("gradient", schema.default("tuning", "gradient"))
+    if gradient not in schema.choices("tuning", "gradient"):
         raise ValueError(f"tuning.gradient = {gradient!r}: allowed one of reverse, forward")
     bnd_t = tun.get("bounds", {})
     _check_keys(bnd_t, "tuning.bounds", set(), set(names))
@@ -276,20 +248,20 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
 
     opt_t = data.get("optimizer", {})
     _check_keys(opt_t, "optimizer", set(), _OPT_KEYS)
-    name = opt_t.get("name", "adam")
+    name = opt_t.get("name", schema.default("optimizer", "name"))
     if name not in _OPTIMIZERS:
         raise ValueError(f"optimizer.name = {name!r}: allowed one of {', '.join(_OPTIMIZERS)}")
-    schedule = opt_t.get("schedule", "constant")
+    schedule = opt_t.get("schedule", schema.default("optimizer", "schedule"))
     if schedule not in _SCHEDULES:
         raise ValueError(f"optimizer.schedule = {schedule!r}: allowed one of {', '.join(_SCHEDULES)}")
-    lr = _number(opt_t, "learning_rate", "optimizer") if "learning_rate" in opt_t else 0.05
+    lr = _num_or_default(opt_t, "learning_rate", "optimizer")
     if lr <= 0:
         raise ValueError(f"optimizer.learning_rate = {lr:g}: allowed range is (0, inf)")
-    decay = _number(opt_t, "decay_rate", "optimizer") if "decay_rate" in opt_t else 0.1
+    decay = _num_or_default(opt_t, "decay_rate", "optimizer")
     if not 0 < decay <= 1:
         raise ValueError(f"optimizer.decay_rate = {decay:g}: allowed range is (0, 1]")
-    warm = _int(opt_t, "warmup_steps", "optimizer", 0) if "warmup_steps" in opt_t else 0
-    clip = _number(opt_t, "clip_norm", "optimizer") if "clip_norm" in opt_t else 1.0
+    warm = _int_or_default(opt_t, "warmup_steps", "optimizer", 0)
+    clip = _num_or_default(opt_t, "clip_norm", "optimizer")
     if clip < 0:
         raise ValueError(f"optimizer.clip_norm = {clip:g}: allowed range is [0, inf) (0: no clipping)")
     optimizer = OptimizerConfig(name, lr, schedule, decay, warm, clip)
@@ -324,9 +296,9 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
     objective = Objective(weights=weights, limits=limits, **obj_kw)
 
     scenarios = ScenarioSpec.parse("scenarios", data["scenarios"], car)
-    _check_keys(data.get("validation", {}), "validation", set(), {"size", "seed", "roads", "perturb"})
+    _check_keys(data.get("validation", {}), "validation", *schema.keys("validation"))
     val_t = dict(data.get("validation", {}))
-    v_size = _int(val_t, "size", "validation", 1) if "size" in val_t else 32
+    v_size = _int_or_default(val_t, "size", "validation", 1)
     v_seed = _int(val_t, "seed", "validation", 0) if "seed" in val_t else seed + 1_000_003
     v_spec = {k: val_t[k] for k in ("roads", "perturb") if k in val_t}
     validation = ScenarioSpec.parse("validation", {**_spec_table(data["scenarios"]), **v_spec}, car)
@@ -358,7 +330,7 @@ def parse_tune_config(data: dict[str, Any]) -> TuneConfig:
     )
 
 
-_FIXED_ORDER_KEYS = {"n_real", "n_pair", "rate", "wn", "zeta", "B", "D", "measures"}
+_FIXED_ORDER_KEYS = schema.table("fixed_order").optional()
 
 
 def parse_fixed_order(table: dict[str, Any]) -> Any:
@@ -373,8 +345,8 @@ def parse_fixed_order(table: dict[str, Any]) -> Any:
     from .controllers import FixedOrder
 
     _check_keys(table, "fixed_order", set(), _FIXED_ORDER_KEYS)
-    n_real = _int(table, "n_real", "fixed_order", 0) if "n_real" in table else 1
-    n_pair = _int(table, "n_pair", "fixed_order", 0) if "n_pair" in table else 1
+    n_real = _int_or_default(table, "n_real", "fixed_order", 0)
+    n_pair = _int_or_default(table, "n_pair", "fixed_order", 0)
     per_mode = {}  # rate, wn, zeta: one number for every mode, or a list of one per mode
     for k, count in (("rate", n_real), ("wn", n_pair), ("zeta", n_pair)):
         if k not in table:
@@ -416,6 +388,22 @@ def parse_fixed_order(table: dict[str, Any]) -> Any:
     return fo.replace(**gains) if gains else fo
 
 
+def fixed_order_table(fo: Any) -> dict[str, Any]:
+    """The ``[fixed_order]`` table of a :class:`~qcar_jax.controllers.FixedOrder` (the inverse of
+    :func:`parse_fixed_order`: ``parse_fixed_order(fixed_order_table(fo))`` is ``fo`` to rounding)."""
+    zeta = 1.0 / (1.0 + np.exp(-np.asarray(fo.zeta_logit, dtype=float)))
+    return {
+        "n_real": int(fo.n_real),
+        "n_pair": int(fo.n_pair),
+        "rate": np.exp(np.asarray(fo.log_rate, dtype=float)).tolist(),
+        "wn": np.exp(np.asarray(fo.log_wn, dtype=float)).tolist(),
+        "zeta": zeta.tolist(),
+        "B": np.asarray(fo.B, dtype=float).tolist(),
+        "D": np.asarray(fo.D, dtype=float).tolist(),
+        "measures": list(fo.measures),
+    }
+
+
 def _initial_params(data: dict[str, Any], scheme: str, m: int, nominal: QuarterCar) -> Any:
     """The initial parameters: [poles] (+ [extended]) for the chapter's schemes, a baseline's tables else."""
     tun = data["tuning"]
@@ -434,7 +422,10 @@ def _initial_params(data: dict[str, Any], scheme: str, m: int, nominal: QuarterC
             raise ValueError('extended: only for tuning.structure = "extended" with scheme model or lumped')
         return _parse_baselines(data, [scheme], nominal, "tuning.scheme")[scheme]
     if structure not in ("poles", "extended"):
-        raise ValueError(f"tuning.structure = {structure!r}: allowed one of poles, extended")
+        raise ValueError(
+            f"tuning.structure = {structure!r}: allowed one of poles, extended for scheme {scheme!r} "
+            "(baseline: a baseline scheme's own; fixed_order: scheme fixed_order)"
+        )
     if "poles" not in data:
         raise ValueError("poles: missing table (the initial poles of the chapter's design)")
     poles = parse_poles(data["poles"])
@@ -445,22 +436,7 @@ def _initial_params(data: dict[str, Any], scheme: str, m: int, nominal: QuarterC
     return parse_extended(data.get("extended", {}), poles, m)
 
 
-_DIGITAL_KEYS = {
-    "rate_hz",
-    "Ts",
-    "method",
-    "delay",
-    "noise_rms_zs",
-    "noise_rms_zu",
-    "noise_rms_travel",
-    "noise_rms_acc",
-    "quant_step",
-    "umax",
-    "actuator_hz",
-    "bias_zs",
-    "bias_zu",
-    "seed",
-}
+_DIGITAL_KEYS = schema.table("digital").optional()
 
 
 def parse_digital(t: dict[str, Any], dt: float, where: str = "digital", grid: str = "tuning.dt") -> Any:
