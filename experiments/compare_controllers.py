@@ -50,7 +50,7 @@ from qcar_jax import h2bound  # noqa: E402
 from qcar_jax.io import config_hash, provenance, write_json, write_text  # noqa: E402
 from qcar_jax.params import design_from_json, design_to_json, flat_values  # noqa: E402
 from qcar_jax.scenarios import draw  # noqa: E402
-from qcar_jax.tune import parse_tune_config, run_tune  # noqa: E402
+from qcar_jax.tune import fixed_order_table, parse_tune_config, run_tune  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 FAMILY_STYLE = {
@@ -59,6 +59,7 @@ FAMILY_STYLE = {
     "extended_bw": ("C1", "v"),
     "extended_robust": ("C4", "D"),
     "lqr": ("C2", "^"),
+    "fixed_order": ("C5", "P"),
 }
 C_SKY = 3000.0  # [N s/m] of the fixed skyhook designs
 
@@ -79,6 +80,8 @@ def family_config(cfg: dict, family: str, w_tyre: float, quick: bool, start: obj
         v = flat_values(start)
         if isinstance(start, q.Poles):
             d["poles"] = v
+        elif isinstance(start, q.FixedOrder):
+            d["fixed_order"] = fixed_order_table(start)
         elif isinstance(start, q.LQRWeights):
             d["lqr"] = v
         else:  # Extended: every root and setting explicit

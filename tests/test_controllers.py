@@ -6,6 +6,8 @@ gradients; the continuous loop as Ts -> 0 (measured order of the ZOH); the
 sampled loop's one-period map written here from SciPy's expm.
 """
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,6 +21,7 @@ from qcar_jax.digital import Digital, continuous_abscissa, sampled_spectral_radi
 from qcar_jax.loop import assemble
 from qcar_jax.stability import closed_loop_abscissa
 
+ROOT = Path(__file__).resolve().parents[1]
 CAR = q.QuarterCar.paper()
 NOM = CAR.replace(ms=1.1 * CAR.ms, cs=0.8 * CAR.cs)  # a mismatched nominal car
 SLOW = q.Poles(wc=11.0, zc=1.2, wo=33.0, zo=1.9, po=160.0)  # stable as a ZOH loop at 2 kHz
@@ -516,3 +519,48 @@ def test_fixed_order_table_takes_a_pole_per_mode():
         T.parse_fixed_order({"n_pair": 2, "wn": [8.0]})
     with pytest.raises(ValueError, match=r"fixed_order\.zeta = 1\.5: allowed range is \(0, 1\)"):
         T.parse_fixed_order({"n_pair": 2, "zeta": [0.5, 1.5]})
+
+
+def test_fixed_order_table_round_trips_and_the_shipped_lqg_start_is_the_lqg():
+    """fixed_order_table inverts parse_fixed_order; the [fixed_order] start of configs/compare.toml
+    and configs/tune_fixed_order.toml (the default LQG in FixedOrder form, rounded to 4 digits) has
+    the LQG controller's frequency response to 4 digits."""
+    import tomllib
+
+    import qcar_jax as q
+    from qcar_jax import tune as T
+    from qcar_jax.controllers import FixedOrder, from_scheme
+
+    fo = T.parse_fixed_order(
+        {"n_real": 1, "n_pair": 1, "rate": [3.0], "wn": [40.0], "zeta": 0.3, "B": [[1.0, -2.0], [0.5, 0.1], [0.0, 3.0]]}
+    )
+    back = T.parse_fixed_order(T.fixed_order_table(fo))
+    for f in ("log_rate", "log_wn", "zeta_logit", "B", "D"):
+        np.testing.assert_allclose(np.asarray(getattr(back, f)), np.asarray(getattr(fo, f)), rtol=1e-12, atol=1e-15)
+    assert back.measures == fo.measures
+
+    car = q.QuarterCar.paper()
+    lqg = from_scheme("lqg", q.LQG(q.LQRWeights.default(), q.KalmanNoise.iso8608("C", 20.0)))
+    R = lqg.realisation(car)
+    A = np.asarray(R.A) + np.outer(np.asarray(R.Bu), np.asarray(R.C))
+    By, C = np.asarray(R.By) @ np.asarray(R.Cy), np.asarray(R.C)
+
+    def resp(A, B, C, D, w):  # u / y_m [N/m], one row per frequency
+        return np.array([C @ np.linalg.solve(1j * x * np.eye(len(A)) - A, B) + D for x in w])
+
+    w = np.geomspace(1.0, 3000.0, 40)
+    ref = resp(A, By, C, np.zeros(2), w)
+    for path, table in (
+        ("configs/compare.toml", ("families", "fixed_order", "fixed_order")),
+        ("configs/tune_fixed_order.toml", ("fixed_order",)),
+    ):
+        d = tomllib.loads((ROOT / path).read_text())
+        for k in table:
+            d = d[k]
+        shipped = T.parse_fixed_order(dict(d))
+        assert isinstance(shipped, FixedOrder)
+        Rs = shipped.realisation(car)
+        got = resp(np.asarray(Rs.A), np.asarray(Rs.By) @ np.asarray(Rs.Cy), np.asarray(Rs.C), np.asarray(Rs.D), w)
+        # the zu channel nearly cancels between modes: compare against the response's scale
+        err = np.abs(got - ref) / np.max(np.abs(ref), axis=0)
+        assert np.max(err) < 5e-3, (path, np.max(err))
