@@ -89,6 +89,7 @@ nav:
       - Tuning results: tuning_results.md
       - Monte Carlo, sprung mass: mc_sprung_mass.md
       - Controller comparison: compare_controllers.md
+      - A fixed-order controller tuned with qcar-jax tune: tune_fixed_order.md
       - Digital results: digital_results.md
       - Sensor bounds: sensor_bounds.md
       - A design you could build: buildable_design.md

@@ -53,18 +53,20 @@ def _overrides(items: list[str] | None) -> dict:
 
 def _tune(args: argparse.Namespace) -> int:
     from .tune import load_tune_config, run_tune
+    from .tune_report import what_is_tuned
 
     cfg = load_tune_config(args.config, _overrides(args.set))
     action = "Resuming" if args.resume else "Tuning"
+    word = what_is_tuned(cfg.poles)
     print(
-        f"{action} {cfg.scheme} poles from {args.config} into {args.out}/ ({cfg.steps} steps, batch {cfg.batch_size})"
+        f"{action} {cfg.scheme} {word} from {args.config} into {args.out}/ ({cfg.steps} steps, batch {cfg.batch_size})"
     )
     r = run_tune(cfg, args.out, resume=args.resume, overwrite=args.overwrite, progress=not args.quiet)
     print((Path(args.out) / "summary.md").read_text())
     rej = r["rejected"]
     print(
         f"Rejected steps: {rej['non-finite']} non-finite, {rej['unstable']} unstable. "
-        f"Best poles: {args.out}/best_poles.json"
+        f"Best {word}: {args.out}/best_poles.json"
     )
     return 0
 

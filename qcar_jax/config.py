@@ -205,10 +205,15 @@ def parse_config(data: dict[str, Any], base_dir: Path | str = ".") -> RunConfig:
     if not isinstance(schemes, list) or not schemes:
         raise ValueError("simulation.schemes: must be a non-empty list of scheme names")
     for s in schemes:
-        try:
-            check_scheme(s)
-        except ValueError as e:
-            raise ValueError(f"simulation.schemes: {e}") from None
+        if s not in schema.SCHEMES:  # not every registered family is built from a config's tables
+            try:
+                check_scheme(s)
+            except ValueError as e:
+                raise ValueError(f"simulation.schemes: {e}") from None
+            raise ValueError(
+                f"simulation.schemes: {s!r} cannot be configured here (allowed: {', '.join(schema.SCHEMES)}; "
+                "run other families from Python)"
+            )
     baselines = _parse_baselines(data, schemes, nominal)
     T = _number(sim, "T", "simulation")
     if T <= 0:

@@ -42,7 +42,9 @@ __all__ = ["Distribution", "RoadOption", "ScenarioSpec", "Batch", "draw", "CAR_F
 CAR_FIELDS = tuple(f.name for f in dataclasses.fields(QuarterCar))
 # each distribution's parameters, in order (the schema's perturb.<field> tables)
 _DIST_PARAMS = {
-    t.tag[1]: tuple(k.name for k in t.keys if k.name != "dist") for t in schema.TABLES if t.path == "perturb.<field>"
+    t.tag[1]: tuple(k.name for k in t.keys if k.name != "dist")
+    for t in schema.TABLES
+    if t.path == "scenarios.perturb.<field>"
 }
 
 

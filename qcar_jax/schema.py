@@ -133,7 +133,7 @@ _CAR_KEYS = (
     ("cs", "suspension damping", "N s/m"),
     ("kt", "tyre stiffness", "N/m"),
     ("kns", "cubic suspension stiffness (F = ks d + kns d^3)", "N/m^3"),
-    ("cns", "asymmetric damping coefficient (the chapter's nonlinear damper)", "N s/m"),
+    ("cns", "quadratic damping coefficient (F = cs d' + cns d' |d'|)", "N s^2/m^2"),
 )
 _POLE_KEYS = (
     ("wc", "controller natural frequency (the chapter's characteristic polynomial)", "rad/s"),
@@ -162,13 +162,15 @@ def _car(path: str, verbs: tuple[str, ...], required: bool, doc: str) -> Table:
 
 
 _ALL = ("simulate", "tune", "sweep")
+_SIM_TUNE = ("simulate", "tune")
 _DIGITAL = Table(
     "digital",
     ("tune", "sweep"),
     "Optional: run the sampled-data (digital) loop instead of the continuous one: the controller's "
     "realisation discretised at the sample period, with the sensors and actuator below "
     "(`qcar_jax.Digital`). Give exactly one of `rate_hz` and `Ts`; the period must divide "
-    "`tuning.dt` / `sweep.dt`.",
+    "`tuning.dt` / `sweep.dt` (the plant's step), so at the default dt = 1 ms the rate is 1 kHz or a "
+    "multiple of it (500 Hz is refused).",
     (
         _k("rate_hz", "number", "sample rate [Hz] (or give Ts)", low=0.0, low_open=True, unit="Hz"),
         _k("Ts", "number", "sample period [s] (or give rate_hz)", low=0.0, low_open=True, unit="s"),
@@ -197,24 +199,75 @@ _DIGITAL = Table(
 )
 _EXTENDED = Table(
     "extended",
-    _ALL,
+    _SIM_TUNE,
     "Optional: the extended structure (`qcar_jax.Extended`, docs/beyond.md) started from `[poles]`; "
     "with it, the schemes model and lumped run the extended controller (tune: with "
     '`tuning.structure = "extended"`).',
     (
-        _k("wc", "list", "the controller's two natural frequencies [rad/s] (default: poles.wc spread by `spread`)"),
-        _k("zc", "list", "the controller's two damping ratios (default: poles.zc)"),
-        _k("wo", "list", "the observer's m natural frequencies [rad/s] (default: poles.wo spread by `spread`)"),
-        _k("zo", "list", "the observer's m damping ratios (default: poles.zo)"),
-        _k("po", "number", "the observer's real pole [rad/s] (default: poles.po)"),
-        _k("kappa", "number", "disturbance cancellation gain (1: the chapter's full cancellation)", default=1.0),
+        _k(
+            "wc",
+            "list",
+            "2 natural frequencies of the controller, each in (0, 1e5] rad/s (default: poles.wc spread by `spread`)",
+        ),
+        _k("zc", "list", "2 damping ratios of the controller, each in (0, 100] (default: poles.zc)"),
+        _k(
+            "wo",
+            "list",
+            "m natural frequencies of the observer (m: simulation.m / tuning.m), each in (0, 1e5] rad/s "
+            "(default: poles.wo spread by `spread`)",
+        ),
+        _k("zo", "list", "m damping ratios of the observer, each in (0, 100] (default: poles.zo)"),
+        _k(
+            "po",
+            "number",
+            "the observer's real pole [rad/s] (default: poles.po)",
+            low=0.0,
+            high=1e5,
+            low_open=True,
+            unit="rad/s",
+        ),
+        _k(
+            "kappa",
+            "number",
+            "disturbance cancellation gain (1: the chapter's full cancellation)",
+            default=1.0,
+            low=0.0,
+            high=2.0,
+        ),
         _k("lowpass", "bool", "low-pass the cancelled disturbance estimate", default=False),
-        _k("w_xi", "number", "bandwidth of that low-pass [rad/s]", default=100.0),
+        _k(
+            "w_xi",
+            "number",
+            "bandwidth of that low-pass [rad/s]",
+            default=100.0,
+            low=0.0,
+            high=1e5,
+            low_open=True,
+            unit="rad/s",
+        ),
         _k("reference", "bool", "track a reference that lets the body ride over the road", default=False),
-        _k("lam_s", "number", "reference weight on the body", default=0.0),
-        _k("w_lo", "number", "reference low corner [rad/s]", default=6.0),
-        _k("lam_u", "number", "reference weight on the wheel", default=0.0),
-        _k("w_hi", "number", "reference high corner [rad/s]", default=300.0),
+        _k("lam_s", "number", "reference weight on the body", default=0.0, low=-2.0, high=2.0),
+        _k(
+            "w_lo",
+            "number",
+            "reference low corner [rad/s]",
+            default=6.0,
+            low=0.0,
+            high=1e5,
+            low_open=True,
+            unit="rad/s",
+        ),
+        _k("lam_u", "number", "reference weight on the wheel", default=0.0, low=-2.0, high=2.0),
+        _k(
+            "w_hi",
+            "number",
+            "reference high corner [rad/s]",
+            default=300.0,
+            low=0.0,
+            high=1e5,
+            low_open=True,
+            unit="rad/s",
+        ),
         _k(
             "spread",
             "number",
@@ -228,16 +281,16 @@ _EXTENDED = Table(
 )
 _SKYHOOK = Table(
     "skyhook",
-    _ALL,
+    _SIM_TUNE,
     "The skyhook baselines (schemes skyhook, skyhook_semi): u = -c_sky zs' (+ c_ground zu').",
     (
         _req("c_sky", "number", "skyhook damping [N s/m]", low=0.0, unit="N s/m"),
-        _k("c_ground", "number", "groundhook damping [N s/m]", low=0.0, unit="N s/m"),
+        _k("c_ground", "number", "groundhook damping [N s/m]", default=0.0, low=0.0, unit="N s/m"),
     ),
 )
 _LQR = Table(
     "lqr",
-    _ALL,
+    _SIM_TUNE,
     "The LQR / LQG baselines' weights (`qcar_jax.LQRWeights`) of J = E[q_acc (zs''/g)^2 + q_tyre (dynamic "
     "tyre load / static wheel load)^2 + q_travel (travel / 0.1 m)^2 + r_force (u / 1 kN)^2].",
     (
@@ -249,13 +302,13 @@ _LQR = Table(
 )
 _KALMAN = Table(
     "kalman",
-    _ALL,
+    _SIM_TUNE,
     "The LQG baseline's Kalman filter (`qcar_jax.KalmanNoise`), from zs and zu.",
     (
         _req("w_road", "number", "road velocity intensity [m^2/s]", low=0.0, low_open=True),
         _req("v_zs", "number", "zs measurement noise intensity [m^2 s]", low=0.0, low_open=True),
         _req("v_zu", "number", "zu measurement noise intensity [m^2 s]", low=0.0, low_open=True),
-        _k("w_force", "number", "force disturbance intensity [N^2 s]", low=0.0),
+        _k("w_force", "number", "force disturbance intensity [N^2 s]", default=0.0, low=0.0),
     ),
 )
 _FIXED_ORDER = Table(
@@ -264,7 +317,7 @@ _FIXED_ORDER = Table(
     'The start of `tuning.scheme = "fixed_order"`: a `qcar_jax.controllers.FixedOrder`, a general '
     "fixed-order output-feedback controller in modal form (n = n_real + 2 n_pair states).",
     (
-        _k("n_real", "integer", "real modes", default=1, low=0),
+        _k("n_real", "integer", "real modes (n_real + n_pair >= 1)", default=1, low=0),
         _k("n_pair", "integer", "complex pairs", default=1, low=0),
         _k(
             "rate",
@@ -340,10 +393,11 @@ _DISTS = (
 )
 _DIST_TABLES = tuple(
     Table(
-        "perturb.<field>",
+        "scenarios.perturb.<field>",
         ("tune", "sweep"),
         f"A {name} distribution of one perturbed field (`scenarios.perturb`, `validation.perturb`, "
-        "`sweep.perturb`): a car field (`ms`), `nominal.<car field>` or (sweep) `poles.<pole>`."
+        "`sweep.perturb`). tune: a car field (`ms`, the plant; the controller keeps the nominal value); "
+        "sweep: a car field, `car.<field>`, `nominal.<field>` or `poles.<pole>`."
         + (
             " Its support reaches below 0, which no car field or pole allows: use truncnormal or lognormal."
             if name == "normal"
@@ -407,7 +461,7 @@ TABLES: tuple[Table, ...] = (
     ),
     Table(
         "poles",
-        _ALL,
+        _SIM_TUNE,
         "The chapter's five poles (simulate; tune: the start of the schemes model and lumped).",
         tuple(
             _req(n, "number", f"{d}" + (f" [{u}]" if u else ""), low=0.0, low_open=True, unit=u)
@@ -454,7 +508,7 @@ TABLES: tuple[Table, ...] = (
         "A random ISO 8608 road (harmonic superposition, phases from the seed), faded in.",
         (
             _req("kind", "string", "road kind", values=("paper", "sine", "bump", "iso8608", "samples")),
-            _req("road_class", "string", "road class", values=_CLASSES),
+            _req("road_class", "string", "road class (either case)", values=_CLASSES),
             _req("speed", "number", "speed [m/s]", low=0.0, low_open=True, unit="m/s"),
             _req("seed", "integer", "seed of the phases", low=0),
             _k("dt", "number", "sample period [s]", default=1e-3, low=0.0, low_open=True, unit="s"),
@@ -511,9 +565,22 @@ TABLES: tuple[Table, ...] = (
         (
             _req("schemes", "list", "schemes to run, each one of " + ", ".join(SCHEMES)),
             _req("T", "number", "duration [s]", low=0.0, low_open=True, unit="s"),
-            _k("save_dt", "number", "output sample period [s]", default=1e-3, low=0.0, low_open=True, unit="s"),
             _k(
-                "dt", "number", "integrator step [s] (default: save_dt, at most 1 ms)", low=0.0, low_open=True, unit="s"
+                "save_dt",
+                "number",
+                "output sample period [s] (at most T, T a whole multiple of it)",
+                default=1e-3,
+                low=0.0,
+                low_open=True,
+                unit="s",
+            ),
+            _k(
+                "dt",
+                "number",
+                "integrator step [s], at most save_dt and dividing it (default: save_dt)",
+                low=0.0,
+                low_open=True,
+                unit="s",
             ),
             _k("m", "integer", "order of the GPI observer's disturbance model", default=4, low=2, high=M_MAX),
         ),
@@ -555,7 +622,12 @@ TABLES: tuple[Table, ...] = (
                 unit="s",
             ),
             _k("m", "integer", "GPI observer order", default=4, low=2, high=M_MAX),
-            _k("free", "list", "the parameters tuned (default: all but noise.*)"),
+            _k(
+                "free",
+                "list",
+                "the parameters tuned (default: all but noise.*); a positive parameter is tuned in log space and "
+                "must start > 0, a bounded one strictly inside its range",
+            ),
             _k("validate_every", "integer", "steps between validations", default=10, low=1),
             _k("checkpoint_every", "integer", "steps between checkpoints", default=10, low=1),
             _k(
@@ -663,7 +735,7 @@ TABLES: tuple[Table, ...] = (
         "The training scenarios: each batch draws roads (equal shares of the options) and perturbations.",
         (
             _req("roads", "list", "road options, tables of scenarios.roads[]"),
-            _k("perturb", "table", "`field = {dist = ...}`: perturbed car / nominal fields"),
+            _k("perturb", "table", "`field = {dist = ...}`: perturbed car fields (the plant's)"),
         ),
     ),
     *_SCENARIO_ROADS,
@@ -704,11 +776,23 @@ TABLES: tuple[Table, ...] = (
             _req("kind", "string", "study kind", values=("grid", "montecarlo")),
             _req("seed", "integer", "seed of the draws", low=0),
             _k("n", "integer", "Monte Carlo samples (montecarlo only)", default=1000, low=1),
-            _k("perturb", "table", "`field = {dist = ...}` (montecarlo): car fields, nominal.<field>, poles.<pole>"),
+            _k(
+                "perturb",
+                "table",
+                "`field = {dist = ...}` (montecarlo): car fields, car.<field>, nominal.<field>, poles.<pole>",
+            ),
             _k("grid", "table", '`"car.ms" = {low, high, num[, log]}` or `{values = [...]}` (grid): one or two axes'),
             _k("chunk_size", "integer", "rollouts per compiled batch (and per resumable chunk)", default=256, low=1),
             _k("T", "number", "rollout duration [s]", default=15.0, low=0.0, low_open=True, unit="s"),
-            _k("dt", "number", "integrator step [s]", default=1e-3, low=0.0, low_open=True, unit="s"),
+            _k(
+                "dt",
+                "number",
+                "integrator step [s] (at most T / 2, T a whole multiple of it)",
+                default=1e-3,
+                low=0.0,
+                low_open=True,
+                unit="s",
+            ),
             _k("m", "integer", "GPI observer order", default=4, low=2, high=M_MAX),
             _k(
                 "flat_mass",
@@ -739,7 +823,7 @@ TABLES: tuple[Table, ...] = (
         "A random ISO 8608 road.",
         (
             _req("kind", "string", "road kind", values=("paper", "iso8608")),
-            _req("road_class", "string", "road class", values=_CLASSES),
+            _req("road_class", "string", "road class (either case)", values=_CLASSES),
             _req("speed", "number", "speed [m/s]", low=0.0, low_open=True, unit="m/s"),
             _k("name", "string", "its name (default: ISO <class> <speed> m/s)"),
             _k("seed", "integer", "seed of the phases", default=0, low=0),
@@ -752,8 +836,12 @@ TABLES: tuple[Table, ...] = (
         "The controllers swept: the chapter's poles under its schemes and/or design files "
         "(`best_poles.json` of qcar-jax tune, or configs/buildable_design.json).",
         (
-            _k("schemes", "list", "model and/or lumped (required with poles)"),
-            _k("poles", "table", '`name = "paper" | "tuned:<key>" | {wc, zc, wo, zo, po}` (required unless files)'),
+            _k(
+                "schemes",
+                "list",
+                "model and/or lumped; schemes and poles go together (both required unless only files)",
+            ),
+            _k("poles", "table", '`name = "paper" | "tuned" | "tuned:robust" | {wc, zc, wo, zo, po}`'),
             _k(
                 "tuned_file",
                 "string",
@@ -761,7 +849,13 @@ TABLES: tuple[Table, ...] = (
                 "relative to the config's folder); needed by those poles",
             ),
             _k("passive", "bool", "sweep the passive car too", default=True),
-            _k("files", "table", '`name = "path/to/best_poles.json"`: designs of any structure'),
+            _k(
+                "files",
+                "table",
+                '`name = "path/to/best_poles.json"` (a qcar-jax tune run) or `"FILE#NAME"` (entry NAME of a file of '
+                "named designs, e.g. configs/buildable_design.json#S1): designs of any structure, relative to the "
+                "config's folder",
+            ),
         ),
     ),
 )
@@ -838,16 +932,12 @@ def reference_markdown() -> str:
         "",
     ]
     titles = {"simulate": "qcar-jax simulate", "tune": "qcar-jax tune", "sweep": "qcar-jax sweep"}
-    shared_done: set[str] = set()
     for verb in VERBS:
         lines += [f"## {titles[verb]}", ""]
-        for t in TABLES:
-            if verb not in t.verbs:
-                continue
+        for t in sorted((t for t in TABLES if verb in t.verbs), key=lambda t: t.path != "config"):
             if len(t.verbs) > 1 and t.verbs[0] != verb:
                 lines += [f"### [{t.title}]", "", f"As under {titles[t.verbs[0]]}.", ""]
                 continue
-            shared_done.add(t.title)
             head = "the top level" if t.path == "config" else f"[{t.title}]"
             lines += [f"### {head}", "", t.doc, ""]
             if len(t.verbs) > 1:
@@ -876,7 +966,7 @@ def _key_schema(k: Key) -> dict[str, Any]:
     s: dict[str, Any] = dict(types[k.type])
     s["description"] = k.doc
     if k.values is not None:
-        s["enum"] = list(k.values)
+        s["enum"] = list(k.values) + ([v.lower() for v in k.values] if k.name == "road_class" else [])
     if k.type in ("number", "integer"):
         if k.low is not None:
             s["exclusiveMinimum" if k.low_open else "minimum"] = k.low

@@ -95,7 +95,7 @@ def write_report(cfg, tuner, out: Path, history, initial: Poles, best: Poles, va
         vs = [(r["step"] + 1, r["val_loss"]) for r in history if "val_loss" in r]
         if vs:
             ax.semilogy(*zip(*vs, strict=True), "o-", color="C1", ms=3, label="validation loss")
-    ax.axhline(init_row["objective"], color="0.5", ls=":", label="initial poles (validation)")
+    ax.axhline(init_row["objective"], color="0.5", ls=":", label=f"initial {what_is_tuned(initial)} (validation)")
     ax.set_xlabel("step")
     ax.set_ylabel("objective (passive car's terms = 1 each)")
     ax.set_title(f"Tuning, {cfg.scheme} scheme")
@@ -146,7 +146,8 @@ def write_report(cfg, tuner, out: Path, history, initial: Poles, best: Poles, va
 
     # Comfort vs road holding, per validation scenario
     fig, ax = plt.subplots(figsize=(6, 5))
-    for o, lab, c, mk in ((init_out, "initial poles", "C3", "x"), (best_out, "tuned poles", "C0", "o")):
+    word = what_is_tuned(initial)
+    for o, lab, c, mk in ((init_out, f"initial {word}", "C3", "x"), (best_out, f"tuned {word}", "C0", "o")):
         st = np.asarray(o["costs"]["stable"]) > 0.5
         x = np.asarray(o["costs"]["rms_tyre"]) / np.asarray(val_passive["rms_tyre"])
         y = np.asarray(o["costs"]["wk_rms_acc"]) / np.asarray(val_passive["wk_rms_acc"])
@@ -198,6 +199,12 @@ def write_report(cfg, tuner, out: Path, history, initial: Poles, best: Poles, va
     ]
     write_text(out / "summary.md", "\n".join(lines) + "\n")
     return {"validation": {"initial": init_row, "tuned": best_row, "passive": passive_row}, "improvement": improvement}
+
+
+def what_is_tuned(p: Any) -> str:
+    """The words for a structure's parameters: "poles" for the chapter's five, else "parameters"
+    (an Extended's roots and settings, a baseline's weights, a FixedOrder's modes and gains)."""
+    return "poles" if isinstance(p, Poles) else "parameters"
 
 
 def _poles_str(p: Any) -> str:

@@ -115,10 +115,24 @@ def _place(t: S.Table, verb: str, tmp: Path):
         if path == "scenarios.roads[]":
             d["scenarios"]["roads"] = [dict(SCEN_ROADS[tag])]
             return d, d["scenarios"]["roads"][0], parse
-        if path == "perturb.<field>":  # its validator: Distribution.parse (a normal's support is refused
-            # for a car field afterwards, see test_normal_is_refused_for_car_fields)
-            tab = dict(DISTS[tag])
-            return {"t": tab}, tab, lambda x: Distribution.parse("scenarios.perturb.ms", x["t"])
+        if path == "scenarios.perturb.<field>":
+            if tag == "normal":  # refused for every car field after Distribution.parse (see
+                # test_normal_is_refused_for_car_fields): its keys are Distribution.parse's
+                tab = dict(DISTS[tag])
+                return {"t": tab}, tab, lambda x: Distribution.parse("scenarios.perturb.ms", x["t"])
+            d["scenarios"]["perturb"] = {"ms": dict(DISTS[tag])}
+            return d, d["scenarios"]["perturb"]["ms"], parse
+        if path == "skyhook":
+            d["tuning"]["scheme"] = "skyhook"
+            d["tuning"]["free"] = ["c_sky"]  # c_ground (default 0) is tuned in log space: it must start > 0
+            del d["poles"]
+            d["skyhook"] = {"c_sky": 1000.0}
+        if path in ("lqr", "kalman"):
+            d["tuning"]["scheme"] = "lqg"
+            del d["poles"]
+            d["lqr"], d["kalman"] = dict(LQR), dict(KALMAN)
+        if path == "extended":
+            d["tuning"]["structure"] = "extended"
         if path == "fixed_order":
             del d["poles"]
             d["tuning"]["scheme"] = "fixed_order"
@@ -133,17 +147,21 @@ def _place(t: S.Table, verb: str, tmp: Path):
     if t.path == "roads[]":
         d["roads"] = [dict(SWEEP_ROADS[tag])]
         return d, d["roads"][0], parse
+    if t.path == "scenarios.perturb.<field>":
+        if tag == "normal":
+            tab = dict(DISTS[tag])
+            return {"t": tab}, tab, lambda x: Distribution.parse("sweep.perturb.ms", x["t"])
+        d["sweep"]["perturb"] = {"ms": dict(DISTS[tag])}
+        return d, d["sweep"]["perturb"]["ms"], parse
+    if t.path == "digital":
+        d["digital"] = {"rate_hz": 1000.0}
+    d.setdefault(t.path, {})
     return d, d[t.path], parse
 
 
 def _cases():
-    """(verb, table) for every table, each probed under the first verb that uses it."""
-    out = []
-    for t in S.TABLES:
-        if t.free_keys:
-            continue
-        out.append(pytest.param(t.verbs[0], t, id=f"{t.verbs[0]}:{t.title}"))
-    return out
+    """(verb, table) for every table and every verb that uses it."""
+    return [pytest.param(v, t, id=f"{v}:{t.title}") for t in S.TABLES if not t.free_keys for v in t.verbs]
 
 
 def _parse_ok(d, parse):
@@ -154,8 +172,9 @@ def test_base_configs_are_valid(tmp_path):
     for t in S.TABLES:
         if t.free_keys:
             continue
-        d, _, parse = _place(t, t.verbs[0], tmp_path)
-        _parse_ok(d, parse)
+        for verb in t.verbs:
+            d, _, parse = _place(t, verb, tmp_path)
+            _parse_ok(d, parse)
 
 
 def _allowed_in(msg: str) -> set[str]:
@@ -223,7 +242,7 @@ def test_every_range_side_is_enforced_naming_the_key(verb, t, tmp_path):
             tab[k.name] = v
             if k.name == "n_real":
                 tab.pop("rate", None)
-            with pytest.raises(ValueError, match=rf"\b{re.escape(k.name)}\b") as e:
+            with pytest.raises(ValueError, match=rf"(^|[\s.]){re.escape(k.name)}( =|:| is empty)") as e:
                 parse(d)
             assert "unknown key" not in str(e.value), (t.title, k.name, str(e.value))
 
@@ -238,9 +257,26 @@ def _as_scheme(scheme: str, **tables):
 
 
 # A choice that is valid only with another setting: that setting.
+def _grid(d):
+    del d["sweep"]["perturb"], d["sweep"]["n"]
+    d["sweep"]["grid"] = {"car.ms": {"values": [200.0, 230.0]}}
+
+
+def _with(scheme: str):
+    tables = {
+        "skyhook": {"skyhook": {"c_sky": 1000.0, "c_ground": 10.0}},
+        "skyhook_semi": {"skyhook": {"c_sky": 1000.0, "c_ground": 10.0}},
+        "lqr": {"lqr": dict(LQR)},
+        "lqg": {"lqr": dict(LQR), "kalman": dict(KALMAN)},
+    }
+    return _as_scheme(scheme, **tables.get(scheme, {}))
+
+
 CHOICE_CONTEXT = {
-    ("tuning", "structure", "baseline"): _as_scheme("skyhook", skyhook={"c_sky": 1000.0}),
+    ("tuning", "structure", "baseline"): _with("skyhook"),
     ("tuning", "structure", "fixed_order"): _as_scheme("fixed_order"),
+    ("sweep", "kind", "grid"): _grid,
+    **{("tuning", "scheme", s): _with(s) for s in ("skyhook", "skyhook_semi", "lqr", "lqg", "fixed_order")},
 }
 
 
@@ -262,10 +298,7 @@ def test_every_choice_list_is_enforced_and_each_choice_accepted(verb, t, tmp_pat
             d, tab, parse = _place(t, verb, tmp_path)
             tab[k.name] = v
             CHOICE_CONTEXT.get((t.title, k.name, v), lambda d: None)(d)
-            try:
-                parse(d)
-            except ValueError as err:  # another key may then be needed: never this key's value
-                assert not re.match(rf"[\w.\[\]]*\b{re.escape(k.name)} = ", str(err)), (t.title, k.name, v, str(err))
+            parse(d)  # every choice is accepted (with the settings it needs, CHOICE_CONTEXT)
 
 
 # Where each parser keeps what a default set: (verb, table title) -> {key: getter(parsed config)}
@@ -275,6 +308,12 @@ def _attrs(prefix: str, names) -> dict:
 
 def _floats(prefix: str, names) -> dict:
     return {k: (lambda g: lambda c: float(g(c)))(attrgetter(prefix + k)) for k in names}
+
+
+def _spread(wc) -> float:
+    """The relative spread of the two controller roots poles.wc (1 -+ spread)."""
+    a, b = (float(x) for x in wc)
+    return round((b - a) / (b + a), 12)
 
 
 GETTERS = {
@@ -307,7 +346,20 @@ GETTERS = {
         ("noise_rms_zs", "noise_rms_zu", "noise_rms_travel", "noise_rms_acc", "quant_step", "bias_zs", "bias_zu"),
     ),
     ("simulate", "extended"): _floats("extended.", ("kappa", "w_xi", "lam_s", "w_lo", "lam_u", "w_hi"))
-    | _attrs("extended.", ("lowpass", "reference")),
+    | _attrs("extended.", ("lowpass", "reference"))
+    | {"spread": lambda c: _spread(c.extended.wc)},
+    ("tune", "extended"): _floats("poles.", ("kappa", "w_xi", "lam_s", "w_lo", "lam_u", "w_hi"))
+    | _attrs("poles.", ("lowpass", "reference"))
+    | {"spread": lambda c: _spread(c.poles.wc)},
+    ("simulate", "skyhook"): {"c_ground": lambda c: float(c.baselines["skyhook"].c_ground)},
+    ("tune", "skyhook"): {"c_ground": lambda c: float(c.poles.c_ground)},
+    ("simulate", "kalman"): {"w_force": lambda c: float(c.baselines["lqg"].noise.w_force)},
+    ("tune", "kalman"): {"w_force": lambda c: float(c.poles.noise.w_force)},
+    ("sweep", "digital"): _attrs("digital.", ("method", "delay"))
+    | _floats(
+        "digital.",
+        ("noise_rms_zs", "noise_rms_zu", "noise_rms_travel", "noise_rms_acc", "quant_step", "bias_zs", "bias_zu"),
+    ),
     ("sweep", "sweep"): _attrs(
         "", ("chunk_size", "T", "dt", "m", "flat_mass", "t_start", "rattle_space", "force_limit", "road_interp")
     ),
@@ -322,8 +374,6 @@ SIGNATURES = {
     ("simulate", "road (kind = 'iso8608')"): roads_mod.iso8608,
 }
 NOT_CHECKED = {
-    # the spread is applied to the roots not given, then forgotten: tests/test_config.py checks the roots
-    ("simulate", "extended", "spread"),
     # sweep.n: montecarlo's sample count; the base config gives n (grid sweeps refuse it)
     ("sweep", "sweep", "n"),
 }
@@ -423,7 +473,7 @@ def test_normal_is_refused_for_car_fields():
     d["scenarios"]["perturb"] = {"ms": dict(DISTS["normal"])}
     with pytest.raises(ValueError, match=r"scenarios\.perturb\.ms: the distribution reaches -inf"):
         parse_tune_config(d)
-    assert "truncnormal" in S.table("perturb.<field>", tag="normal").doc
+    assert "truncnormal" in S.table("scenarios.perturb.<field>", tag="normal").doc
 
 
 @pytest.mark.parametrize("verb, t", _cases())
@@ -444,8 +494,32 @@ def test_every_closed_range_end_is_accepted(verb, t, tmp_path):
             try:
                 parse(d)
             except ValueError as err:
+                if verb == "tune" and str(err).startswith("tuning.free:"):
+                    continue  # a tuned parameter must start inside its range (tuning.free's rule)
                 assert not re.search(rf"\b{re.escape(k.name)} = ", str(err)), (t.title, k.name, v, str(err))
 
 
 # A closed range end valid only with another setting: that setting (none needed today).
 CLOSED_END_CONTEXT: dict = {}
+
+
+def test_each_verbs_top_level_tables_are_its_tables():
+    """The top level of each verb lists exactly the tables the schema defines for that verb."""
+    for verb in S.VERBS:
+        top = {k.name for k in S.table("config", verb).keys}
+        tables = {t.path.removesuffix("[]") for t in S.TABLES if verb in t.verbs and t.path != "config"}
+        tables = {p for p in tables if "." not in p}
+        assert top - {"meta"} == tables, (verb, sorted(top ^ tables))
+
+
+def test_scheme_lists_follow_the_registered_families():
+    from qcar_jax.baselines import BASELINES
+    from qcar_jax.closed_loop import check_scheme
+
+    assert S.choices("tuning", "scheme") == ("model", "lumped") + tuple(BASELINES) + ("fixed_order",)
+    for s in S.SCHEMES:
+        check_scheme(s)
+    d = copy.deepcopy(PAPER_CONFIG)
+    d["simulation"]["schemes"] = ["fixed_order"]
+    with pytest.raises(ValueError, match=r"simulation\.schemes: 'fixed_order' cannot be configured here"):
+        parse_config(d)
