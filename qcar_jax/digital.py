@@ -638,7 +638,6 @@ def sampled_loop_delta(
     ctrl = _controller(poles, scheme, m)
     Ts = digital.Ts
     dob, real_S = sampled_controller_of(ctrl, nominal, Ts, digital.method)
-    n = dob.Ad.shape[0]
     lag = digital.has_lag
     wa = 2 * jnp.pi * digital.actuator_hz if lag else 0.0
     A6, _, _ = _plant_matrices(car, wa)
@@ -656,8 +655,24 @@ def sampled_loop_delta(
     # Controller in its balanced coordinates; v = Cx @ x.
     _check_measures(ctrl.measures, lag)
     Cx = dob.Cy @ measurement_rows(car, ctrl.measures, npl)
+    z = jnp.zeros(npl)
+    D, _, _, _ = sampled_loop_blocks(dob, dPx, dPc, z, Cx, jnp.zeros(Cx.shape[0]), Ts, digital.delay)
+    Delta, _, _, _ = error_coordinates(D, real_S / dob.d[:, None], npl)
+    return Delta
+
+
+def sampled_loop_blocks(dob, dPx, dPc, dPr, Cx, Cr, Ts, delay: bool):
+    """The delta form D of the loop's one-period map (x_{k+1} = x_k + Ts (D x_k + G zr_k)) in the
+    plant's and the controller's balanced coordinates, its road column G and the command row.
+
+    ``dPx``, ``dPc``, ``dPr``: the plant's delta map of its state, the held command and the held road;
+    ``Cx``, ``Cr``: the controller's inputs v = Cx x + Cr zr. Returns ``(D, G, c_row, c_road)``,
+    the command applied at t_k being c_row @ state + c_road zr_k (with ``delay`` an extra state).
+    Shared by :func:`sampled_loop_delta` and :func:`qcar_jax.interop.sampled_matrices`."""
+    npl, n = dPx.shape[0], dob.dAd.shape[0]
     F_C = dob.F @ dob.C
-    if digital.delay:
+    Fv = dob.F @ dob.Dy + dob.Dd  # command = F_C w + F Du c + Fv v
+    if delay:
         # Extra state: the command applied next sample. c_k = state; c_next = F z_hat + Dd v.
         N = npl + n + 1
         ic = npl + n
@@ -665,25 +680,29 @@ def sampled_loop_delta(
         D = D.at[:npl, :npl].set(dPx).at[:npl, ic].set(dPc)
         D = D.at[npl:ic, :npl].set(dob.dBy @ Cx)
         D = D.at[npl:ic, npl:ic].set(dob.dAd).at[npl:ic, ic].set(dob.dBu)
-        row_x = (dob.F @ dob.Dy + dob.Dd) @ Cx
-        row = jnp.concatenate([row_x, F_C, (dob.F @ dob.Du)[None] - 1.0]) / Ts
-        D = D.at[ic].set(row)
-    else:
-        g = 1.0 / (1.0 - dob.F @ dob.Du)
-        kx = (g * (dob.F @ dob.Dy + dob.Dd)) @ Cx  # c_k = kx @ x + kw @ w
-        kw = g * F_C
-        N = npl + n
-        D = jnp.zeros((N, N))
-        D = D.at[:npl, :npl].set(dPx + jnp.outer(dPc, kx)).at[:npl, npl:].set(jnp.outer(dPc, kw))
-        D = D.at[npl:, :npl].set(dob.dBy @ Cx + jnp.outer(dob.dBu, kx))
-        D = D.at[npl:, npl:].set(dob.dAd + jnp.outer(dob.dBu, kw))
-    # Error coordinates (w - S x, S the true controller state in balanced units), then balance.
-    S = real_S / dob.d[:, None]
+        D = D.at[ic].set(jnp.concatenate([Fv @ Cx, F_C, (dob.F @ dob.Du)[None] - 1.0]) / Ts)
+        G = jnp.zeros(N).at[:npl].set(dPr).at[npl:ic].set(dob.dBy @ Cr).at[ic].set(Fv @ Cr / Ts)
+        return D, G, jnp.zeros(N).at[ic].set(1.0), jnp.zeros(())  # the command applied: the state
+    g = 1.0 / (1.0 - dob.F @ dob.Du)
+    kx, kw, kr = g * Fv @ Cx, g * F_C, g * Fv @ Cr  # c_k = kx x + kw w + kr zr
+    N = npl + n
+    D = jnp.zeros((N, N))
+    D = D.at[:npl, :npl].set(dPx + jnp.outer(dPc, kx)).at[:npl, npl:].set(jnp.outer(dPc, kw))
+    D = D.at[npl:, :npl].set(dob.dBy @ Cx + jnp.outer(dob.dBu, kx))
+    D = D.at[npl:, npl:].set(dob.dAd + jnp.outer(dob.dBu, kw))
+    G = jnp.zeros(N).at[:npl].set(dPr + dPc * kr).at[npl:].set(dob.dBy @ Cr + dob.dBu * kr)
+    return D, G, jnp.concatenate([kx, kw]), kr
+
+
+def error_coordinates(D, S, npl: int):
+    """``(Delta, s, T, Ti)``: D in error coordinates (controller state w - S x, S the true controller
+    state in its balanced units), balanced by the power-of-two diagonal s: Delta = (T D Ti) s / s'."""
+    N, n = D.shape[0], S.shape[0]
     T = jnp.eye(N).at[npl : npl + n, :N_PLANT].set(-S)
     Ti = jnp.eye(N).at[npl : npl + n, :N_PLANT].set(S)
     Dy = T @ D @ Ti
-    e = jnp.exp2(balance(Dy))
-    return Dy * e[None, :] / e[:, None]
+    s = jnp.exp2(balance(Dy))
+    return Dy * s[None, :] / s[:, None], s, T, Ti
 
 
 @jax.custom_jvp

@@ -47,7 +47,7 @@ import numpy as np
 
 from .closed_loop import closed_loop
 from .controllers import AbstractController, from_scheme
-from .digital import discrete_controller
+from .digital import discrete_controller, error_coordinates, sampled_loop_blocks
 from .inputs import check_scheme
 from .integrators import balance, phi_weights
 from .loop import N_PLANT, plant_block, signal_matrix
@@ -124,7 +124,6 @@ def sampled_matrices(
     Ts = digital.Ts
     real = ctrl.realisation(nominal)
     dob = discrete_controller(real, Ts, digital.method)
-    n = real.A.shape[0]
     lag = digital.has_lag
     # Plant [zs, zs', zu, zu'] (+ the applied force f with a lag), input c (the held command).
     A4, _, b4 = plant_block(car, N_PLANT)
@@ -149,28 +148,8 @@ def sampled_matrices(
     M, m_road = signal_matrix(ctrl.measures)
     Cx = dob.Cy @ jnp.zeros((M.shape[0], npl)).at[:, :N_PLANT].set(M)
     Cr = dob.Cy @ m_road
-    F_C = dob.F @ dob.C
-    Fv = dob.F @ dob.Dy + dob.Dd  # command = F_C w + F Du c + Fv v
-    if digital.delay:
-        N = npl + n + 1
-        ic = npl + n
-        D = jnp.zeros((N, N))
-        D = D.at[:npl, :npl].set(dPx).at[:npl, ic].set(dPc)
-        D = D.at[npl:ic, :npl].set(dob.dBy @ Cx)
-        D = D.at[npl:ic, npl:ic].set(dob.dAd).at[npl:ic, ic].set(dob.dBu)
-        D = D.at[ic].set(jnp.concatenate([Fv @ Cx, F_C, (dob.F @ dob.Du)[None] - 1.0]) / Ts)
-        G = jnp.zeros(N).at[:npl].set(dPr).at[npl:ic].set(dob.dBy @ Cr).at[ic].set(Fv @ Cr / Ts)
-        c_row, c_road = jnp.zeros(N).at[ic].set(1.0), jnp.zeros(())  # the command applied: the state
-    else:
-        g = 1.0 / (1.0 - dob.F @ dob.Du)
-        kx, kw, kr = g * Fv @ Cx, g * F_C, g * Fv @ Cr  # c_k = kx x + kw w + kr zr
-        N = npl + n
-        D = jnp.zeros((N, N))
-        D = D.at[:npl, :npl].set(dPx + jnp.outer(dPc, kx)).at[:npl, npl:].set(jnp.outer(dPc, kw))
-        D = D.at[npl:, :npl].set(dob.dBy @ Cx + jnp.outer(dob.dBu, kx))
-        D = D.at[npl:, npl:].set(dob.dAd + jnp.outer(dob.dBu, kw))
-        G = jnp.zeros(N).at[:npl].set(dPr + dPc * kr).at[npl:].set(dob.dBy @ Cr + dob.dBu * kr)
-        c_row, c_road = jnp.concatenate([kx, kw]), kr
+    D, G, c_row, c_road = sampled_loop_blocks(dob, dPx, dPc, dPr, Cx, Cr, Ts, digital.delay)
+    N = D.shape[0]
     # Outputs at t_k, after the command: zs'' = Ap[1] x + Bp[1] c (f = c without a lag).
     e = jnp.eye(N)
     kt = jnp.asarray(car.kt)
@@ -180,12 +159,7 @@ def sampled_matrices(
     Dm = jnp.stack([(0.0 if lag else Bp[1]) * c_road, kt, jnp.zeros(()), f_road])
     # Error coordinates (w - S x, S in the controller's balanced units) and balancing, as
     # sampled_loop_delta does.
-    S = real.S / dob.d[:, None]
-    T = jnp.eye(N).at[npl : npl + n, :N_PLANT].set(-S)
-    Ti = jnp.eye(N).at[npl : npl + n, :N_PLANT].set(S)
-    Dy = T @ D @ Ti
-    s = jnp.exp2(balance(Dy))
-    Delta = Dy * s[None, :] / s[:, None]
+    Delta, s, T, Ti = error_coordinates(D, real.S / dob.d[:, None], npl)
     Phi = jnp.eye(N) + Ts * Delta
     Gamma = Ts * (T @ G) / s
     C = (Cm @ Ti) * s[None, :]
