@@ -55,7 +55,7 @@ class Key:
     ``type``: number | integer | string | bool | list | table | number or list (the TOML types it takes).
     ``default``: applied when the key is absent (``_NO_DEFAULT``: none; see ``doc``).
     ``low`` / ``high`` (with ``low_open`` / ``high_open``): the allowed range the validator checks.
-    ``values``: the allowed strings."""
+    ``values``: the allowed strings (``any_case``: in upper or lower case)."""
 
     name: str
     type: str
@@ -68,6 +68,7 @@ class Key:
     high_open: bool = False
     values: tuple[str, ...] | None = None
     unit: str = ""
+    any_case: bool = False  # the values are accepted in either case
 
     @property
     def has_default(self) -> bool:
@@ -508,7 +509,7 @@ TABLES: tuple[Table, ...] = (
         "A random ISO 8608 road (harmonic superposition, phases from the seed), faded in.",
         (
             _req("kind", "string", "road kind", values=("paper", "sine", "bump", "iso8608", "samples")),
-            _req("road_class", "string", "road class (either case)", values=_CLASSES),
+            _req("road_class", "string", "road class (either case)", values=_CLASSES, any_case=True),
             _req("speed", "number", "speed [m/s]", low=0.0, low_open=True, unit="m/s"),
             _req("seed", "integer", "seed of the phases", low=0),
             _k("dt", "number", "sample period [s]", default=1e-3, low=0.0, low_open=True, unit="s"),
@@ -823,7 +824,7 @@ TABLES: tuple[Table, ...] = (
         "A random ISO 8608 road.",
         (
             _req("kind", "string", "road kind", values=("paper", "iso8608")),
-            _req("road_class", "string", "road class (either case)", values=_CLASSES),
+            _req("road_class", "string", "road class (either case)", values=_CLASSES, any_case=True),
             _req("speed", "number", "speed [m/s]", low=0.0, low_open=True, unit="m/s"),
             _k("name", "string", "its name (default: ISO <class> <speed> m/s)"),
             _k("seed", "integer", "seed of the phases", default=0, low=0),
@@ -966,7 +967,7 @@ def _key_schema(k: Key) -> dict[str, Any]:
     s: dict[str, Any] = dict(types[k.type])
     s["description"] = k.doc
     if k.values is not None:
-        s["enum"] = list(k.values) + ([v.lower() for v in k.values] if k.name == "road_class" else [])
+        s["enum"] = list(k.values) + ([v.lower() for v in k.values] if k.any_case else [])
     if k.type in ("number", "integer"):
         if k.low is not None:
             s["exclusiveMinimum" if k.low_open else "minimum"] = k.low

@@ -60,7 +60,6 @@ from .stability import closed_loop_abscissa
 __all__ = ["SweepConfig", "parse_sweep_config", "load_sweep_config", "run_sweep", "load_results", "POLE_NAMES"]
 
 POLE_NAMES = tuple(f.name for f in dataclasses.fields(Poles))
-_SWEEP_KEYS = set().union(*schema.keys("sweep")) - {"perturb", "grid"}  # qcar_jax/schema.py
 RECORDED = tuple(COST_NAMES) + ("stable", "saturated", "alpha", "over_force", "over_rattle", "lifts_off")
 
 

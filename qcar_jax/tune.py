@@ -80,7 +80,6 @@ _CAR_FIELDS = tuple(f.name for f in dataclasses.fields(QuarterCar))
 # Key sets, defaults and choices: the schema (qcar_jax/schema.py, docs/config_reference.md).
 _OPTIMIZERS = schema.choices("optimizer", "name")
 _SCHEDULES = schema.choices("optimizer", "schedule")
-_TUNING_KEYS = set().union(*schema.keys("tuning")) - {"bounds"}
 _SCHEMES = schema.choices("tuning", "scheme")
 
 _OPT_KEYS = schema.table("optimizer").optional()
