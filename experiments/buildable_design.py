@@ -58,6 +58,7 @@ SELECT_META = ("passive", "design_masses", "design_road")
 SAT_LIMIT = 0.01  # a rollout clipped more often than this is a saturation-held limit cycle
 STEPS = ("select", "stability", "stress", "heldout", "montecarlo", "report")
 TUNED = ("LQG", "FixedOrder")  # the designs made for the spec (cache keys name their parameters; Monte Carlo)
+FROM_FILE = "tuned robust"  # designs read from configs/tuned_poles.json (cache keys name their poles)
 
 
 # ---------------------------------------------------------------------------------------- config
@@ -141,7 +142,7 @@ def _radii(ctrl, digital, masses):
 def dkey(name: str, d: dict, delay: bool) -> str:
     """A cache key of a design and delay setting (an LQG design's key names its weights, so a
     different choice is computed afresh)."""
-    return f"{name}|{delay}" + (f"|{d['note']}" if name.startswith(TUNED) else "")
+    return f"{name}|{delay}" + (f"|{d['note']}" if name.startswith((*TUNED, FROM_FILE)) else "")
 
 
 def mass_grid(c: dict) -> np.ndarray:
@@ -408,11 +409,12 @@ def designs(c: dict, bounds: dict, select: dict, fixed: dict | None = None) -> d
         ctrl=from_scheme("lumped", paper), sensors=s1, method="zoh", note="the chapter's poles"
     )
     tuned = json.loads((REPO / "configs" / "tuned_poles.json").read_text())
-    for key, label in (("model_robust", "tuned robust (7)+(14)"), ("lumped_robust", "tuned robust (20)+(23)")):
+    for key, label in (("model_robust", f"{FROM_FILE} (7)+(14)"), ("lumped_robust", f"{FROM_FILE} (20)+(23)")):
         if key in tuned:
             scheme, poles = "model" if key.startswith("model") else "lumped", tuned[key]
             p = q.Poles(**{k: poles[k] for k in ("wc", "zc", "wo", "zo", "po")})
-            out[label] = dict(ctrl=from_scheme(scheme, p), sensors=s1, method="zoh", note="configs/tuned_poles.json")
+            note = "configs/tuned_poles.json: " + "/".join(f"{poles[k]:.4g}" for k in ("wc", "zc", "wo", "zo", "po"))
+            out[label] = dict(ctrl=from_scheme(scheme, p), sensors=s1, method="zoh", note=note)
     ext = Extended(
         wc=[9.0, 40.0],
         zc=[0.8, 1.5],
@@ -481,26 +483,21 @@ def rollout_costs(c: dict, ctrl, sensors, method, delay, masses, zr, keys, t_sta
     """Costs (and the fraction of samples whose command is clipped) of rollouts in a batch; the
     passive car's for ``passive``. ``masses`` (b,), ``zr`` (b, n) road samples every 1 ms.
     (Controllers of one structure share one compiled program: their label is dropped.)"""
-    s = c["spec"]
-    T = (zr.shape[1] - 1) * 1e-3
-    n_save, k, n_sub, h = grid(T, 1e-3, float(s["Ts"]), None)
-    dig = digital_for(c, sensors, method, delay)
+    dig, steps = rollout_setup(c, sensors, method, delay, zr)
     if isinstance(ctrl, StateSpace | DiscreteStateSpace):
         ctrl = ctrl.replace(label="")
     r = _batch_costs(
-        ctrl,
-        dig,
-        jnp.asarray(masses),
-        jnp.asarray(zr),
-        keys,
-        n_save=n_save,
-        k=k,
-        n_sub=n_sub,
-        h=h,
-        t_start=float(t_start),
-        passive=passive,
+        ctrl, dig, jnp.asarray(masses), jnp.asarray(zr), keys, **steps, t_start=float(t_start), passive=passive
     )
     return {k2: np.asarray(v) for k2, v in r.items()}
+
+
+def rollout_setup(c: dict, sensors, method, delay, zr) -> tuple:
+    """The spec's Digital for a sensor set / method / delay, and the step counts of rollouts over
+    road samples ``zr`` (b, n) every 1 ms: (dig, {"n_save", "k", "n_sub", "h"})."""
+    T = (zr.shape[1] - 1) * 1e-3
+    n_save, k, n_sub, h = grid(T, 1e-3, float(c["spec"]["Ts"]), None)
+    return digital_for(c, sensors, method, delay), dict(n_save=n_save, k=k, n_sub=n_sub, h=h)
 
 
 def stability_step(c, cache, des):

@@ -51,7 +51,7 @@ from qcar_jax import h2bound as hb  # noqa: E402
 from qcar_jax.digital import rollout_digital, sampled_spectral_radius  # noqa: E402
 from qcar_jax.evaluate import _road  # noqa: E402
 from qcar_jax.io import provenance, write_text  # noqa: E402
-from qcar_jax.sampling import grid, replace_unchecked  # noqa: E402
+from qcar_jax.sampling import replace_unchecked  # noqa: E402
 
 NOMINAL = bd.NOMINAL
 STEPS = ("select", "heldout", "stress", "montecarlo", "report")
@@ -163,10 +163,8 @@ def _costs(bank, idx, dig, masses, zr, keys, *, n_save, k, n_sub, h, t_start):
 
 
 def run_costs(c, s, bank, bias_steps, delay, masses, errors, zr, keys, t_start):
-    T = (zr.shape[1] - 1) * 1e-3
-    n_save, k, n_sub, h = grid(T, 1e-3, float(c["spec"]["Ts"]), None)
     idx = bank_index(s, np.asarray(masses) * (1.0 + np.asarray(errors)), bias_steps)
-    dig = bd.digital_for(c, s["sensors"], "zoh", delay)
+    dig, steps = bd.rollout_setup(c, s["sensors"], "zoh", delay, zr)
     r = _costs(
         bank,
         jnp.asarray(idx),
@@ -174,10 +172,7 @@ def run_costs(c, s, bank, bias_steps, delay, masses, errors, zr, keys, t_start):
         jnp.asarray(masses, dtype=float),
         jnp.asarray(zr),
         keys,
-        n_save=n_save,
-        k=k,
-        n_sub=n_sub,
-        h=h,
+        **steps,
         t_start=float(t_start),
     )
     return {k2: np.asarray(v) for k2, v in r.items()}
