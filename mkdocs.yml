@@ -87,6 +87,7 @@ nav:
       - Full report: benchmarks.md
   - Studies:
       - Tuning results: tuning_results.md
+      - Straight road joins, before and after: road_joins_before_after.md
       - Monte Carlo, sprung mass: mc_sprung_mass.md
       - Controller comparison: compare_controllers.md
       - A fixed-order controller tuned with qcar-jax tune: tune_fixed_order.md

@@ -149,9 +149,8 @@ def main() -> int:
         f"cut it to {tuned_row['pen_lift_off']:.3g} and paid with comfort (Wk ratio "
         f"{rows[0][1]['ratio_wk_rms_acc']:.3f} -> {tuned_row['ratio_wk_rms_acc']:.3f}): with this road mix "
         "and penalty weight, keeping the wheel on the road is worth more than comfort. The chapter's "
-        "tuned poles pay a force penalty instead (peak force over the 3 kN limit on some roads); those "
-        "poles were tuned on straight-joined roads (docs/tuning_results.md), so on these smooth ones "
-        "their objective is higher than the 3.50 reported there.",
+        "tuned poles (docs/tuning_results.md) pay a force penalty instead (peak force over the 3 kN limit "
+        "on some roads).",
     ]
     lines += [
         "",
