@@ -54,6 +54,7 @@ __all__ = [
 
 N_REF = 4  # order of each reference filter
 W_MAX = 1e5  # [rad/s] upper end of every frequency's allowed range
+Z_MAX = 100.0  # upper end of every damping ratio's allowed range
 LAM_MAX = 2.0  # allowed lam_s, lam_u in [-LAM_MAX, LAM_MAX]
 KAPPA_MAX = 2.0  # allowed kappa in [0, KAPPA_MAX]
 
@@ -142,9 +143,9 @@ class Extended:
             )
         as_leaves(self)
         check_range("Extended.wc", self.wc, low=0.0, high=W_MAX, unit="rad/s")
-        check_range("Extended.zc", self.zc, low=0.0, high=100.0)
+        check_range("Extended.zc", self.zc, low=0.0, high=Z_MAX)
         check_range("Extended.wo", self.wo, low=0.0, high=W_MAX, unit="rad/s")
-        check_range("Extended.zo", self.zo, low=0.0, high=100.0)
+        check_range("Extended.zo", self.zo, low=0.0, high=Z_MAX)
         check_range("Extended.po", self.po, low=0.0, high=W_MAX, unit="rad/s")
         check_range("Extended.kappa", self.kappa, low=0.0, high=KAPPA_MAX, low_inclusive=True)
         check_range("Extended.w_xi", self.w_xi, low=0.0, high=W_MAX, unit="rad/s")

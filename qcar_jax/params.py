@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from .baselines import BASELINES, LQG, KalmanNoise, LQRWeights, Skyhook
 from .controllers.fixed_order import FixedOrder
 from .controllers.state_space import DiscreteStateSpace, StateSpace
-from .extended import KAPPA_MAX, LAM_MAX, Extended
+from .extended import KAPPA_MAX, LAM_MAX, W_MAX, Z_MAX, Extended
 from .model import Poles
 
 __all__ = [
@@ -34,6 +34,7 @@ __all__ = [
     "linear_names",
     "is_linear",
     "default_bounds",
+    "value_ceiling",
     "design_to_json",
     "design_from_json",
     "digital_from_json",
@@ -102,6 +103,19 @@ def linear_names() -> tuple[str, ...]:
 def is_linear(name: str) -> bool:
     """Whether the scalar ``name`` is tuned on a linear scale (else it is positive, tuned in log space)."""
     return name in _LINEAR or bool(_FIXED_ORDER.match(name))
+
+
+def value_ceiling(params: Any, name: str) -> float:
+    """The largest value ``params``' constructor accepts for its scalar ``name`` (inf: no upper
+    end): the extended structure's damping ratios (<= 100) and frequencies (<= W_MAX). The tuner
+    keeps log-space scalars at or below it, so a tuned design always loads back."""
+    if isinstance(params, Extended):
+        base = name.rstrip("0123456789")
+        if base in ("zc", "zo"):
+            return Z_MAX
+        if base in ("wc", "wo", "po", "w_xi", "w_lo", "w_hi"):
+            return W_MAX
+    return math.inf
 
 
 def default_bounds(name: str) -> tuple[float, float] | None:

@@ -69,7 +69,7 @@ from .gains import M_MAX
 from .io import atomic_file, check_out, open_run_dir, seal_run_dir, write_json, write_text
 from .model import Poles, QuarterCar
 from .objective import PENALTIES, WEIGHTABLE, Objective
-from .params import default_bounds, design_to_json, flat_names, flat_values, from_flat, is_linear
+from .params import default_bounds, design_to_json, flat_names, flat_values, from_flat, is_linear, value_ceiling
 from .scenarios import Batch, ScenarioSpec, draw
 from .simulate import MAX_STEPS
 
@@ -498,6 +498,7 @@ class Params:
     init: tuple[float, ...]  # initial values
     linear: tuple[bool, ...]  # tuned on a linear scale (else log)
     template: Any = dataclasses.field(compare=False)  # the initial parameter pytree
+    ceiling: tuple[float, ...] | None = None  # largest value the structure accepts (inf: none)
 
     @classmethod
     def from_config(cls, cfg: TuneConfig) -> Params:
@@ -511,7 +512,9 @@ class Params:
 
         lo = tuple(tr(b[k][0], lin) if k in b else -math.inf for k, lin in zip(names, linear, strict=True))
         hi = tuple(tr(b[k][1], lin) if k in b else math.inf for k, lin in zip(names, linear, strict=True))
-        return cls(names, lo, hi, tuple(k in cfg.free for k in names), tuple(init[k] for k in names), linear, cfg.poles)
+        ceiling = tuple(value_ceiling(cfg.poles, k) for k in names)
+        free = tuple(k in cfg.free for k in names)
+        return cls(names, lo, hi, free, tuple(init[k] for k in names), linear, cfg.poles, ceiling)
 
     def theta0(self) -> np.ndarray:
         th = []
@@ -534,6 +537,9 @@ class Params:
         lo_s, hi_s = jnp.where(bounded, lo, 0.0), jnp.where(bounded, hi, 1.0)
         x = jnp.where(bounded, lo_s + (hi_s - lo_s) * jax.nn.sigmoid(theta), theta)
         p = jnp.where(jnp.asarray(self.linear), x, jnp.exp(x))
+        if self.ceiling is not None and any(math.isfinite(c) for c in self.ceiling):
+            # e.g. Extended's zo <= 100: beyond it the tuned design would not load back
+            p = jnp.minimum(p, jnp.asarray(self.ceiling))
         return jnp.where(jnp.asarray(self.free), p, jnp.asarray(self.init))
 
     def poles(self, theta: jax.Array) -> Any:

@@ -57,6 +57,29 @@ def test_extended_config_spreads_the_roots_and_bounds_the_linear_parameters():
     np.testing.assert_array_equal(np.asarray(same.wo), 300.0)
 
 
+def test_tuned_values_stay_inside_what_the_structure_accepts_so_the_design_loads_back():
+    """Log-space scalars have no upper bound in the tuner, but Extended refuses a damping ratio
+    above 100 or a frequency above W_MAX: the tuner caps them there (found by the comparison:
+    an extended run from slow poles wrote zo = 134.5, and its best_poles.json would not load)."""
+    from qcar_jax.extended import W_MAX, Z_MAX
+
+    cfg = T.parse_tune_config(tiny("extended", extended={"lowpass": True, "reference": True}))
+    p = T.Params.from_config(cfg)
+    th0 = jnp.asarray(p.theta0())
+    v = dict(zip(p.names, np.asarray(p.values(th0 + 80.0)), strict=True))
+    assert max(v[k] for k in v if k.rstrip("0123456789") in ("zc", "zo")) == Z_MAX
+    assert max(v[k] for k in v if k.rstrip("0123456789") in ("wc", "wo", "po", "w_xi", "w_lo", "w_hi")) == W_MAX
+    d = design_to_json("model", p.poles(th0 + 80.0))
+    _, back = design_from_json(json.loads(json.dumps(d)))  # would raise "Extended.zo = ... out of range"
+    assert float(np.max(np.asarray(back.zo))) == Z_MAX
+    # inside the range the cap changes nothing; the five poles have no cap at all
+    np.testing.assert_allclose(np.asarray(p.values(th0)), list(flat_values(cfg.poles).values()), rtol=1e-12)
+    pp = T.Params.from_config(T.parse_tune_config(tiny()))
+    big = np.asarray(pp.values(jnp.asarray(pp.theta0()) + 10.0))
+    paper = np.array(list(flat_values(q.Poles.paper()).values()))
+    np.testing.assert_allclose(big, paper * np.exp(10.0), rtol=1e-12)
+
+
 @pytest.mark.parametrize(
     "d, match",
     [
