@@ -34,23 +34,33 @@ from qcar_jax.stability import stable_mass_range
 from qcar_jax.tune import Tuner, load_tune_config
 from qcar_jax.tune_report import validation_table
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tune_poles import COLUMNS as TUNE_POLES_COLUMNS  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "tune_fixed_order.toml"
-COLUMNS = [
-    ("objective", "objective", "{:.3g}"),
-    ("ratio_wk_rms_acc", "Wk comfort / passive", "{:.3f}"),
-    ("ratio_rms_tyre", "RMS tyre load / passive", "{:.3f}"),
-    ("wk_rms_acc", "Wk RMS [m/s^2]", "{:.3f}"),
-    ("rms_travel", "RMS travel [m]", "{:.4f}"),
-    ("peak_travel", "peak travel [m]", "{:.3f}"),
-    ("rms_force", "RMS force [N]", "{:.0f}"),
-    ("peak_force", "peak force [N]", "{:.0f}"),
-    ("lift_off", "wheel lift-off [time fraction]", "{:.2g}"),
-    ("pen_lift_off", "lift-off penalty", "{:.3g}"),
-    ("pen_force", "force penalty", "{:.3g}"),
-    ("diverged", "diverged", "{}"),
-    ("force_limit_exceeded", "over force limit", "{}"),
-]
+# labels and formats: tune_poles.py's table, plus the lift-off terms this page explains
+_LABELS = {k: (label, fmt) for k, label, fmt in TUNE_POLES_COLUMNS} | {
+    "lift_off": ("wheel lift-off [time fraction]", "{:.2g}"),
+    "pen_lift_off": ("lift-off penalty", "{:.3g}"),
+    "pen_force": ("force penalty", "{:.3g}"),
+}
+_SHOWN = (
+    "objective",
+    "ratio_wk_rms_acc",
+    "ratio_rms_tyre",
+    "wk_rms_acc",
+    "rms_travel",
+    "peak_travel",
+    "rms_force",
+    "peak_force",
+    "lift_off",
+    "pen_lift_off",
+    "pen_force",
+    "diverged",
+    "force_limit_exceeded",
+)
+COLUMNS = [(k, *_LABELS[k]) for k in _SHOWN]
 
 
 def _fmt(fmt: str, v) -> str:

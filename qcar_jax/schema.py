@@ -29,6 +29,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from .extended import W_MAX
 from .gains import M_MAX
 
 __all__ = [
@@ -121,6 +122,11 @@ class Table:
 
 def _k(name: str, type_: str, doc: str, **kw: Any) -> Key:
     return Key(name, type_, doc, **kw)
+
+
+def _rate(name: str, doc: str, **kw: Any) -> Key:
+    """An extended-structure frequency: a number in (0, W_MAX] rad/s."""
+    return Key(name, "number", doc, low=0.0, high=W_MAX, low_open=True, unit="rad/s", **kw)
 
 
 def _req(name: str, type_: str, doc: str, **kw: Any) -> Key:
@@ -218,15 +224,7 @@ _EXTENDED = Table(
             "(default: poles.wo spread by `spread`)",
         ),
         _k("zo", "list", "m damping ratios of the observer, each in (0, 100] (default: poles.zo)"),
-        _k(
-            "po",
-            "number",
-            "the observer's real pole [rad/s] (default: poles.po)",
-            low=0.0,
-            high=1e5,
-            low_open=True,
-            unit="rad/s",
-        ),
+        _rate("po", "the observer's real pole [rad/s] (default: poles.po)"),
         _k(
             "kappa",
             "number",
@@ -236,39 +234,12 @@ _EXTENDED = Table(
             high=2.0,
         ),
         _k("lowpass", "bool", "low-pass the cancelled disturbance estimate", default=False),
-        _k(
-            "w_xi",
-            "number",
-            "bandwidth of that low-pass [rad/s]",
-            default=100.0,
-            low=0.0,
-            high=1e5,
-            low_open=True,
-            unit="rad/s",
-        ),
+        _rate("w_xi", "bandwidth of that low-pass [rad/s]", default=100.0),
         _k("reference", "bool", "track a reference that lets the body ride over the road", default=False),
         _k("lam_s", "number", "reference weight on the body", default=0.0, low=-2.0, high=2.0),
-        _k(
-            "w_lo",
-            "number",
-            "reference low corner [rad/s]",
-            default=6.0,
-            low=0.0,
-            high=1e5,
-            low_open=True,
-            unit="rad/s",
-        ),
+        _rate("w_lo", "reference low corner [rad/s]", default=6.0),
         _k("lam_u", "number", "reference weight on the wheel", default=0.0, low=-2.0, high=2.0),
-        _k(
-            "w_hi",
-            "number",
-            "reference high corner [rad/s]",
-            default=300.0,
-            low=0.0,
-            high=1e5,
-            low_open=True,
-            unit="rad/s",
-        ),
+        _rate("w_hi", "reference high corner [rad/s]", default=300.0),
         _k(
             "spread",
             "number",

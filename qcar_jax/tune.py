@@ -498,7 +498,7 @@ class Params:
     init: tuple[float, ...]  # initial values
     linear: tuple[bool, ...]  # tuned on a linear scale (else log)
     template: Any = dataclasses.field(compare=False)  # the initial parameter pytree
-    ceiling: tuple[float, ...] | None = None  # largest value the structure accepts (inf: none)
+    ceiling: tuple[float, ...]  # largest value the structure accepts (inf: none; params.value_ceiling)
 
     @classmethod
     def from_config(cls, cfg: TuneConfig) -> Params:
@@ -537,7 +537,7 @@ class Params:
         lo_s, hi_s = jnp.where(bounded, lo, 0.0), jnp.where(bounded, hi, 1.0)
         x = jnp.where(bounded, lo_s + (hi_s - lo_s) * jax.nn.sigmoid(theta), theta)
         p = jnp.where(jnp.asarray(self.linear), x, jnp.exp(x))
-        if self.ceiling is not None and any(math.isfinite(c) for c in self.ceiling):
+        if any(math.isfinite(c) for c in self.ceiling):
             # e.g. Extended's zo <= 100: beyond it the tuned design would not load back
             p = jnp.minimum(p, jnp.asarray(self.ceiling))
         return jnp.where(jnp.asarray(self.free), p, jnp.asarray(self.init))
