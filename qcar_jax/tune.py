@@ -42,6 +42,7 @@ import io as _io
 import json
 import math
 import time
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -597,7 +598,31 @@ def _n_unstable(out: dict) -> int:
 
 
 class Tuner:
-    """The jitted pieces of a tuning run for one config (shapes fixed: no retracing)."""
+    """The jitted pieces of a tuning run for one config (shapes fixed: no retracing).
+
+    ``Tuner(cfg)`` builds (and so compiles, on first use) its own programs; :meth:`for_config`
+    returns the one already built for an equal config, so a run repeated or resumed in the same
+    process (a notebook, ``--resume``) compiles nothing again."""
+
+    _built: OrderedDict[str, Tuner] = OrderedDict()  # the last few, by config (for_config)
+    KEEP = 2
+
+    @classmethod
+    def for_config(cls, cfg: TuneConfig, checkpoint: bool = True) -> Tuner:
+        """The Tuner of an equal config built earlier in this process (the last ``KEEP``), or a new one.
+
+        Equal: every resolved setting (:func:`resolved_config`), the parameter structure's type
+        and ``checkpoint``; anything else builds afresh."""
+        key = json.dumps(
+            [resolved_config(cfg), type(cfg.poles).__qualname__, type(cfg.digital).__qualname__, checkpoint],
+            sort_keys=True,
+            default=repr,
+        )
+        tuner = cls._built.pop(key, None) or cls(cfg, checkpoint)
+        cls._built[key] = tuner
+        while len(cls._built) > cls.KEEP:
+            cls._built.popitem(last=False)
+        return tuner
 
     def __init__(self, cfg: TuneConfig, checkpoint: bool = True):
         """``checkpoint``: the rollouts' chunked checkpointing for reverse mode (the benchmark turns it off)."""
@@ -785,7 +810,7 @@ def run_tune(
         p.unlink(missing_ok=True)
 
     t_call = time.perf_counter()
-    tuner = Tuner(cfg)
+    tuner = Tuner.for_config(cfg)
     theta0 = jnp.asarray(tuner.params.theta0())
     val_batch, val_passive = tuner.validation_batch()
     if resume and ckpt.is_file():

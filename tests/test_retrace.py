@@ -60,14 +60,37 @@ def test_paper_road_scale_is_a_value_not_a_static():
     assert _grows(_simulate, calls) == 0
 
 
-@pytest.fixture(scope="module")
-def tuner():
+def _small_tune_dict() -> dict:
     d = tomllib.loads((ROOT / "configs" / "tune.toml").read_text())
-    d = copy.deepcopy(d)
     d["tuning"].update(steps=2, batch_size=3, T=0.5, validate_every=1, checkpoint_every=1)
     d["objective"]["t_start"] = 0.1
     d["validation"] = {"size": 2, "seed": 3}
-    return Tuner(parse_tune_config(d))
+    return d
+
+
+@pytest.fixture(scope="module")
+def tuner():
+    return Tuner(parse_tune_config(_small_tune_dict()))
+
+
+def test_an_equal_config_gets_the_tuner_built_before_and_a_changed_one_a_new_one():
+    """Tuner.for_config (what run_tuning uses): a run repeated or resumed in one process
+    reuses the compiled programs; any changed setting, the start included, builds afresh."""
+    d = _small_tune_dict()
+    a = Tuner.for_config(parse_tune_config(copy.deepcopy(d)))
+    assert Tuner.for_config(parse_tune_config(copy.deepcopy(d))) is a  # parsed again: equal, not the same object
+    changed = []
+    for edit in (
+        lambda e: e["tuning"].update(seed=e["tuning"]["seed"] + 1),
+        lambda e: e["poles"].update(wc=e["poles"]["wc"] * 1.01),
+        lambda e: e["objective"].update(t_start=0.15),
+    ):
+        e = copy.deepcopy(d)
+        edit(e)
+        changed.append(Tuner.for_config(parse_tune_config(e)))
+    assert all(t is not a for t in changed) and len({id(t) for t in changed}) == 3
+    assert Tuner.for_config(parse_tune_config(copy.deepcopy(d)), checkpoint=False) is not a
+    assert len(Tuner._built) <= Tuner.KEEP  # only the last few are kept alive
 
 
 def test_tuning_step_no_retrace_across_batches_and_poles(tuner):
