@@ -602,7 +602,7 @@ class Tuner:
 
     ``Tuner(cfg)`` builds (and so compiles, on first use) its own programs; :meth:`for_config`
     returns the one already built for an equal config, so a run repeated or resumed in the same
-    process (a notebook, ``--resume``) compiles nothing again."""
+    process (a notebook; ``run_tune(..., resume=True)`` after an interrupt) compiles nothing again."""
 
     _built: OrderedDict[str, Tuner] = OrderedDict()  # the last few, by config (for_config)
     KEEP = 2
