@@ -67,7 +67,7 @@ from .config import (
 from .costs import COST_NAMES, CostLimits
 from .evaluate import batch_objective, limit_cycle_figures, passive_costs
 from .gains import M_MAX
-from .io import atomic_file, check_out, open_run_dir, seal_run_dir, write_json, write_text
+from .io import atomic_file, check_out, config_hash, open_run_dir, seal_run_dir, write_json, write_text
 from .model import Poles, QuarterCar
 from .objective import PENALTIES, WEIGHTABLE, Objective
 from .params import default_bounds, design_to_json, flat_names, flat_values, from_flat, is_linear, value_ceiling
@@ -613,11 +613,8 @@ class Tuner:
 
         Equal: every resolved setting (:func:`resolved_config`), the parameter structure's type
         and ``checkpoint``; anything else builds afresh."""
-        key = json.dumps(
-            [resolved_config(cfg), type(cfg.poles).__qualname__, type(cfg.digital).__qualname__, checkpoint],
-            sort_keys=True,
-            default=repr,
-        )
+        types = type(cfg.poles).__qualname__, type(cfg.digital).__qualname__
+        key = config_hash([resolved_config(cfg), *types, checkpoint])  # the hash --resume checks
         tuner = cls._built.pop(key, None) or cls(cfg, checkpoint)
         cls._built[key] = tuner
         while len(cls._built) > cls.KEEP:

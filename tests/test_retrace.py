@@ -74,7 +74,7 @@ def tuner():
 
 
 def test_an_equal_config_gets_the_tuner_built_before_and_a_changed_one_a_new_one():
-    """Tuner.for_config (what run_tuning uses): a run repeated or resumed in one process
+    """Tuner.for_config (what run_tune uses): a run repeated or resumed in one process
     reuses the compiled programs; any changed setting, the start included, builds afresh."""
     d = _small_tune_dict()
     a = Tuner.for_config(parse_tune_config(copy.deepcopy(d)))
