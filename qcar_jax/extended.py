@@ -59,6 +59,35 @@ LAM_MAX = 2.0  # allowed lam_s, lam_u in [-LAM_MAX, LAM_MAX]
 KAPPA_MAX = 2.0  # allowed kappa in [0, KAPPA_MAX]
 
 
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """The values a scalar of :class:`Extended` may take: ``(low, high]`` (``[low, high]`` where
+    ``low_inclusive``)."""
+
+    low: float
+    high: float
+    unit: str = ""
+    low_inclusive: bool = False
+
+
+# Every scalar of Extended, in the order the constructor checks them: the one table that the
+# constructor's validation, the tuner's ceilings (params.value_ceiling) and the bounds of the
+# linearly tuned scalars (params.default_bounds) read.
+RANGES = {
+    "wc": Range(0.0, W_MAX, "rad/s"),
+    "zc": Range(0.0, Z_MAX),
+    "wo": Range(0.0, W_MAX, "rad/s"),
+    "zo": Range(0.0, Z_MAX),
+    "po": Range(0.0, W_MAX, "rad/s"),
+    "kappa": Range(0.0, KAPPA_MAX, low_inclusive=True),
+    "w_xi": Range(0.0, W_MAX, "rad/s"),
+    "lam_s": Range(-LAM_MAX, LAM_MAX, low_inclusive=True),
+    "lam_u": Range(-LAM_MAX, LAM_MAX, low_inclusive=True),
+    "w_lo": Range(0.0, W_MAX, "rad/s"),
+    "w_hi": Range(0.0, W_MAX, "rad/s"),
+}
+
+
 def _quad_product(w: jax.Array, z: jax.Array) -> jax.Array:
     """Ascending coefficients (with the leading 1) of prod_i (s^2 + 2 z_i w_i s + w_i^2)."""
     poly = jnp.ones(1)
@@ -142,17 +171,9 @@ class Extended:
                 f"Extended.zo: shape {np.shape(self.zo)} must match Extended.wo {np.shape(self.wo)} (one per factor)"
             )
         as_leaves(self)
-        check_range("Extended.wc", self.wc, low=0.0, high=W_MAX, unit="rad/s")
-        check_range("Extended.zc", self.zc, low=0.0, high=Z_MAX)
-        check_range("Extended.wo", self.wo, low=0.0, high=W_MAX, unit="rad/s")
-        check_range("Extended.zo", self.zo, low=0.0, high=Z_MAX)
-        check_range("Extended.po", self.po, low=0.0, high=W_MAX, unit="rad/s")
-        check_range("Extended.kappa", self.kappa, low=0.0, high=KAPPA_MAX, low_inclusive=True)
-        check_range("Extended.w_xi", self.w_xi, low=0.0, high=W_MAX, unit="rad/s")
-        check_range("Extended.lam_s", self.lam_s, low=-LAM_MAX, high=LAM_MAX, low_inclusive=True)
-        check_range("Extended.lam_u", self.lam_u, low=-LAM_MAX, high=LAM_MAX, low_inclusive=True)
-        check_range("Extended.w_lo", self.w_lo, low=0.0, high=W_MAX, unit="rad/s")
-        check_range("Extended.w_hi", self.w_hi, low=0.0, high=W_MAX, unit="rad/s")
+        for name, r in RANGES.items():
+            v = getattr(self, name)
+            check_range(f"Extended.{name}", v, low=r.low, high=r.high, unit=r.unit, low_inclusive=r.low_inclusive)
 
     @property
     def m(self) -> int:

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from .baselines import BASELINES, LQG, KalmanNoise, LQRWeights, Skyhook
 from .controllers.fixed_order import FixedOrder
 from .controllers.state_space import DiscreteStateSpace, StateSpace
-from .extended import KAPPA_MAX, LAM_MAX, W_MAX, Z_MAX, Extended
+from .extended import RANGES, Extended
 from .model import Poles
 
 __all__ = [
@@ -42,7 +42,7 @@ __all__ = [
 ]
 
 STRUCTURES = ("poles", "extended", "baseline", "fixed_order")
-_LINEAR = {"kappa": (0.0, KAPPA_MAX), "lam_s": (-LAM_MAX, LAM_MAX), "lam_u": (-LAM_MAX, LAM_MAX)}
+_LINEAR = {k: (RANGES[k].low, RANGES[k].high) for k in ("kappa", "lam_s", "lam_u")}
 # FixedOrder's scalars: log-rates, damping logits and gains, all unbounded and linear
 _FIXED_ORDER = re.compile(r"^(log_rate\d+|log_wn\d+|zeta_logit\d+|B\d+_\d+|D\d+)$")
 
@@ -107,14 +107,13 @@ def is_linear(name: str) -> bool:
 
 def value_ceiling(params: Any, name: str) -> float:
     """The largest value ``params``' constructor accepts for its scalar ``name`` (inf: no upper
-    end): the extended structure's damping ratios (<= 100) and frequencies (<= W_MAX). The tuner
-    keeps log-space scalars at or below it, so a tuned design always loads back."""
+    end): for the extended structure's log-space scalars, the top of their range in
+    ``extended.RANGES`` (damping ratios <= 100, frequencies <= W_MAX). The tuner keeps log-space
+    scalars at or below it, so a tuned design always loads back."""
     if isinstance(params, Extended):
         base = name.rstrip("0123456789")
-        if base in ("zc", "zo"):
-            return Z_MAX
-        if base in ("wc", "wo", "po", "w_xi", "w_lo", "w_hi"):
-            return W_MAX
+        if base in RANGES and base not in _LINEAR:  # the linear ones are bounded by default_bounds
+            return RANGES[base].high
     return math.inf
 
 

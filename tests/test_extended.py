@@ -158,6 +158,28 @@ def test_bad_parameters_name_the_field(change, match):
         Extended(**{**DISTINCT, **change})
 
 
+def test_every_range_in_the_table_is_enforced_at_both_ends_and_caps_the_tuner():
+    """extended.RANGES is the one table of allowed values: the constructor accepts each scalar's
+    top value and refuses just past either end, naming the field; the tuner's ceiling for a
+    log-space scalar is that top value."""
+    from qcar_jax.extended import RANGES
+    from qcar_jax.params import default_bounds, is_linear, value_ceiling
+
+    base = Extended(**DISTINCT, lowpass=True, reference=True)
+    assert set(RANGES) == {k.rstrip("0123456789") for k in base.flat_names()}
+    for name, r in RANGES.items():
+        shape = np.shape(getattr(base, name))
+        Extended(**{**DISTINCT, "lowpass": True, "reference": True, name: np.full(shape, r.high)})
+        for bad in (r.high * (1 + 1e-9), r.low - 1e-9 if r.low_inclusive else r.low):
+            with pytest.raises(ValueError, match=rf"Extended\.{name} = .* is out of range"):
+                Extended(**{**DISTINCT, "lowpass": True, "reference": True, name: np.full(shape, bad)})
+        flat = next(k for k in base.flat_names() if k.rstrip("0123456789") == name)
+        if is_linear(flat):
+            assert default_bounds(flat) == (r.low, r.high) and value_ceiling(base, flat) == float("inf")
+        else:
+            assert value_ceiling(base, flat) == r.high
+
+
 def test_bad_use_names_the_problem():
     ex = Extended(**DISTINCT)
     with pytest.raises(ValueError, match=r"observer factors, but m = 3"):
