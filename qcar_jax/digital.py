@@ -80,6 +80,7 @@ __all__ = [
     "log_radius",
     "lowest_stable_rate",
     "stable_rates",
+    "sampled_abscissa_over_mass",
 ]
 
 _PLANT_DIGITAL = 6  # zs, zs', zu, zu', f (force applied), c (command held)
@@ -824,6 +825,50 @@ def stable_rates(
         nominal,
         _controller(poles, scheme, m),
         jnp.asarray(1.0 / rates),
+        act,
+        method=digital.method,
+        delay=digital.delay,
+        lag=digital.has_lag,
+    )
+    return np.asarray(out)
+
+
+@partial(jax.jit, static_argnames=("method", "delay", "lag"))
+def _abscissa_over_mass(plant, nominal, ctrl, ms, Ts, act, *, method, delay, lag):
+    dig = _unchecked_digital(Ts, method, delay, act if lag else None)
+    leaves, tree = jax.tree.flatten(plant)  # ms is the plant's first field
+
+    def one(x):
+        return sampled_abscissa(jax.tree.unflatten(tree, [x] + leaves[1:]), nominal, ctrl, None, dig)
+
+    return jax.vmap(one)(ms)
+
+
+def sampled_abscissa_over_mass(
+    plant: QuarterCar, nominal: QuarterCar, poles: Any, scheme: str | None, digital: Digital, ms: Any, m: int = 4
+) -> np.ndarray:
+    """:func:`sampled_abscissa` [1/s] for each sprung mass in ``ms`` [kg] (the plant's other fields
+    from ``plant``; the controller designed on ``nominal``): < 0 where the linearised sampled loop
+    is stable (spectral radius ``exp(Ts * value) < 1``).
+
+    Only the settings that enter the linearised loop are taken from ``digital`` (Ts, method,
+    delay, actuator); one program is compiled per controller structure and grid size, then each
+    mass costs one eigenvalue problem. A loop over masses calling :func:`sampled_spectral_radius`
+    outside ``jax.jit`` instead runs op by op (measured on the chapter's design: 12.5 s for the
+    first call, 0.7 s for each further one). Any controller family (``poles`` a controller
+    object with ``scheme=None``, or the chapter's ``(poles, scheme)``).
+    """
+    grid = np.asarray(ms, dtype=float)
+    if grid.ndim != 1 or grid.size == 0:
+        raise ValueError(f"ms: allowed a non-empty 1-D grid of sprung masses [kg], got shape {grid.shape}")
+    check_range("ms", grid, low=0.0, unit="kg")
+    act = jnp.asarray(digital.actuator_hz if digital.has_lag else 1.0, dtype=jnp.float64)
+    out = _abscissa_over_mass(
+        plant,
+        nominal,
+        _controller(poles, scheme, m),
+        jnp.asarray(grid),
+        jnp.asarray(digital.Ts, dtype=jnp.float64),
         act,
         method=digital.method,
         delay=digital.delay,

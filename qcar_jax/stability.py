@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 from functools import partial
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -210,20 +211,30 @@ def stable_mass_range(
     m: int = 4,
     factors: tuple[float, float] = (0.25, 4.0),
     n: int = 4001,
+    digital: Any = None,
 ) -> tuple[float, float]:
     """The interval of sprung masses around ``nominal.ms`` over which the linearised loop is stable.
 
     Scans ms on a geometric grid ``factors`` x nominal (``n`` points, 0.07 %
     apart by default) and returns the contiguous stable interval containing
     the nominal mass, ``(nan, nan)`` if the nominal mass itself is unstable.
-    An end equal to the grid's end means "at least this far".
+    An end equal to the grid's end means "at least this far". With ``digital``
+    (a :class:`~qcar_jax.digital.Digital`) the loop is the sampled-data one: stable
+    where its one-period map's spectral radius is < 1
+    (:func:`qcar_jax.digital.sampled_abscissa_over_mass`; ``scheme=None`` for a
+    controller object).
     """
     import numpy as np
 
     ms0 = float(nominal.ms)
     grid = ms0 * np.geomspace(factors[0], factors[1], n)
     grid = np.sort(np.append(grid, ms0))
-    alpha = np.asarray(abscissa_over_mass(plant, nominal, poles, scheme, grid, m))
+    if digital is None:
+        alpha = np.asarray(abscissa_over_mass(plant, nominal, poles, scheme, grid, m))
+    else:
+        from .digital import sampled_abscissa_over_mass
+
+        alpha = sampled_abscissa_over_mass(plant, nominal, poles, scheme, digital, grid, m)
     return contiguous_interval(grid, alpha < 0, ms0)
 
 

@@ -14,6 +14,7 @@ import qcar_jax as qj
 from qcar_jax import roads
 from qcar_jax.digital import sampled_spectral_radius, simulate_samples
 from qcar_jax.params import digital_from_json, load_design_file
+from qcar_jax.stability import stable_mass_range
 
 FILE = Path(__file__).resolve().parents[1] / "configs" / "buildable_design.json"
 NAMES = sorted(json.loads(FILE.read_text()))
@@ -29,8 +30,11 @@ def test_loads_and_runs_as_built_from_150_to_400_kg(name):
     ctrl, dig = load_design_file(FILE, name)
     assert dig.Ts == 1e-3 and dig.has_lag and dig.umax == 3000.0 and dig.key is not None
     plain = dig.replace(key=None, noise_rms_zs=0.0, noise_rms_zu=0.0, noise_rms_acc=0.0, noise_rms_travel=0.0)
-    for ms in (150.0, 216.75, 400.0):
-        assert float(sampled_spectral_radius(CAR.replace(ms=ms), CAR, ctrl, None, plain)) < 1.0, ms
+    # target (a): the sampled loop's spectral radius < 1 on a grid of <= 2.5 kg over 150-400 kg
+    ms0 = float(CAR.ms)
+    lo, hi = stable_mass_range(CAR, CAR, ctrl, None, factors=(150.0 / ms0, 400.0 / ms0), n=161, digital=dig)
+    assert (lo, hi) == pytest.approx((150.0, 400.0), rel=1e-12)
+    assert float(sampled_spectral_radius(CAR.replace(ms=150.0), CAR, ctrl, None, plain)) < 1.0
     smooth = roads.iso8608(jax.random.PRNGKey(5), road_class="C", speed=20.0, duration=2.0)
     rough = roads.iso8608(jax.random.PRNGKey(5), road_class="D", speed=30.0, duration=2.0)
     for ms in (150.0, 400.0):

@@ -450,3 +450,35 @@ def test_tuning_config_digital_table():
         t = {k: v for k, v in t.items() if v is not None}
         with pytest.raises(ValueError, match=msg):
             parse_tune_config({**data, "digital": t})
+
+
+def test_abscissa_over_a_mass_grid_is_the_sampled_abscissa_at_each_mass():
+    """One compiled program for the grid gives what sampled_abscissa gives mass by mass (the
+    buildable S1 design with a delay; the noise, ADC and saturation settings do not enter)."""
+    from qcar_jax.digital import sampled_abscissa_over_mass
+    from qcar_jax.params import load_design_file
+
+    ctrl, dig = load_design_file(Path(__file__).resolve().parents[1] / "configs" / "buildable_design.json", "S1_delay")
+    plain = dig.replace(key=None, noise_rms_zs=0.0, noise_rms_zu=0.0, quant_step=0.0, umax=float("inf"))
+    ms = np.array([150.0, 216.75, 400.0])
+    grid = sampled_abscissa_over_mass(CAR, CAR, ctrl, None, dig, ms)
+    each = [float(sampled_abscissa(CAR.replace(ms=x), CAR, ctrl, None, plain)) for x in ms]
+    np.testing.assert_allclose(grid, each, rtol=1e-9)
+    assert np.all(grid < 0)  # shipped as stable over 150-400 kg
+    for bad, match in (([], r"ms: allowed a non-empty 1-D grid"), ([200.0, -1.0], r"ms = -1 is out of range")):
+        with pytest.raises(ValueError, match=match):
+            sampled_abscissa_over_mass(CAR, CAR, ctrl, None, dig, bad)
+
+
+def test_sampled_stable_mass_range_tends_to_the_continuous_one():
+    """stable_mass_range(..., digital=): the chapter's design is unstable at 1 kHz and at 10 MHz
+    (it needs about 16 MHz), and at 20 MHz its stable masses are the continuous loop's."""
+    from qcar_jax.stability import stable_mass_range
+
+    P = q.Poles.paper()
+    kw = dict(n=201, factors=(0.95, 1.05))
+    cont = stable_mass_range(CAR, CAR, P, "model", **kw)
+    assert 205.0 < cont[0] < 216.75 < cont[1] < 225.0
+    assert np.isnan(stable_mass_range(CAR, CAR, P, "model", digital=Digital(Ts=1e-3), **kw)).all()
+    assert np.isnan(stable_mass_range(CAR, CAR, P, "model", digital=Digital(Ts=1e-7), **kw)).all()
+    assert stable_mass_range(CAR, CAR, P, "model", digital=Digital(Ts=5e-8), **kw) == cont
