@@ -377,6 +377,8 @@ def fixed_order_designs(c: dict, fixed: dict) -> dict[str, dict]:
             _, ctrl = design_from_json(r["design"])
             digest = hashlib.sha256(json.dumps(r["design"], sort_keys=True).encode()).hexdigest()[:10]
             start = "a hand start" if r.get("hand") else "the reduced LQG"
+            if r.get("warm_from"):
+                start = "the tuned no-delay design"
             out[f"FixedOrder {sname}" + (" (delay)" if delay else "")] = dict(
                 ctrl=ctrl,
                 sensors=sname,
@@ -859,7 +861,7 @@ def _fixed_order_section(c: dict, fixed: dict, des: dict) -> list[str]:
         "stable (S1), it is mapped to continuous time by the exact inverse of the bilinear map and cut by",
         'balanced truncation (`FixedOrder.from_discrete(lqg, order=n)`); run as `"tustin"`, the full order has the',
         "LQG's transfer function. Scored on the LQG's design road at its design masses (worst Wk, tyre) and, for",
-        "the travel, also on a rough design road (ISO D at 10 m/s, a seed of its own; peak over both):",
+        f"the travel, also on the rough design roads (ISO {_rough_words(s)}, seeds of their own; the peak over all):",
         "",
         "| sensors | delay | order | max radius 150-400 kg | worst Wk | worst tyre | peak travel [m] |",
         "|---|---|---|---|---|---|---|",
@@ -915,6 +917,8 @@ def _fixed_order_section(c: dict, fixed: dict, des: dict) -> list[str]:
     for sname, f in fixed.items():
         for r in sorted(f.get("tune", {}).values(), key=lambda r: (r["delay"], str(r["order"]))):
             what = f"{'hand' if r.get('hand') else 'LQG'} ({r['order']})"
+            if r.get("warm_from"):
+                what = f"tuned no-delay ({r['order']}), margin {r['margin']:g} 1/s"
             if "error" in r:
                 L.append(f"| {sname} | {yes[r['delay']]} | {what} | | {r['error']} | | |")
                 continue
@@ -925,6 +929,14 @@ def _fixed_order_section(c: dict, fixed: dict, des: dict) -> list[str]:
                 f"| {sname} | {yes[r['delay']]} | {what} | {_rough_words(r)} | {len(r['history']) - 1} | "
                 f"{cell(r['start_spec'])} | {cell(best) if best else 'no stable point'} |"
             )
+    if any(r.get("warm_from") for f in fixed.values() for r in f.get("tune", {}).values()):
+        L += [
+            "",
+            "A `tuned no-delay` row is a warm start (`warm_delay_steps`): the delay loop tuned from the tuned",
+            "design without the delay, the best stable no-delay row of its sensor set, with a stability margin",
+            "(the penalty starts where the sampled abscissa log(radius) / Ts passes -margin, i.e. radius",
+            "exp(-margin Ts)). From the delay-aware LQG the tuning stalls further from the no-delay result.",
+        ]
     L += [
         "",
         "The design of each sensor set and delay setting with the lowest loss is scored below as",

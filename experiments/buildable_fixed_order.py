@@ -24,7 +24,10 @@ This study
    rounding makes the loss piecewise constant, and the line search stalled on it: measured, L-BFGS
    stopped after 5 iterations); start and result are scored under the whole spec. Only design
    roads (their own seeds) are used; buildable_design.py then scores the result on the held-out
-   roads, the stress roads and the Monte Carlo like every other design.
+   roads, the stress roads and the Monte Carlo like every other design;
+3. **warm start** (``warm_delay_steps`` > 0): the delay loop tuned again, from the tuned no-delay
+   design of the same sensor set, with the stability penalty starting at a margin
+   (``warm_delay_margin`` [1/s] on the sampled abscissa log(radius) / Ts).
 
 A sensor set whose sampled LQG is open-loop unstable (S2's: FixedOrder's poles are stable for
 every parameter value, so it cannot hold it) starts from a hand-made FixedOrder instead
@@ -75,6 +78,9 @@ DEFAULTS = dict(
     w_tyre=1e4,
     w_travel=10.0,
     w_stability=1e4,
+    stability_margin=1e-3,  # [1/s] the penalty starts where the sampled abscissa passes -margin
+    warm_delay_steps=0,  # > 0: also tune the delay loop from the tuned no-delay design (a warm start)
+    warm_delay_margin=1e-3,  # [1/s] its stability margin
 )
 
 
@@ -142,7 +148,10 @@ def design_scenarios(c: dict, s: dict) -> dict:
 def setting_digest(s: dict) -> str:
     """A digest of what the tuning objective depends on besides the start (a changed setting is tuned afresh)."""
     keys = ("rough_roads", "rough_masses", "tyre_max", "travel_max", "tau", "w_tyre", "w_travel", "w_stability")
-    return hashlib.sha256(json.dumps({k: s[k] for k in keys}, sort_keys=True).encode()).hexdigest()[:8]
+    d = {k: s[k] for k in keys}
+    if s.get("stability_margin", DEFAULTS["stability_margin"]) != DEFAULTS["stability_margin"]:
+        d["stability_margin"] = s["stability_margin"]  # (a key of its own only where it is not the default)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
 
 
 def _costs_fn(c: dict, s: dict, delay: bool, T: float, quantise: bool = True):
@@ -161,9 +170,22 @@ def _costs_fn(c: dict, s: dict, delay: bool, T: float, quantise: bool = True):
     return jax.vmap(one, in_axes=(None, 0, 0, 0))
 
 
-def make_loss(c: dict, s: dict, delay: bool, sc: dict, names, scale, template: FixedOrder, quantise: bool = True):
+def make_loss(
+    c: dict,
+    s: dict,
+    delay: bool,
+    sc: dict,
+    names,
+    scale,
+    template: FixedOrder,
+    quantise: bool = True,
+    margin: float | None = None,
+):
     """``(controller(theta), jitted value_and_grad, jitted loss)``, loss(theta) -> (J, aux); without
-    ``quantise`` the rollouts leave out the ADC step (a smooth loss for the line search)."""
+    ``quantise`` the rollouts leave out the ADC step (a smooth loss for the line search). The
+    stability penalty applies where the sampled abscissa (log radius / Ts) at a mass of the coarse
+    grid passes -``margin`` [1/s] (default: the setting's ``stability_margin``)."""
+    margin = float(s["stability_margin"] if margin is None else margin)
     T_d = (sc["design"]["zr"].shape[1] - 1) * 1e-3
     T_r = (sc["rough"]["zr"].shape[1] - 1) * 1e-3
     f_design, f_rough = _costs_fn(c, s, delay, T_d, quantise), _costs_fn(c, s, delay, T_r, quantise)
@@ -188,7 +210,7 @@ def make_loss(c: dict, s: dict, delay: bool, sc: dict, names, scale, template: F
         pen_tyre = s["w_tyre"] * jnp.sum(jnp.maximum(tyre - s["tyre_max"], 0.0) ** 2)
         pen_travel = s["w_travel"] * (jnp.sum(cd["penalties"]["rattle"]) + jnp.sum(cr["penalties"]["rattle"]))
         alpha = jax.vmap(lambda ms: sampled_abscissa(bd.NOMINAL.replace(ms=ms), bd.NOMINAL, fo, None, dig0))(m_stab)
-        pen_stab = s["w_stability"] * jnp.sum(jnp.maximum(alpha + 1e-3, 0.0) ** 2)
+        pen_stab = s["w_stability"] * jnp.sum(jnp.maximum(alpha + margin, 0.0) ** 2)
         diverged = jnp.sum(1.0 - cd["stable"]) + jnp.sum(1.0 - cr["stable"])
         J = soft_max + pen_tyre + pen_travel + pen_stab + 10.0 * diverged
         aux = dict(
@@ -301,6 +323,11 @@ def tune_step(c: dict, s: dict, cache: bd.Cache, sc: dict, steps: int) -> dict:
     """
     done = cache.get(cache_name(s))
     tuned = done.setdefault("tune", {})
+
+    def _put(key, rec):
+        tuned[key] = rec
+        cache.put(cache_name(s), done)
+
     for delay in (False, True):
         hand = s.get("start_fo")
         lqg = HandStart(hand) if hand is not None else start_lqg(c, s, delay, cache)
@@ -323,73 +350,111 @@ def tune_step(c: dict, s: dict, cache: bd.Cache, sc: dict, steps: int) -> dict:
                 rec["start"] = design_to_json("fixed_order", fo0)
             if "error" in rec or len(rec["history"]) > steps or rec.get("converged"):
                 continue
-            _, fo0 = design_from_json(rec["start"])
-            names = fo0.flat_names()
-            scale = jnp.asarray(_scales(fo0))
-            controller, vg, value = make_loss(c, s, delay, sc, names, scale, fo0, quantise=False)
-            value_spec = make_loss(c, s, delay, sc, names, scale, fo0)[2]
-
-            def fn(th, value=value):
-                return value(th)[0]
-
-            opt = optax.lbfgs()
-            vag = optax.value_and_grad_from_state(fn)
-
-            @jax.jit
-            def iterate(theta, state, opt=opt, vag=vag, fn=fn):
-                v, g = vag(theta, state=state)
-                u, state = opt.update(g, state, theta, value=v, grad=g, value_fn=fn)
-                return optax.apply_updates(theta, u), state
-
-            if "theta" in rec:
-                theta = jnp.asarray(rec["theta"])
-            else:
-                theta = jnp.asarray([fo0.flat_values()[nm] for nm in names]) / scale
-            state = opt.init(theta)
-            if not rec["history"]:
-                J, aux = value(theta)
-                r0 = float(bd.radii(c, controller(theta), s["method"], delay).max())
-                rec["history"].append(_row(J, aux) | {"step": 0, "max_radius": r0})
-                rec["best"] = {"theta": np.asarray(theta).tolist(), **rec["history"][0]}
-                rec["start_theta"] = np.asarray(theta).tolist()
-            t0 = time.time()
-            todo = range(len(rec["history"]), steps + 1)
-            for i in tqdm(todo, desc=f"L-BFGS order {order} delay={delay}", disable=None):
-                theta_new, state = iterate(theta, state)
-                J, aux = value(theta_new)
-                if not bool(jnp.isfinite(J)):
-                    rec["stopped"] = f"non-finite loss at iteration {i}"
-                    break
-                r = float(bd.radii(c, controller(theta_new), s["method"], delay).max())
-                row = _row(J, aux) | {"step": i, "max_radius": r}
-                rec["history"].append(row)
-                moved = float(jnp.max(jnp.abs(theta_new - theta)))
-                theta = theta_new
-                best = rec["best"]
-                if r < 1.0 and (best["max_radius"] >= 1.0 or row["loss"] < best["loss"]):
-                    rec["best"] = {"theta": np.asarray(theta).tolist(), **row}
-                rec["theta"] = np.asarray(theta).tolist()
-                fo_best = controller(jnp.asarray(rec["best"]["theta"])).replace()
-                rec["design"] = design_to_json("fixed_order", fo_best)
-                rec["converged"] = moved < 1e-9
-                tuned[key] = rec
-                cache.put(cache_name(s), done)
-                if rec["converged"]:
-                    break
-            J, aux = value_spec(jnp.asarray(rec["best"]["theta"]))  # the tuned point under the whole spec
-            rec["best_spec"] = _row(J, aux) | {"max_radius": rec["best"]["max_radius"]}
-            J, aux = value_spec(jnp.asarray(rec["start_theta"]))
-            rec["start_spec"] = _row(J, aux) | {"max_radius": rec["history"][0]["max_radius"]}
-            tuned[key] = rec
-            cache.put(cache_name(s), done)
-            b = rec["best_spec"]
-            print(
-                f"order {order}, delay={delay}: best loss {b['loss']:.4f}, worst Wk {b['worst_wk']:.3f}, tyre "
-                f"{b['worst_tyre']:.3f}, travel {b['peak_travel']:.3f} m, radius {b['max_radius']:.8f} "
-                f"({time.time() - t0:.0f} s)",
-                flush=True,
-            )
+            run_lbfgs(c, s, sc, rec, delay, steps, f"order {order}", save=lambda rec=rec, key=key: _put(key, rec))
+    if int(s["warm_delay_steps"]) > 0:
+        warm_delay(c, s, sc, tuned, _put)
     return done
+
+
+def run_lbfgs(c: dict, s: dict, sc: dict, rec: dict, delay: bool, steps: int, label: str, save, margin=None) -> None:
+    """Run (or resume) the L-BFGS of one record up to ``steps`` iterations, checkpointing every
+    iteration with ``save()``; then score its start and best point under the whole spec."""
+    _, fo0 = design_from_json(rec["start"])
+    names = fo0.flat_names()
+    scale = jnp.asarray(_scales(fo0))
+    controller, vg, value = make_loss(c, s, delay, sc, names, scale, fo0, quantise=False, margin=margin)
+    value_spec = make_loss(c, s, delay, sc, names, scale, fo0, margin=margin)[2]
+
+    def fn(th, value=value):
+        return value(th)[0]
+
+    opt = optax.lbfgs()
+    vag = optax.value_and_grad_from_state(fn)
+
+    @jax.jit
+    def iterate(theta, state, opt=opt, vag=vag, fn=fn):
+        v, g = vag(theta, state=state)
+        u, state = opt.update(g, state, theta, value=v, grad=g, value_fn=fn)
+        return optax.apply_updates(theta, u), state
+
+    if "theta" in rec:
+        theta = jnp.asarray(rec["theta"])
+    else:
+        theta = jnp.asarray([fo0.flat_values()[nm] for nm in names]) / scale
+    state = opt.init(theta)
+    if not rec["history"]:
+        J, aux = value(theta)
+        r0 = float(bd.radii(c, controller(theta), s["method"], delay).max())
+        rec["history"].append(_row(J, aux) | {"step": 0, "max_radius": r0})
+        rec["best"] = {"theta": np.asarray(theta).tolist(), **rec["history"][0]}
+        rec["start_theta"] = np.asarray(theta).tolist()
+    t0 = time.time()
+    todo = range(len(rec["history"]), steps + 1)
+    for i in tqdm(todo, desc=f"L-BFGS {label} delay={delay}", disable=None):
+        theta_new, state = iterate(theta, state)
+        J, aux = value(theta_new)
+        if not bool(jnp.isfinite(J)):
+            rec["stopped"] = f"non-finite loss at iteration {i}"
+            break
+        r = float(bd.radii(c, controller(theta_new), s["method"], delay).max())
+        row = _row(J, aux) | {"step": i, "max_radius": r}
+        rec["history"].append(row)
+        moved = float(jnp.max(jnp.abs(theta_new - theta)))
+        theta = theta_new
+        best = rec["best"]
+        if r < 1.0 and (best["max_radius"] >= 1.0 or row["loss"] < best["loss"]):
+            rec["best"] = {"theta": np.asarray(theta).tolist(), **row}
+        rec["theta"] = np.asarray(theta).tolist()
+        fo_best = controller(jnp.asarray(rec["best"]["theta"])).replace()
+        rec["design"] = design_to_json("fixed_order", fo_best)
+        rec["converged"] = moved < 1e-9
+        save()
+        if rec["converged"]:
+            break
+    J, aux = value_spec(jnp.asarray(rec["best"]["theta"]))  # the tuned point under the whole spec
+    rec["best_spec"] = _row(J, aux) | {"max_radius": rec["best"]["max_radius"]}
+    J, aux = value_spec(jnp.asarray(rec["start_theta"]))
+    rec["start_spec"] = _row(J, aux) | {"max_radius": rec["history"][0]["max_radius"]}
+    save()
+    b = rec["best_spec"]
+    print(
+        f"{label}, delay={delay}: best loss {b['loss']:.4f}, worst Wk {b['worst_wk']:.3f}, tyre "
+        f"{b['worst_tyre']:.3f}, travel {b['peak_travel']:.3f} m, radius {b['max_radius']:.8f} "
+        f"({time.time() - t0:.0f} s)",
+        flush=True,
+    )
+
+
+def warm_delay(c: dict, s: dict, sc: dict, tuned: dict, put) -> None:
+    """The delay loop tuned from the tuned no-delay design (the best stable one under today's rough
+    roads): the delay-aware LQG starts far from it, and from there L-BFGS stalled (0.923 on the design
+    roads against the no-delay design's 0.907). ``warm_delay_steps`` iterations with the stability
+    margin ``warm_delay_margin`` [1/s] (the shipped designs keep radius 0.99993 or lower: abscissa
+    below -0.07 1/s; without a margin the warm start ran to 0.999999)."""
+    src = [
+        (k, r)
+        for k, r in tuned.items()
+        if r.get("delay") is False
+        and "best_spec" in r
+        and r["best_spec"]["max_radius"] < 1.0
+        and r.get("rough_roads") == s["rough_roads"]
+    ]
+    if not src:
+        print("warm start of the delay loop: no tuned no-delay design yet (skipped)", flush=True)
+        return
+    src_key, src_rec = min(src, key=lambda kr: kr[1]["best_spec"]["loss"])
+    margin = float(s["warm_delay_margin"])
+    key = f"True|warm|{src_key}|margin {margin:g}"
+    rec = tuned.get(key)
+    if rec is None:
+        _, fo0 = design_from_json(src_rec["design"])
+        n = fo0.n_real + 2 * fo0.n_pair
+        rec = {"delay": True, "order": n, "hand": False, "warm_from": src_key, "margin": margin, "history": []}
+        rec["rough_roads"] = s["rough_roads"]
+        rec["start"] = src_rec["design"]
+    if "error" in rec or len(rec["history"]) > int(s["warm_delay_steps"]) or rec.get("converged"):
+        return
+    run_lbfgs(c, s, sc, rec, True, int(s["warm_delay_steps"]), "warm start", lambda: put(key, rec), margin=margin)
 
 
 def main(argv=None) -> int:
