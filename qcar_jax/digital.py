@@ -819,18 +819,16 @@ def stable_rates(
     """:func:`sampled_abscissa` [1/s] at each sample rate in ``rates_hz`` (other settings from ``digital``)."""
     rates = np.asarray(rates_hz, dtype=float)
     check_range("rates_hz", rates, low=0.0, unit="Hz")
-    act = jnp.asarray(digital.actuator_hz if digital.has_lag else 1.0, dtype=jnp.float64)
-    out = _abscissa_over_rates(
-        car,
-        nominal,
-        _controller(poles, scheme, m),
-        jnp.asarray(1.0 / rates),
-        act,
-        method=digital.method,
-        delay=digital.delay,
-        lag=digital.has_lag,
-    )
+    act, static = _linear_settings(digital)
+    out = _abscissa_over_rates(car, nominal, _controller(poles, scheme, m), jnp.asarray(1.0 / rates), act, **static)
     return np.asarray(out)
+
+
+def _linear_settings(digital: Digital) -> tuple[jax.Array, dict]:
+    """What of ``digital`` enters the linearised sampled loop besides Ts: the actuator rate (an
+    argument; 1 where there is no actuator) and the static method, delay and lag."""
+    act = jnp.asarray(digital.actuator_hz if digital.has_lag else 1.0, dtype=jnp.float64)
+    return act, dict(method=digital.method, delay=digital.delay, lag=digital.has_lag)
 
 
 @partial(jax.jit, static_argnames=("method", "delay", "lag"))
@@ -862,18 +860,9 @@ def sampled_abscissa_over_mass(
     if grid.ndim != 1 or grid.size == 0:
         raise ValueError(f"ms: allowed a non-empty 1-D grid of sprung masses [kg], got shape {grid.shape}")
     check_range("ms", grid, low=0.0, unit="kg")
-    act = jnp.asarray(digital.actuator_hz if digital.has_lag else 1.0, dtype=jnp.float64)
-    out = _abscissa_over_mass(
-        plant,
-        nominal,
-        _controller(poles, scheme, m),
-        jnp.asarray(grid),
-        jnp.asarray(digital.Ts, dtype=jnp.float64),
-        act,
-        method=digital.method,
-        delay=digital.delay,
-        lag=digital.has_lag,
-    )
+    act, static = _linear_settings(digital)
+    Ts = jnp.asarray(digital.Ts, dtype=jnp.float64)
+    out = _abscissa_over_mass(plant, nominal, _controller(poles, scheme, m), jnp.asarray(grid), Ts, act, **static)
     return np.asarray(out)
 
 
