@@ -833,13 +833,10 @@ def _linear_settings(digital: Digital) -> tuple[jax.Array, dict]:
 
 @partial(jax.jit, static_argnames=("method", "delay", "lag"))
 def _abscissa_over_mass(plant, nominal, ctrl, ms, Ts, act, *, method, delay, lag):
+    from .stability import _with_ms
+
     dig = _unchecked_digital(Ts, method, delay, act if lag else None)
-    leaves, tree = jax.tree.flatten(plant)  # ms is the plant's first field
-
-    def one(x):
-        return sampled_abscissa(jax.tree.unflatten(tree, [x] + leaves[1:]), nominal, ctrl, None, dig)
-
-    return jax.vmap(one)(ms)
+    return jax.vmap(lambda x: sampled_abscissa(_with_ms(plant, x), nominal, ctrl, None, dig))(ms)
 
 
 def sampled_abscissa_over_mass(

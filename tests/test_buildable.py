@@ -29,12 +29,10 @@ def test_the_file_has_a_design_per_sensor_set():
 def test_loads_and_runs_as_built_from_150_to_400_kg(name):
     ctrl, dig = load_design_file(FILE, name)
     assert dig.Ts == 1e-3 and dig.has_lag and dig.umax == 3000.0 and dig.key is not None
-    plain = dig.replace(key=None, noise_rms_zs=0.0, noise_rms_zu=0.0, noise_rms_acc=0.0, noise_rms_travel=0.0)
     # target (a): the sampled loop's spectral radius < 1 on a grid of <= 2.5 kg over 150-400 kg
     ms0 = float(CAR.ms)
     lo, hi = stable_mass_range(CAR, CAR, ctrl, None, factors=(150.0 / ms0, 400.0 / ms0), n=161, digital=dig)
     assert (lo, hi) == pytest.approx((150.0, 400.0), rel=1e-12)
-    assert float(sampled_spectral_radius(CAR.replace(ms=150.0), CAR, ctrl, None, plain)) < 1.0
     smooth = roads.iso8608(jax.random.PRNGKey(5), road_class="C", speed=20.0, duration=2.0)
     rough = roads.iso8608(jax.random.PRNGKey(5), road_class="D", speed=30.0, duration=2.0)
     for ms in (150.0, 400.0):
