@@ -20,21 +20,37 @@ import sys
 # chapter's loop 7e-6 where the test asks 1e-8, the smooth stability measure against SciPy, a
 # FixedOrder tuning gradient against finite differences; 4 failures).
 FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+# QCAR_JAX_TEST_FAST_CODEGEN=1 (.ci/run's first pass) also turns off LLVM's optimisation
+# (--xla_backend_optimization_level=0; XLA's default is 3, and levels 1-3 give bit-identical
+# results here). Measured 2026-12-18 on tests/test_rollout_costs.py: 137 -> 83 s of CPU. It changes
+# rounding (no fused multiply-adds: a 3-s rollout of the chapter's loop moves by 8e-16 relative),
+# which the chapter's ill-conditioned loop (gains to 2e22) amplifies past three tests' tolerances
+# (DEFAULT_CODEGEN below); those run in .ci/run's second pass, with LLVM's optimisation on.
+NO_LLVM_OPT_FLAG = "--xla_backend_optimization_level=0"
+FAST_CODEGEN = os.environ.get("QCAR_JAX_TEST_FAST_CODEGEN") == "1"
+
+
+def _flag_works(flags: str) -> bool:
+    """Whether this jaxlib starts with ``flags`` (one that does not know a flag aborts)."""
+    probe = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"
+    try:
+        env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+        return subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, timeout=300).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
 
 
 def _use_fast_compile_flag() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
-    if os.environ.get("QCAR_JAX_TEST_XLA_DEFAULTS") == "1" or "xla_cpu_use_fusion_emitters" in flags:
+    if os.environ.get("QCAR_JAX_TEST_XLA_DEFAULTS") == "1":
         return
-    with_flag = (flags + " " + FAST_COMPILE_FLAG).strip()
-    probe = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"
-    try:
-        env = dict(os.environ, XLA_FLAGS=with_flag, JAX_PLATFORMS="cpu")
-        ok = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, timeout=300).returncode == 0
-    except (OSError, subprocess.SubprocessError):
-        ok = False
-    if ok:
-        os.environ["XLA_FLAGS"] = with_flag
+    wanted = [FAST_COMPILE_FLAG] + ([NO_LLVM_OPT_FLAG] if FAST_CODEGEN else [])
+    missing = [f for f in wanted if f.split("=")[0] not in flags]
+    if not missing:  # (set already: a worker or subprocess inheriting the first process's flags)
+        return
+    with_flags = " ".join([flags, *missing]).strip()
+    if _flag_works(with_flags):
+        os.environ["XLA_FLAGS"] = with_flags
 
 
 _use_fast_compile_flag()
@@ -104,3 +120,124 @@ def pytest_runtest_teardown(item, nextitem):
     if nextitem is None or getattr(nextitem, "module", None) is not module or n_maps() > CLEAR_AT:
         release_compiled_programs()
     return result
+
+
+# ---------------------------------------------------------------------------------------- tiers
+# CI (.ci/run) runs every test function, but of the costliest parametrised ones only the variants
+# named here; their other variants carry the `full` marker and run by hand
+# (`python -m pytest -m full tests`, or everything: `python -m pytest -m "" tests`). A name here
+# that no longer matches a collected variant is an error, so a renamed case never drops out of CI
+# unnoticed. Chosen so that every controller family, scheme, Extended option and discretisation
+# still meets an independent check in CI (docs/testing.md, "Tiers").
+CI_VARIANTS = {
+    "test_extended_reference.py::test_extended_matches_reference": [
+        "a_model_paper",
+        "a_lumped_m3_sine",
+        "b_lowpass_model_sine",
+        "c_reference_lumped_sine",
+        "d_heavy_reference_model_paper",
+    ],
+    "test_extended_reference.py::test_reference_chapter_case_matches_reference_py": ["model-poles0"],
+    "test_docs.py::test_python_examples_run": [
+        "README.md",
+        "docs/getting-started.md",
+        "docs/model.md",
+        "docs/roads.md",
+        "docs/costs.md",
+        "docs/beyond.md",
+    ],
+    # gradients against finite differences for these families; the cost-only path against the
+    # Trajectory path for the others (and the generic assembly for all of them, every variant)
+    "test_controllers.py::test_gradient_matches_finite_differences": [
+        "model",
+        "extended_lowpass",
+        "lqg",
+        "fixed_order",
+    ],
+    "test_rollout_costs.py::test_every_family_equals_the_trajectory_path": [
+        "lumped",
+        "passive",
+        "extended_model",
+        "skyhook",
+        "skyhook_semi",
+        "skyhook_estimated",
+        "lqr",
+    ],
+    "test_controllers.py::test_digital_converges_to_the_continuous_loop_at_first_order": ["fixed_order"],
+    "test_digital.py::test_spectral_radius_matches_independent_monodromy": ["True-zoh", "False-tustin"],
+    "test_reference.py::test_own_case_random_road_mismatched_plant_matches_reference": ["model"],
+    "test_reference.py::test_default_smooth_road_matches_reference": ["model"],
+    "test_tune_structures.py::test_tuning_gradient_matches_finite_differences": ["lqr"],
+    "test_grad.py::test_gradient_matches_richardson_central_differences": ["model"],
+    "test_interop.py::test_poles_are_closed_loop_eigenvalues": [
+        "params0-lqr",
+        "params2-skyhook",
+        "params3-model",
+        "params6-lumped",
+    ],
+    "test_interop.py::test_digital_is_the_sampled_loop": ["params1-lumped-digital1", "params2-lqr-digital2"],
+    "test_rollout_costs.py::test_unrolled_scan_gives_the_same_rollout_and_costs": ["digital"],
+    "test_rollout_costs.py::test_checkpoint_is_a_static_argument_that_changes_the_program": ["rollout_costs"],
+    "test_rollout_costs.py::test_digital_loop_equals_the_trajectory_path": ["tustin-delay-noise"],
+    "test_rollout_costs.py::test_chapter_schemes_by_name_with_substeps_and_t_start": ["lumped"],
+    "test_simulate.py::test_convergence_order_is_four": ["model"],
+    "test_state_space.py::test_the_sampled_lqg_is_stable_at_1khz_where_the_continuous_design_is_not": ["True"],
+    "test_bench_solvers.py::test_matched_tolerance_really_reaches_the_target": [
+        "scipy Radau",
+        "scipy LSODA",
+        "python-control Radau (exact road)",
+    ],
+    "test_stability_smooth.py::test_loop_measure_matches_scipy_and_bounds_the_abscissa": ["model-1e-06"],
+}
+
+# Tests (all variants: None) whose tolerance the rounding of unoptimised code exceeds (measured under
+# QCAR_JAX_TEST_FAST_CODEGEN=1: Extended.from_poles against the chapter's loop 7e-6 where 1e-8 is
+# asked; the smooth stability measure at eps 1e-6 against SciPy): deselected, and named, in a
+# fast-codegen run; .ci/run runs them in its second pass.
+DEFAULT_CODEGEN = {
+    "test_extended.py::test_from_poles_reproduces_the_chapter": None,
+    "test_stability_smooth.py::test_loop_measure_matches_scipy_and_bounds_the_abscissa": ["model-1e-06"],
+}
+
+
+def _key(item) -> str:
+    return f"{item.path.name}::{getattr(item, 'originalname', item.name)}"
+
+
+def _variant(item) -> str | None:
+    cs = getattr(item, "callspec", None)
+    return cs.id if cs is not None else None
+
+
+def pytest_collection_modifyitems(config, items):
+    seen: dict[str, set] = {}
+    for item in items:
+        k, v = _key(item), _variant(item)
+        if k in CI_VARIANTS or k in DEFAULT_CODEGEN:
+            seen.setdefault(k, set()).add(v)
+        if k in CI_VARIANTS:
+            if v not in CI_VARIANTS[k]:
+                item.add_marker(pytest.mark.full)
+        if k in DEFAULT_CODEGEN and (DEFAULT_CODEGEN[k] is None or v in DEFAULT_CODEGEN[k]):
+            item.add_marker(pytest.mark.default_codegen)
+    for k, keep in CI_VARIANTS.items():
+        if not keep:
+            raise pytest.UsageError(f"tests/conftest.py: CI_VARIANTS[{k!r}] names no variant (CI would skip it)")
+    # (a run of chosen node ids collects only those variants: nothing to compare with there)
+    by_node_id = any("::" in str(a) for a in getattr(config, "args", ()))
+    for table in () if by_node_id else (CI_VARIANTS, DEFAULT_CODEGEN):
+        for k, keep in table.items():
+            stale = set(keep or ()) - seen.get(k, set()) if k in seen else set()
+            if stale:
+                raise pytest.UsageError(f"tests/conftest.py: {k} has no variant {sorted(stale)[0]!r}")
+    if FAST_CODEGEN:
+        out = [i for i in items if i.get_closest_marker("default_codegen")]
+        if out:
+            items[:] = [i for i in items if not i.get_closest_marker("default_codegen")]
+            config.hook.pytest_deselected(items=out)
+            rep = config.pluginmanager.get_plugin("terminalreporter")
+            if rep is not None:
+                rep.write_line(
+                    f"QCAR_JAX_TEST_FAST_CODEGEN=1: {len(out)} default_codegen tests deselected "
+                    "(run them without it: .ci/run's second pass)"
+                )
