@@ -1,7 +1,7 @@
 """A design you could build: every family under one digital spec -> docs/buildable_design.md.
 
     python experiments/buildable_design.py [--config configs/buildable.toml] [--out runs/buildable]
-        [--mc-n N] [--only select,stability,stress,heldout,montecarlo,report]
+        [--mc-n N] [--only select,stability,stress,heldout,spread,montecarlo,report]
 
 The spec (configs/buildable.toml): a controller sampled at 1 kHz (ZOH or Tustin), a first-order
 20 Hz actuator, 3 kN saturation, a 10 um ADC step, noisy sensors (S1: zs, zu with 0.1 mm RMS; S2:
@@ -14,7 +14,8 @@ mass anywhere in 150-400 kg. For each design:
     held bounded only by the saturation is a limit cycle, not a working design);
 (b) held-out roads (fresh ISO 8608 B, C, D at 10, 20, 30 m/s, smooth joins) at 180, 216.75, 260
     and 320 kg: Wk comfort and RMS tyre load as ratios to the passive car on the same road and
-    mass, and the peak travel;
+    mass, and the peak travel; and ([spread]) the tuned designs on many fresh realisations of a
+    road class: how far the worst of the held-out roads lies from a design's mean;
 (c) a Monte Carlo of the body mass, ms ~ U(150, 400) on ISO C at 20 m/s (each sample its own
     road and noise): how many diverged, p50 / p95 of the comfort and tyre ratios.
 
@@ -56,7 +57,7 @@ NOMINAL = q.QuarterCar.paper()
 SENSOR_NOISE = {"zs": "noise_rms_zs", "zu": "noise_rms_zu", "travel": "noise_rms_travel", "acc": "noise_rms_acc"}
 SELECT_META = ("passive", "design_masses", "design_road")
 SAT_LIMIT = 0.01  # a rollout clipped more often than this is a saturation-held limit cycle
-STEPS = ("select", "stability", "stress", "heldout", "montecarlo", "report")
+STEPS = ("select", "stability", "stress", "heldout", "spread", "montecarlo", "report")
 TUNED = ("LQG", "FixedOrder")  # the designs made for the spec (cache keys name their parameters; Monte Carlo)
 FROM_FILE = "tuned robust"  # designs read from configs/tuned_poles.json (cache keys name their poles)
 
@@ -575,6 +576,79 @@ def heldout_step(c, cache, des):
     return done
 
 
+def spread_step(c, cache, des):
+    """The Wk ratio of each tuned design over ``[spread] n`` fresh realisations of each road class (one
+    speed, one mass): how much of a held-out worst case is the road realisation rather than the design."""
+    sp = c.get("spread")
+    if not sp:
+        return {}
+    done = cache.get("spread")
+    n, key0 = int(sp["n"]), jax.random.PRNGKey(c["spec"]["seed"] + 5)
+    masses = np.full(n, float(sp["mass"]))
+    keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 6), n)
+    for i, cl in enumerate(sp["classes"]):
+        zr = _iso_batch([jax.random.fold_in(key0, n * i + j) for j in range(n)], cl, float(sp["speed"]), float(sp["T"]))
+        pkey = f"passive|{cl}"
+        if pkey not in done:
+            done[pkey] = rollout_costs(c, None, None, "zoh", False, masses, zr, keys, sp["t_start"], passive=True)
+            done[pkey] = {"wk_rms_acc": done[pkey]["wk_rms_acc"].tolist()}
+            cache.put("spread", done)
+        for name, d in tqdm(des.items(), desc=f"road realisations, ISO {cl}", disable=None):
+            if not name.startswith(TUNED):
+                continue
+            for delay in d.get("delays", (False, True)):
+                key = f"{dkey(name, d, delay)}|{cl}"
+                if key in done:
+                    continue
+                r = rollout_costs(c, d["ctrl"], d["sensors"], d["method"], delay, masses, zr, keys, sp["t_start"])
+                done[key] = {"wk_rms_acc": r["wk_rms_acc"].tolist(), "stable": r["stable"].tolist()}
+                cache.put("spread", done)
+    return done
+
+
+def _spread_section(c: dict, des: dict, spread: dict, held: dict) -> list[str]:
+    sp = c.get("spread")
+    if not sp or not spread:
+        return []
+    ev = c["evaluation"]
+    n_roads = len(ev["classes"]) * len(ev["speeds"])
+    L = [
+        "",
+        "### How much of the worst case is the road",
+        "",
+        f"Each held-out road above is one realisation. The same designs on {sp['n']} fresh realisations of each class",
+        f"({sp['speed']:g} m/s, {sp['T']:g} s, costs from {sp['t_start']:g} s, {sp['mass']:g} kg; seeds of their own):",
+        "the Wk ratio's mean, standard deviation and largest value over the realisations. The worst of",
+        f"{n_roads} draws lies about 1.49 standard deviations above the mean (the expected largest of {n_roads}",
+        "normal draws), so a target on the worst held-out road asks for a mean that much lower.",
+        "",
+        "| design | delay | "
+        + " | ".join(f"ISO {cl}: mean / sd / largest" for cl in sp["classes"])
+        + " | mean + 1.49 sd (worst class) | held-out worst (all masses) |",
+        "|---|---|" + "---|" * len(sp["classes"]) + "---|---|",
+    ]
+    for name, d in des.items():
+        if not name.startswith(TUNED):
+            continue
+        for delay in d.get("delays", (False, True)):
+            cells, worst = [], -np.inf
+            for cl in sp["classes"]:
+                rec = spread.get(f"{dkey(name, d, delay)}|{cl}")
+                if rec is None or not all(rec["stable"]):
+                    cells.append("-")
+                    continue
+                r = np.asarray(rec["wk_rms_acc"]) / np.asarray(spread[f"passive|{cl}"]["wk_rms_acc"])
+                cells.append(f"{r.mean():.3f} / {r.std(ddof=1):.4f} / {r.max():.3f}")
+                worst = max(worst, r.mean() + 1.49 * r.std(ddof=1))
+            h = held.get(dkey(name, d, delay), {})
+            p = held.get("passive", {})
+            ratios = [h[k]["wk_rms_acc"] / p[k]["wk_rms_acc"] for k in h if k in p and h[k]["stable"]]
+            hw = f"{max(ratios):.3f}" if ratios else "-"
+            w = f"{worst:.3f}" if np.isfinite(worst) else "-"
+            L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {w} | {hw} |")
+    return L
+
+
 def _pack(r: dict, labels: list[str]) -> dict:
     return {
         lab: {k: (bool(v[i]) if k == "stable" else float(v[i])) for k, v in r.items()} for i, lab in enumerate(labels)
@@ -629,7 +703,20 @@ def _mc_arrays(rec: dict, n: int) -> dict[str, np.ndarray]:
 
 
 def report(
-    c, des, bounds, select, stab, stress, held, mc, out_md: Path, out_json: Path, n_mc: int, ranges=None, fixed=None
+    c,
+    des,
+    bounds,
+    select,
+    stab,
+    stress,
+    held,
+    mc,
+    out_md: Path,
+    out_json: Path,
+    n_mc: int,
+    ranges=None,
+    fixed=None,
+    spread=None,
 ) -> None:
     ev = c["evaluation"]
     B = c["bound"]
@@ -791,6 +878,7 @@ def report(
                     "diverged": len(labs) - len(good),
                 }
             L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {div} / {pinned} |")
+    L += _spread_section(c, des, spread or {}, held)
     L += ["", "## (c) Monte Carlo of the body mass", ""]
     if mc:
         L += [
@@ -1142,11 +1230,25 @@ def main(argv=None) -> int:
     stab = stability_step(c, cache, des) if "stability" in steps else cache.get("stability")
     stress = stress_step(c, cache, des) if "stress" in steps else cache.get("stress")
     held = heldout_step(c, cache, des) if "heldout" in steps else cache.get("heldout")
+    spread = spread_step(c, cache, des) if "spread" in steps else cache.get("spread")
     n = int(args.mc_n if args.mc_n is not None else c["montecarlo"]["n"])
     mc = montecarlo_step(c, cache, des, n)[0] if "montecarlo" in steps else cache.get("montecarlo")
     if "report" in steps:
         report(
-            c, des, bounds, select, stab, stress, held, mc, Path(args.report), Path(args.designs_json), n, ranges, fixed
+            c,
+            des,
+            bounds,
+            select,
+            stab,
+            stress,
+            held,
+            mc,
+            Path(args.report),
+            Path(args.designs_json),
+            n,
+            ranges,
+            fixed,
+            spread,
         )
         print(f"wrote {args.report} and {args.designs_json}")
     return 0
