@@ -703,20 +703,7 @@ def _mc_arrays(rec: dict, n: int) -> dict[str, np.ndarray]:
 
 
 def report(
-    c,
-    des,
-    bounds,
-    select,
-    stab,
-    stress,
-    held,
-    mc,
-    out_md: Path,
-    out_json: Path,
-    n_mc: int,
-    ranges=None,
-    fixed=None,
-    spread=None,
+    c, des, bounds, select, stab, stress, held, mc, out_md, out_json, n_mc: int, ranges=None, fixed=None, spread=None
 ) -> None:
     ev = c["evaluation"]
     B = c["bound"]
@@ -1234,22 +1221,8 @@ def main(argv=None) -> int:
     n = int(args.mc_n if args.mc_n is not None else c["montecarlo"]["n"])
     mc = montecarlo_step(c, cache, des, n)[0] if "montecarlo" in steps else cache.get("montecarlo")
     if "report" in steps:
-        report(
-            c,
-            des,
-            bounds,
-            select,
-            stab,
-            stress,
-            held,
-            mc,
-            Path(args.report),
-            Path(args.designs_json),
-            n,
-            ranges,
-            fixed,
-            spread,
-        )
+        md, js = Path(args.report), Path(args.designs_json)
+        report(c, des, bounds, select, stab, stress, held, mc, md, js, n, ranges, fixed, spread)
         print(f"wrote {args.report} and {args.designs_json}")
     return 0
 
