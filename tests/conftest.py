@@ -147,9 +147,10 @@ CI_VARIANTS = {
         "docs/beyond.md",
     ],
     # gradients against finite differences for these families; the cost-only path against the
-    # Trajectory path for the others (and the generic assembly for all of them, every variant)
+    # Trajectory path for the others (and the generic assembly for all of them, every variant).
+    # The model scheme has both elsewhere: test_grad.py (Richardson central differences) and
+    # test_rollout_costs.py::test_gradient_equals_trajectory_path_and_finite_differences.
     "test_controllers.py::test_gradient_matches_finite_differences": [
-        "model",
         "extended_lowpass",
         "lqg",
         "fixed_order",
@@ -190,6 +191,19 @@ CI_VARIANTS = {
     "test_stability_smooth.py::test_loop_measure_matches_scipy_and_bounds_the_abscissa": ["model-1e-06"],
 }
 
+# Whole tests that run by hand (`full`), with the benchmarks they check: the benchmark harnesses'
+# long cases (qcar_jax.bench: the solver comparison against its tight reference, the quick
+# gradient-vs-DFO comparison, the step profile). Their argument checks and the cheap cases stay
+# in CI. A file name alone means every test of the file.
+FULL_ONLY = {
+    "test_bench_dfo.py",
+    "test_bench_solvers.py::test_tight_reference_agrees_with_independent_reference",
+    "test_bench_solvers.py::test_solver_comparison_rows_and_table",
+    "test_bench_solvers.py::test_sampled_road_input_plateaus_and_is_not_met",
+    "test_bench_harness.py::test_rebuilt_step_matches_simulate",
+    "test_bench_harness.py::test_profile_limits_compile_tiny",
+}
+
 # Tests (all variants: None) whose tolerance the rounding of unoptimised code exceeds (measured under
 # QCAR_JAX_TEST_FAST_CODEGEN=1: Extended.from_poles against the chapter's loop 7e-6 where 1e-8 is
 # asked; the smooth stability measure at eps 1e-6 against SciPy): deselected, and named, in a
@@ -215,6 +229,9 @@ def pytest_collection_modifyitems(config, items):
         k, v = _key(item), _variant(item)
         if k in CI_VARIANTS or k in DEFAULT_CODEGEN:
             seen.setdefault(k, set()).add(v)
+        if k in FULL_ONLY or item.path.name in FULL_ONLY:
+            seen.setdefault(k if k in FULL_ONLY else item.path.name, set()).add(v)
+            item.add_marker(pytest.mark.full)
         if k in CI_VARIANTS:
             if v not in CI_VARIANTS[k]:
                 item.add_marker(pytest.mark.full)
@@ -225,6 +242,12 @@ def pytest_collection_modifyitems(config, items):
             raise pytest.UsageError(f"tests/conftest.py: CI_VARIANTS[{k!r}] names no variant (CI would skip it)")
     # (a run of chosen node ids collects only those variants: nothing to compare with there)
     by_node_id = any("::" in str(a) for a in getattr(config, "args", ()))
+    files = {_key(i).split("::")[0] for i in items}
+    stale_whole = [] if by_node_id else [k for k in FULL_ONLY if k.split("::")[0] in files and k not in seen]
+    if stale_whole:
+        raise pytest.UsageError(
+            f"tests/conftest.py: FULL_ONLY names {sorted(stale_whole)[0]!r}, which is not collected"
+        )
     for table in () if by_node_id else (CI_VARIANTS, DEFAULT_CODEGEN):
         for k, keep in table.items():
             stale = set(keep or ()) - seen.get(k, set()) if k in seen else set()

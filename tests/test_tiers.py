@@ -35,8 +35,9 @@ class _Config:
         self.pluginmanager = SimpleNamespace(get_plugin=lambda name: rep)
 
 
-def _run(monkeypatch, items, ci=None, default=None, fast=False, args=("tests",)):
+def _run(monkeypatch, items, ci=None, default=None, fast=False, args=("tests",), whole=None):
     monkeypatch.setattr(conftest, "CI_VARIANTS", ci or {})
+    monkeypatch.setattr(conftest, "FULL_ONLY", whole or set())
     monkeypatch.setattr(conftest, "DEFAULT_CODEGEN", default or {})
     monkeypatch.setattr(conftest, "FAST_CODEGEN", fast)
     cfg = _Config(args)
@@ -84,3 +85,16 @@ def test_fast_codegen_deselects_and_reports_the_default_codegen_tests(monkeypatc
     items = make()  # without fast codegen they run, marked
     cfg = _run(monkeypatch, items, default=default, fast=False)
     assert [sorted(i.marks) for i in items] == [[], ["default_codegen"], ["default_codegen"]] and not cfg.deselected
+
+
+def test_full_only_marks_whole_tests_and_files_and_refuses_a_stale_name(monkeypatch):
+    items = [_Item("test_a.py", "test_f", v) for v in ("x", "y")] + [
+        _Item("test_a.py", "test_g", None),
+        _Item("test_b.py", "test_h", None),
+        _Item("test_b.py", "test_i", None),
+    ]
+    _run(monkeypatch, items, whole={"test_a.py::test_f", "test_b.py"})
+    assert [sorted(i.marks) for i in items] == [["full"], ["full"], [], ["full"], ["full"]]
+    with pytest.raises(pytest.UsageError, match="FULL_ONLY names 'test_a.py::test_gone'"):
+        _run(monkeypatch, [_Item("test_a.py", "test_g", None)], whole={"test_a.py::test_gone"})
+    _run(monkeypatch, [_Item("test_a.py", "test_g", None)], whole={"test_c.py::test_f"})  # file not collected
