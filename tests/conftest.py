@@ -159,6 +159,7 @@ CI_VARIANTS = {
         "lumped",
         "passive",
         "extended_model",
+        "extended_lumped",
         "skyhook",
         "skyhook_semi",
         "skyhook_estimated",
