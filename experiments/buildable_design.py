@@ -583,6 +583,8 @@ def spread_step(c, cache, des):
     if not sp:
         return {}
     done = cache.get("spread")
+    if done.get("settings") != sp:  # (another [spread] table: its figures are computed afresh)
+        done = {"settings": sp}
     n, key0 = int(sp["n"]), jax.random.PRNGKey(c["spec"]["seed"] + 5)
     masses = np.full(n, float(sp["mass"]))
     keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 6), n)
@@ -590,8 +592,8 @@ def spread_step(c, cache, des):
         zr = _iso_batch([jax.random.fold_in(key0, n * i + j) for j in range(n)], cl, float(sp["speed"]), float(sp["T"]))
         pkey = f"passive|{cl}"
         if pkey not in done:
-            done[pkey] = rollout_costs(c, None, None, "zoh", False, masses, zr, keys, sp["t_start"], passive=True)
-            done[pkey] = {"wk_rms_acc": done[pkey]["wk_rms_acc"].tolist()}
+            pas = rollout_costs(c, None, None, "zoh", False, masses, zr, keys, sp["t_start"], passive=True)
+            done[pkey] = {"wk_rms_acc": pas["wk_rms_acc"].tolist()}
             cache.put("spread", done)
         for name, d in tqdm(des.items(), desc=f"road realisations, ISO {cl}", disable=None):
             if not name.startswith(TUNED):
@@ -606,7 +608,8 @@ def spread_step(c, cache, des):
     return done
 
 
-def _spread_section(c: dict, des: dict, spread: dict, held: dict) -> list[str]:
+def _spread_section(c: dict, des: dict, spread: dict, summary: dict) -> list[str]:
+    """The [spread] table; ``summary``: the held-out table's worst figures per design and mass."""
     sp = c.get("spread")
     if not sp or not spread:
         return []
@@ -640,10 +643,8 @@ def _spread_section(c: dict, des: dict, spread: dict, held: dict) -> list[str]:
                 r = np.asarray(rec["wk_rms_acc"]) / np.asarray(spread[f"passive|{cl}"]["wk_rms_acc"])
                 cells.append(f"{r.mean():.3f} / {r.std(ddof=1):.4f} / {r.max():.3f}")
                 worst = max(worst, r.mean() + 1.49 * r.std(ddof=1))
-            h = held.get(dkey(name, d, delay), {})
-            p = held.get("passive", {})
-            ratios = [h[k]["wk_rms_acc"] / p[k]["wk_rms_acc"] for k in h if k in p and h[k]["stable"]]
-            hw = f"{max(ratios):.3f}" if ratios else "-"
+            per_mass = summary.get(f"{name}|{delay}", {})
+            hw = f"{max(v['wk'] for v in per_mass.values()):.3f}" if per_mass else "-"
             w = f"{worst:.3f}" if np.isfinite(worst) else "-"
             L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {w} | {hw} |")
     return L
@@ -865,7 +866,7 @@ def report(
                     "diverged": len(labs) - len(good),
                 }
             L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {div} / {pinned} |")
-    L += _spread_section(c, des, spread or {}, held)
+    L += _spread_section(c, des, spread or {}, summary)
     L += ["", "## (c) Monte Carlo of the body mass", ""]
     if mc:
         L += [
