@@ -78,7 +78,14 @@ def kill_and_resume(cmd, out, plan, progress) -> list[bool]:
     for i, (events, delay) in enumerate(plan):
         counter = progress(out)
         p = K.start(K.paused(cmd(i > 0)), log=out.parent / f"{out.name}.kill{i}.log")
-        landed.append(K.kill_when([p], lambda c=counter, e=events: c() >= e, delay))
+        if events == 0:
+            # a start-up kill: ``delay`` s after the start, or at the first progress file if the
+            # start-up is over sooner (a resumed run near the end can otherwise finish before it)
+            t0 = K.time.monotonic()
+            ready = lambda c=counter, t0=t0, d=delay: K.time.monotonic() - t0 >= d or c() >= 1  # noqa: E731
+            landed.append(K.kill_when([p], ready, 0.0))
+        else:
+            landed.append(K.kill_when([p], lambda c=counter, e=events: c() >= e, delay))
         if not landed[-1]:
             break
     r = K.run(cmd(True))
