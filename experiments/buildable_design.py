@@ -45,7 +45,7 @@ import qcar_jax as q
 from qcar_jax import costs, roads
 from qcar_jax import h2bound as hb
 from qcar_jax.controllers import ChapterExtended, DiscreteStateSpace, EstimatedSkyhook, StateSpace, from_scheme
-from qcar_jax.digital import Digital, rollout_digital, sampled_spectral_radius
+from qcar_jax.digital import Digital, rollout_digital, sampled_abscissa_over_mass
 from qcar_jax.evaluate import _road
 from qcar_jax.extended import Extended
 from qcar_jax.io import provenance, write_json, write_text
@@ -135,11 +135,6 @@ class Cache:
 # ---------------------------------------------------------------------------------------- designs
 
 
-@jax.jit
-def _radii(ctrl, digital, masses):
-    return jax.vmap(lambda ms: sampled_spectral_radius(NOMINAL.replace(ms=ms), NOMINAL, ctrl, None, digital))(masses)
-
-
 def dkey(name: str, d: dict, delay: bool) -> str:
     """A cache key of a design and delay setting (an LQG design's key names its weights, so a
     different choice is computed afresh)."""
@@ -155,7 +150,7 @@ def radii(c: dict, ctrl, method: str, delay: bool) -> np.ndarray:
     dig = digital_for(c, None, method, delay)
     if isinstance(ctrl, StateSpace | DiscreteStateSpace):
         ctrl = ctrl.replace(label="")  # one compiled program per structure
-    return np.asarray(_radii(ctrl, dig, jnp.asarray(mass_grid(c))))
+    return np.exp(sampled_abscissa_over_mass(NOMINAL, NOMINAL, ctrl, None, dig, mass_grid(c)) * dig.Ts)
 
 
 def bounds_step(c: dict, cache: Cache) -> dict:
