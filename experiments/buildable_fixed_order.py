@@ -81,6 +81,8 @@ DEFAULTS = dict(
     stability_margin=1e-3,  # [1/s] the penalty starts where the sampled abscissa passes -margin
     warm_delay_steps=0,  # > 0: also tune the delay loop from the tuned no-delay design (a warm start)
     warm_delay_margin=1e-3,  # [1/s] its stability margin
+    warm_delay_tyre_max=None,  # its tyre limit on the design road (None: tyre_max); or {set: limit}
+    warm_delay_travel_max=None,  # [m] its travel limit on the design roads (None: travel_max); or {set: limit}
 )
 
 
@@ -105,6 +107,13 @@ def settings(c: dict, sname: str = "S1") -> dict:
     if s["method"] not in ("zoh", "tustin"):
         raise SystemExit(f"fixed_order.method = {s['method']!r}; allowed zoh or tustin")
     s["sensors"] = sname
+    for k in ("warm_delay_tyre_max", "warm_delay_travel_max"):
+        if isinstance(s[k], dict):  # per sensor set (a set not named: the other runs' limit)
+            if set(s[k]) - set(c["sensors"]):
+                raise SystemExit(
+                    f"fixed_order.{k}: {sorted(set(s[k]) - set(c['sensors']))[0]!r}; allowed: {', '.join(c['sensors'])}"
+                )
+            s[k] = s[k].get(sname)
     s["start"] = starts.get(sname)
     if s["start"] is not None:
         try:
@@ -346,7 +355,7 @@ def tune_step(c: dict, s: dict, cache: bd.Cache, sc: dict, steps: int) -> dict:
                     continue
                 n = fo0.n_real + 2 * fo0.n_pair
                 rec = {"delay": delay, "order": n, "hand": hand is not None, "history": []}
-                rec["rough_roads"] = s["rough_roads"]
+                rec |= {"rough_roads": s["rough_roads"], "tyre_max": s["tyre_max"], "travel_max": s["travel_max"]}
                 rec["start"] = design_to_json("fixed_order", fo0)
             if "error" in rec or len(rec["history"]) > steps or rec.get("converged"):
                 continue
@@ -425,12 +434,20 @@ def run_lbfgs(c: dict, s: dict, sc: dict, rec: dict, delay: bool, steps: int, la
     )
 
 
+def warm_limits(s: dict) -> tuple[float, float]:
+    """The warm start's tyre and travel limits (``warm_delay_tyre_max`` / ``warm_delay_travel_max``,
+    by default the other runs' ``tyre_max`` / ``travel_max``)."""
+    t, x = s.get("warm_delay_tyre_max"), s.get("warm_delay_travel_max")
+    return float(s["tyre_max"] if t is None else t), float(s["travel_max"] if x is None else x)
+
+
 def warm_delay(c: dict, s: dict, sc: dict, tuned: dict, put) -> None:
     """The delay loop tuned from the tuned no-delay design (the best stable one under today's rough
     roads): the delay-aware LQG starts far from it, and from there L-BFGS stalled (0.923 on the design
     roads against the no-delay design's 0.907). ``warm_delay_steps`` iterations with the stability
     margin ``warm_delay_margin`` [1/s] (the shipped designs keep radius 0.99993 or lower: abscissa
-    below -0.07 1/s; without a margin the warm start ran to 0.999999)."""
+    below -0.07 1/s; without a margin the warm start ran to 0.999999), and its own tyre and travel
+    limits (``warm_limits``; a record stores them, and a changed limit is tuned afresh)."""
     src = [
         (k, r)
         for k, r in tuned.items()
@@ -444,17 +461,21 @@ def warm_delay(c: dict, s: dict, sc: dict, tuned: dict, put) -> None:
         return
     src_key, src_rec = min(src, key=lambda kr: kr[1]["best_spec"]["loss"])
     margin = float(s["warm_delay_margin"])
+    tyre_max, travel_max = warm_limits(s)
     key = f"True|warm|{src_key}|margin {margin:g}"
+    if (tyre_max, travel_max) != (float(s["tyre_max"]), float(s["travel_max"])):
+        key += f"|tyre {tyre_max:g}|travel {travel_max:g}"  # (the earlier records' keys stay)
     rec = tuned.get(key)
     if rec is None:
         _, fo0 = design_from_json(src_rec["design"])
         n = fo0.n_real + 2 * fo0.n_pair
         rec = {"delay": True, "order": n, "hand": False, "warm_from": src_key, "margin": margin, "history": []}
-        rec["rough_roads"] = s["rough_roads"]
+        rec |= {"rough_roads": s["rough_roads"], "tyre_max": tyre_max, "travel_max": travel_max}
         rec["start"] = src_rec["design"]
     if "error" in rec or len(rec["history"]) > int(s["warm_delay_steps"]) or rec.get("converged"):
         return
-    run_lbfgs(c, s, sc, rec, True, int(s["warm_delay_steps"]), "warm start", lambda: put(key, rec), margin=margin)
+    s_warm = s | {"tyre_max": tyre_max, "travel_max": travel_max}
+    run_lbfgs(c, s_warm, sc, rec, True, int(s["warm_delay_steps"]), "warm start", lambda: put(key, rec), margin=margin)
 
 
 def main(argv=None) -> int:
