@@ -125,7 +125,7 @@ def _chunk_size(n: int) -> int:
     return best
 
 
-def _scan(f, carry, xs, n: int, checkpoint: bool = True, unroll: int = 1):
+def _scan(f, carry, xs, n: int, checkpoint: bool = True, unroll: int = 1, xs_fn=None):
     """``lax.scan(f, carry, xs, length=n)`` as a scan over chunks of ~sqrt(n) steps (final carry, outputs).
 
     With ``checkpoint`` each chunk is ``jax.checkpoint``-ed: reverse mode stores the
@@ -134,8 +134,29 @@ def _scan(f, carry, xs, n: int, checkpoint: bool = True, unroll: int = 1):
     at the cost of one extra forward pass. Forward-only use is unaffected.
     ``checkpoint`` is static (a Python bool): it changes the traced program. ``unroll``:
     ``lax.scan``'s unrolling of the (inner) loop over steps.
+
+    ``xs_fn`` (with ``xs`` None): step i's input is ``xs_fn(i)``, formed for a whole chunk at
+    once (``vmap`` over its steps, one vectorised evaluation instead of one per step inside the
+    sequential loop) and held for that chunk only; for n prime, step by step.
     """
     c = _chunk_size(n)
+    if xs_fn is not None:
+        if xs is not None:
+            raise ValueError("_scan: give xs or xs_fn, not both")
+        if c == n:  # (n = 1)
+            xs = jax.vmap(xs_fn)(jnp.arange(n, dtype=jnp.int32))
+        elif c == 1:  # n prime: no chunks
+            return jax.lax.scan(lambda a, i: f(a, xs_fn(i)), carry, jnp.arange(n, dtype=jnp.int32), unroll=unroll)
+        else:
+
+            def chunk_fn(carry, i):
+                xs_chunk = jax.vmap(xs_fn)(i * c + jnp.arange(c, dtype=jnp.int32))
+                return jax.lax.scan(f, carry, xs_chunk, length=c, unroll=unroll)
+
+            if checkpoint:
+                chunk_fn = jax.checkpoint(chunk_fn)
+            carry, outs = jax.lax.scan(chunk_fn, carry, jnp.arange(n // c, dtype=jnp.int32))
+            return carry, jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), outs)
     if not checkpoint or c == 1 or c == n:
         return jax.lax.scan(f, carry, xs, length=n, unroll=unroll)
 
@@ -185,6 +206,7 @@ def drive(
     reducer: Reducer | None = None,
     checkpoint: bool = True,
     unroll: int = 1,
+    xs_fn=None,
 ):
     """Run a rollout's scan over its ``n_save`` save intervals, the ONE loop of every rollout.
 
@@ -192,10 +214,11 @@ def drive(
     outputs ``out`` at its end; ``first`` are the outputs at t = 0. Without ``reducer`` the
     outputs are stacked (shape (n_save + 1, ...), ``first`` prepended: a Trajectory's
     signals); with one they are folded into its state in the carry and nothing is stored
-    per sample (:func:`qcar_jax.costs.rollout_costs`).
+    per sample (:func:`qcar_jax.costs.rollout_costs`). ``xs_fn``: interval j's input formed
+    from j, a chunk at a time (see :func:`_scan`), instead of ``xs``.
     """
     if reducer is None:
-        _, outs = _scan(save_step, carry0, xs, n_save, checkpoint, unroll)
+        _, outs = _scan(save_step, carry0, xs, n_save, checkpoint, unroll, xs_fn)
         return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
 
     def body(c, x):
@@ -203,7 +226,7 @@ def drive(
         carry, out = save_step(carry, x)
         return (carry, reducer.update(car, r, out)), None
 
-    (_, r), _ = _scan(body, (carry0, reducer.init(car, first)), xs, n_save, checkpoint, unroll)
+    (_, r), _ = _scan(body, (carry0, reducer.init(car, first)), xs, n_save, checkpoint, unroll, xs_fn)
     return reducer.finish(car, r)
 
 
@@ -263,8 +286,12 @@ def rollout(
 
     n_pred = 4 if semi else 2  # predictor rows: d, d' (and zs', zu')
 
-    def step(state, k):
-        return plant_substep(sm, d, nl, n_pred, state, nodes(k)[0]), None
+    def step(state, zr4):
+        return plant_substep(sm, d, nl, n_pred, state, zr4), None
+
+    def road_x(j):  # save interval j's road: its substeps' nodes and save point j + 1 (a chunk at a time)
+        ks = j * n_sub + jnp.arange(n_sub, dtype=jnp.int32)
+        return jax.vmap(lambda k: nodes(k)[0])(ks), zr_save(j + 1)
 
     # Outputs are formed inside the scan, one sample at a time: JAX's scan DCE
     # then drops every signal the caller does not use (a cost needs a few),
@@ -278,16 +305,18 @@ def rollout(
     X0 = jnp.zeros(N)
     carry0 = (PlantState(X0, jnp.zeros(len(ROAD_NODES)), jnp.array(True)), jnp.array(0, dtype=jnp.int32))
 
-    def save_step(carry, _):
+    def save_step(carry, x):
         state, j = carry  # j: save intervals done
+        node_rows, zr3 = x
         if n_sub == 1:
-            state, _ = step(state, j)
+            state, _ = step(state, node_rows[0])
         else:
-            state, _ = jax.lax.scan(step, state, j * n_sub + jnp.arange(n_sub, dtype=jnp.int32))
-        return (state, j + 1), outputs(state.X, zr_save(j + 1), state.ok)
+            state, _ = jax.lax.scan(step, state, node_rows)
+        return (state, j + 1), outputs(state.X, zr3, state.ok)
 
     first = outputs(X0, zr_save(0), jnp.array(True))
-    outs = drive(save_step, carry0, None, n_save, first, car=car, reducer=reducer, checkpoint=checkpoint, unroll=unroll)
+    kw = dict(car=car, reducer=reducer, checkpoint=checkpoint, unroll=unroll, xs_fn=road_x)
+    outs = drive(save_step, carry0, None, n_save, first, **kw)
     if reducer is not None:
         return outs
     t = jnp.arange(n_save + 1) * (n_sub * h)
