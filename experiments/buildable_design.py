@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import sys
 import time
 import tomllib
@@ -350,6 +351,15 @@ def _rough(d: dict) -> list:
     return d.get("rough_roads", _ROUGH_DEFAULT)
 
 
+def expected_max_normal(n: int) -> float:
+    """E[max of n independent standard normal draws] (trapezoid on [-10, 10]: 1.4850 for n = 9)."""
+    x = np.linspace(-10.0, 10.0, 20001)
+    cdf = 0.5 * (1.0 + np.vectorize(math.erf)(x / math.sqrt(2.0)))
+    pdf = np.exp(-0.5 * x**2) / math.sqrt(2.0 * math.pi)
+    f = x * n * pdf * cdf ** (n - 1)
+    return float(np.sum(0.5 * (f[1:] + f[:-1])) * (x[1] - x[0]))
+
+
 def _limits(r: dict) -> tuple[float, float]:
     """A tuned FixedOrder record's tyre and travel limits (records from before they were stored were
     tuned at 0.99 / 0.10 m)."""
@@ -632,6 +642,7 @@ def _spread_section(c: dict, des: dict, spread: dict, summary: dict) -> list[str
         return []
     ev = c["evaluation"]
     n_roads = len(ev["classes"]) * len(ev["speeds"])
+    k = expected_max_normal(n_roads)
     L = [
         "",
         "### How much of the worst case is the road",
@@ -639,12 +650,12 @@ def _spread_section(c: dict, des: dict, spread: dict, summary: dict) -> list[str
         f"Each held-out road above is one realisation. The same designs on {sp['n']} fresh realisations of each class",
         f"({sp['speed']:g} m/s, {sp['T']:g} s, costs from {sp['t_start']:g} s, {sp['mass']:g} kg; seeds of their own):",
         "the Wk ratio's mean, standard deviation and largest value over the realisations. The worst of",
-        f"{n_roads} draws lies about 1.49 standard deviations above the mean (the expected largest of {n_roads}",
+        f"{n_roads} draws lies about {k:.2f} standard deviations above the mean (the expected largest of {n_roads}",
         "normal draws), so a target on the worst held-out road asks for a mean that much lower.",
         "",
         "| design | delay | "
         + " | ".join(f"ISO {cl}: mean / sd / largest" for cl in sp["classes"])
-        + " | mean + 1.49 sd (worst class) | held-out worst (all masses) |",
+        + f" | mean + {k:.2f} sd (worst class) | held-out worst (all masses) |",
         "|---|---|" + "---|" * len(sp["classes"]) + "---|---|",
     ]
     for name, d in des.items():
@@ -659,7 +670,7 @@ def _spread_section(c: dict, des: dict, spread: dict, summary: dict) -> list[str
                     continue
                 r = np.asarray(rec["wk_rms_acc"]) / np.asarray(spread[f"passive|{cl}"]["wk_rms_acc"])
                 cells.append(f"{r.mean():.3f} / {r.std(ddof=1):.4f} / {r.max():.3f}")
-                worst = max(worst, r.mean() + 1.49 * r.std(ddof=1))
+                worst = max(worst, r.mean() + k * r.std(ddof=1))
             per_mass = summary.get(f"{name}|{delay}", {})
             hw = f"{max(v['wk'] for v in per_mass.values()):.3f}" if per_mass else "-"
             w = f"{worst:.3f}" if np.isfinite(worst) else "-"

@@ -10,6 +10,7 @@ are marked slow (``pytest -m slow tests/test_kill_resume.py``).
 
 import copy
 import csv
+import time
 import tomllib
 
 import killing as K
@@ -81,8 +82,8 @@ def kill_and_resume(cmd, out, plan, progress) -> list[bool]:
         if events == 0:
             # a start-up kill: ``delay`` s after the start, or at the first progress file if the
             # start-up is over sooner (a resumed run near the end can otherwise finish before it)
-            t0 = K.time.monotonic()
-            ready = lambda c=counter, t0=t0, d=delay: K.time.monotonic() - t0 >= d or c() >= 1  # noqa: E731
+            t0 = time.monotonic()
+            ready = lambda c=counter, t0=t0, d=delay: time.monotonic() - t0 >= d or c() >= 1  # noqa: E731
             landed.append(K.kill_when([p], ready, 0.0))
         else:
             landed.append(K.kill_when([p], lambda c=counter, e=events: c() >= e, delay))
