@@ -391,6 +391,56 @@ def _lse_update(state, z, on):
     return m_new, s * scale + term
 
 
+def _lse_update_many(state, z, on):
+    """:func:`_lse_update` for the samples ``z[on]`` of a chunk at once (the same value and derivative
+    up to rounding)."""
+    m, s = state
+    m_new = jax.lax.stop_gradient(jnp.maximum(m, jnp.max(jnp.where(on, z, -jnp.inf))))
+    M = jnp.where(jnp.isfinite(m), m, 0.0)
+    M_new = jnp.where(jnp.isfinite(m_new), m_new, 0.0)
+    scale = jnp.where(jnp.isfinite(m), jnp.exp(M - M_new), 1.0)
+    terms = jnp.where(on, jnp.exp(jnp.where(on, z, M_new) - M_new), 0.0)
+    return m_new, s * scale + jnp.sum(terms)
+
+
+def _wk_block(c: int, most: int = 64) -> int:
+    """The Wk filter's block length for a chunk of ``c`` samples: the largest divisor of ``c`` up
+    to ``most`` (``c`` itself if that is below 8: one block, its products c^2 per chunk)."""
+    b = max(d for d in range(1, min(c, most) + 1) if c % d == 0)
+    return b if b >= 8 or c <= most else c
+
+
+@functools.lru_cache(maxsize=16)
+def _wk_chunk_matrices(dt: float, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The Wk filter (:func:`wk_filter_matrices`) over a block of ``b`` samples as products.
+
+    With the state x_0 after the sample before the block, its acceleration a_0 and the block's
+    a_1..a_b (``a_ext`` = [a_0, ..., a_b]): the block's outputs a_w[i] = Mx[i - 1] @ x_0 +
+    L[i - 1] @ a_ext (i = 1..b) and the state after it x_b = Pb @ x_0 + K @ a_ext, from
+    x_i = Phi x_(i-1) + (g0 - g1) a_(i-1) + g1 a_i and a_w[i] = C x_i + D a_i (the FOH step).
+    """
+    Phi, g0, g1, C, D = wk_filter_matrices(dt)
+    n = Phi.shape[0]
+    powers = [np.eye(n)]
+    for _ in range(b):
+        powers.append(Phi @ powers[-1])
+    e0, e1 = g0 - g1, g1
+    Mx = np.stack([C @ powers[i] for i in range(1, b + 1)])
+    h0 = np.array([C @ powers[m] @ e0 for m in range(b)])
+    h1 = np.array([C @ powers[m] @ e1 for m in range(b)])
+    L = np.zeros((b, b + 1))
+    K = np.zeros((n, b + 1))
+    for i in range(1, b + 1):
+        for k in range(1, i + 1):
+            L[i - 1, k - 1] += h0[i - k]
+            L[i - 1, k] += h1[i - k]
+        L[i - 1, i] += D
+    for k in range(1, b + 1):
+        K[:, k - 1] += powers[b - k] @ e0
+        K[:, k] += powers[b - k] @ e1
+    return powers[b], Mx, L, K
+
+
 def _lse_value(state) -> jax.Array:
     m, s = state
     return jnp.log(s) + jnp.where(jnp.isfinite(m), m, 0.0)
@@ -418,8 +468,8 @@ class CostReducer:
     limits: CostLimits | None = None
 
     def _signals(self, car, out):
-        p = out["plant"]
-        zs, zs_d, zu, zu_d, zr, u, acc = p[0], p[1], p[2], p[3], p[4], p[6], p[7]
+        p = out["plant"]  # (9,) for one sample, (c, 9) for a chunk
+        zs, zs_d, zu, zu_d, zr, u, acc = (p[..., i] for i in (0, 1, 2, 3, 4, 6, 7))
         static = (jnp.asarray(car.ms) + jnp.asarray(car.mu)) * GRAVITY
         r = (jnp.asarray(car.kt) * (zr - zu)) / static
         sat = out.get("saturated", jnp.zeros_like(acc))
@@ -487,6 +537,57 @@ class CostReducer:
         aw = x @ C + D * a
         j = state["j"] + 1
         return self._fold(car, dict(state, j=j, x=x, a=a), out, aw, j)
+
+    def update_chunk(self, car, state, outs):
+        """:meth:`update` for ``c`` consecutive samples at once, vectorised over the chunk: the Wk
+        filter as block products (:func:`_wk_chunk_matrices`, blocks of <= 64 samples), the sums,
+        peaks and soft peaks as reductions over the chunk (the same values up to rounding)."""
+        a = outs["plant"][:, 7]
+        c = a.shape[0]
+        b = _wk_block(c)
+        Pb, Mx, L, K = (jnp.asarray(v) for v in _wk_chunk_matrices(float(self.save_dt), b))
+
+        def block(carry, a_blk):
+            xw, a_prev = carry
+            a_ext = jnp.concatenate([a_prev[None], a_blk])
+            return (Pb @ xw + K @ a_ext, a_blk[-1]), Mx @ xw + L @ a_ext
+
+        (xw, _), aw = jax.lax.scan(block, (state["x"], state["a"]), a.reshape(c // b, b))
+        aw = aw.reshape(c)
+        x = self._signals(car, outs)
+        j = state["j"] + c
+        t = (state["j"] + 1 + jnp.arange(c)).astype(jnp.float64) * self.save_dt
+        ws = [(x["ok"] & (t >= ts - 1e-12)).astype(jnp.float64) for ts in self._windows()]
+        w = ws[0]
+        s = dict(state["sums"])
+        s["n"] = s["n"] + jnp.sum(w)
+        for name, v in (
+            ("acc", x["acc"] ** 2),
+            ("aw", aw**2),
+            ("aw4", aw**4),
+            ("r", x["r"] ** 2),
+            ("lift", (x["r"] < -1.0).astype(jnp.float64)),
+            ("travel", x["travel"] ** 2),
+            ("u", x["u"] ** 2),
+            ("power", x["power"] ** 2),
+            ("sat", x["sat"]),
+        ):
+            s[name] = s[name] + jnp.sum(w * v)
+        pk = {
+            k: jnp.maximum(state["peaks"][k], jnp.max(jnp.where(w > 0, jnp.abs(x[k]), 0.0)))
+            for k in ("r", "travel", "u")
+        }
+        new = dict(state, j=j, x=xw, a=a[-1], sums=s, peaks=pk, ok=x["ok"][-1])
+        if self.limits is not None:
+            lim = self.limits
+            on = ws[-1] > 0
+            zs = {
+                "force": jnp.abs(x["u"]) / lim.force_limit,
+                "rattle": jnp.abs(x["travel"]) / lim.rattle_space,
+                "lift_off": -x["r"],
+            }
+            new["soft"] = {k: _lse_update_many(state["soft"][k], zs[k] / _SOFT_TAU, on) for k in zs}
+        return new
 
     def finish(self, car, state):
         s, pk = state["sums"], state["peaks"]

@@ -55,7 +55,7 @@ from .inputs import check_scheme
 from .integrators import ROAD_NODES, balance, etd_weights, phi_weights, step_matrix
 from .loop import N_PLANT, SAMPLED_SIGNALS, plant_block, signal_matrix
 from .model import Poles, QuarterCar, check_range
-from .roads import stream
+from .roads import stream_block
 from .rollout import PlantState, Reducer, Trajectory, drive, plant_nl, plant_substep
 from .sampling import METHODS, Digital, _unchecked_digital, grid, replace_unchecked
 
@@ -423,13 +423,17 @@ def rollout_digital(
     w = etd_weights(A_pb, bn_p / dp, br_p / dp, h)
     sm = step_matrix(w, dp)
 
-    # The road is read inside the scan: the nodes of plant substep i, and at save point j.
-    nodes = stream(road, h, ROAD_NODES)
-    save_pt = stream(road, k * Ts)
+    # The road is read inside the scan: the nodes of plant substep i, and at save point j, formed
+    # for a chunk of save intervals at a time (rollout._scan's xs_fn), not one read per step.
+    nodes = stream_block(road, h, ROAD_NODES, n_save * k * n_sub)
+    save_pt = stream_block(road, k * Ts, (0.0,), n_save + 1)
 
-    def zr_save(j):
-        z, zd, zdd = save_pt(j)
-        return jnp.stack([z[0], zd[0], zdd[0]])
+    def zr_save(j0, length):  # (length, 3): height, slope, curvature at save points j0 ..
+        return jnp.concatenate(save_pt(j0, length), axis=-1)
+
+    def road_x(j0, length):  # save intervals j0 ..: the nodes of their k * n_sub substeps, save points j0 + 1 ..
+        rows = nodes(j0 * (k * n_sub), length * k * n_sub)[0]
+        return rows.reshape(length, k * n_sub, len(ROAD_NODES)), zr_save(j0 + 1, length)
 
     # Measurement noise per sample (the samples at t = 0 .. T): zs, zu from the key (the stream
     # of earlier versions), the deflection sensor and the accelerometer from fold_in(key, 1).
@@ -499,49 +503,60 @@ def rollout_digital(
         sat = (good & (jnp.abs(u) >= umax)).astype(jnp.float64)
         return carry, (z_hat, diag, sat)
 
-    def substep(carry, i):
-        return carry._replace(plant=plant_substep(sm, dp, nl, 2, carry.plant, nodes(i)[0])), None
+    def substep(carry, zr4):
+        return carry._replace(plant=plant_substep(sm, dp, nl, 2, carry.plant, zr4)), None
 
-    def period(carry, s):
-        """Integrate the plant over sample period s (to sample s + 1), then run the controller cycle at its end."""
+    def period(carry, x):
+        """Integrate the plant over sample period s (to sample s + 1; ``rows``: its substeps' road
+        nodes), then run the controller cycle at its end."""
+        s, rows = x
         if n_sub == 1:
-            carry, _ = substep(carry, s)
+            carry, _ = substep(carry, rows[0])
         else:
-            carry, _ = jax.lax.scan(substep, carry, s * n_sub + jnp.arange(n_sub, dtype=jnp.int32))
+            carry, _ = jax.lax.scan(substep, carry, rows)
         nz = noise[jnp.minimum(s + 1, noise.shape[0] - 1)]
-        return sample(carry, nz, nodes((s + 1) * n_sub - 1)[0][-1])
+        return sample(carry, nz, rows[-1][-1])
 
     signals = _digital_outputs(car, nominal, ctrl, A_p, bn_p, br_p, dp, a_nom, b_nom)
 
-    def outputs(carry, z_hat, zr3, sat):
-        return signals(carry.plant.X, z_hat * dob.d, zr3) | {"ok": carry.plant.ok, "saturated": sat}
+    def outputs(raw):
+        out = signals(raw["X"], raw["z_hat"] * dob.d, raw["zr3"]) | {"ok": raw["ok"], "saturated": raw["sat"]}
+        if "samples" in raw:
+            out["samples"] = raw["samples"]
+        return out
 
-    def save_step(carry, _):
+    def kept(carry, z_hat, zr3, sat):
+        return dict(X=carry.plant.X, ok=carry.plant.ok, z_hat=z_hat, zr3=zr3, sat=sat)
+
+    def advance(carry, x):
         carry, j = carry  # j: save intervals done
+        rows, zr3 = x
         if k == 1:
-            carry, (z_hat, diag, sat) = period(carry, j)
+            carry, (z_hat, diag, sat) = period(carry, (j, rows))
             diag = None if diag is None else diag[None]
         else:
-            carry, (z_hats, diag, sats) = jax.lax.scan(period, carry, j * k + jnp.arange(k, dtype=jnp.int32))
+            periods = (j * k + jnp.arange(k, dtype=jnp.int32), rows.reshape((k, n_sub) + rows.shape[1:]))
+            carry, (z_hats, diag, sats) = jax.lax.scan(period, carry, periods)
             z_hat, sat = z_hats[-1], jnp.mean(sats)
-        out = outputs(carry, z_hat, zr_save(j + 1), sat)
+        raw = kept(carry, z_hat, zr3, sat)
         if diagnostics:
-            out["samples"] = diag
-        return (carry, j + 1), out
+            raw["samples"] = diag
+        return (carry, j + 1), raw
 
     Np = _PLANT_DIGITAL
     carry0 = DigitalState(
         PlantState(jnp.zeros(Np), jnp.zeros(len(ROAD_NODES)), jnp.array(True)), jnp.zeros(n), jnp.array(0.0)
     )
-    zr3_0 = zr_save(0)
+    zr3_0 = zr_save(0, 1)[0]
     carry0, (z_hat0, diag0, sat0) = sample(carry0, noise[0], zr3_0[0])
-    first = outputs(carry0, z_hat0, zr3_0, sat0)
+    first = outputs(kept(carry0, z_hat0, zr3_0, sat0))
     if diagnostics:
         if reducer is not None:
             raise ValueError("rollout_digital: diagnostics need the stored samples (no reducer)")
         first["samples"] = jnp.zeros((k, 5))  # a placeholder, dropped below
     carry0 = (carry0, jnp.array(0, dtype=jnp.int32))
-    outs = drive(save_step, carry0, None, n_save, first, car=car, reducer=reducer, checkpoint=checkpoint, unroll=unroll)
+    kw = dict(outputs=outputs, car=car, reducer=reducer, checkpoint=checkpoint, unroll=unroll, xs_fn=road_x)
+    outs = drive(advance, carry0, None, n_save, first, **kw)
     if reducer is not None:
         return outs
     samples = outs.pop("samples", None)

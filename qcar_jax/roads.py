@@ -252,6 +252,90 @@ def stream(road: Any, dt: float, offsets: tuple[float, ...] = (0.0,)):
     return lambda k: road.evaluate((k + offs) * dt)
 
 
+def stream_block(road: Any, dt: float, offsets: tuple[float, ...] = (0.0,), n_rows: int | None = None):
+    """Rows ``k0 .. k0 + length - 1`` of :func:`on_grid` at once: ``f(k0, length) -> (zr, zr', zr'')``,
+    each of shape ``(length, len(offsets))``, ``k0`` a (traced) integer, ``length`` static.
+
+    For a rollout that reads the road a chunk of steps at a time. Where the road's samples lie on
+    the grid (a uniform B-spline or a linear road whose spacing divides ``dt``, static start) and
+    every one of the ``n_rows`` rows the caller will read lies inside the samples, the rows are
+    contiguous (strided) slices of the samples and fixed weights: no gathers. The B-spline's
+    weights are then those of the exact fractions of the offsets, where ``evaluate`` computes the
+    fraction from t = (k + offset) dt, rounded by ~k 1e-16 (the values agree to ~1e-13 relative
+    at 5000 samples); the linear road's arithmetic is :func:`stream`'s, so the same values.
+    Otherwise the rows of :func:`stream`, vmapped.
+    """
+    fast = _block_on_grid(road, dt, offsets, n_rows)
+    if fast is not None:
+        return fast
+    at = stream(road, dt, offsets)
+    return lambda k0, length: jax.vmap(at)(k0 + jnp.arange(length, dtype=jnp.int32))
+
+
+def _block_on_grid(road: Any, dt: float, offsets: tuple[float, ...], n_rows: int | None):
+    if not isinstance(road, SampledRoad) or road.spacing is None or road.start is None or n_rows is None:
+        return None
+    if road.zr.ndim != 1:
+        return None
+    j = dt / road.spacing
+    if abs(j - round(j)) > 1e-9 or round(j) < 1:
+        return None
+    j, n, sp = round(j), road.zr.shape[-1], road.spacing
+    if road.interp == "linear":
+        if road.start != 0.0:
+            return None
+        ints = [int(np.floor(off * j + 1e-9)) for off in offsets]
+        fracs = [off * j - s for off, s in zip(offsets, ints, strict=True)]  # stream's arithmetic
+        last = (n_rows - 1) * j + max(ints) + 1  # the last sample index read
+        z = road.zr
+        extra = 2 * z[n - 1] - z[n - 2]  # stream's sample(i >= n)
+        zp = jnp.concatenate([z, jnp.broadcast_to(extra, (max(1, last - n + 1),))])
+        lo_i = min(ints)
+
+        def linear(k0, length):
+            width = (length - 1) * j + (max(ints) - lo_i) + 2
+            win = jax.lax.dynamic_slice_in_dim(zp, k0 * j + lo_i, width)
+            heights, slopes = [], []
+            for s, frac in zip(ints, fracs, strict=True):
+                lo = win[s - lo_i :: j][:length]
+                hi = win[s - lo_i + 1 :: j][:length]
+                heights.append(lo + frac * (hi - lo))
+                slopes.append((hi - lo) / sp)
+            zr = jnp.stack(heights, axis=-1)
+            return zr, jnp.stack(slopes, axis=-1), jnp.zeros_like(zr)
+
+        return linear
+    if road.interp != "bspline":
+        return None
+    # x = (t - start) / spacing = k j + b; B-spline segment floor(x), fraction u fixed per offset
+    bs = [(off * dt - road.start) / sp for off in offsets]
+    ints = [int(np.floor(b + 1e-9)) for b in bs]
+    us = [max(0.0, b - i) for b, i in zip(bs, ints, strict=True)]
+    if min(bs) < -1e-9 or (n_rows - 1) * j + max(bs) > n - 1 + 1e-9:
+        return None  # rows before the first or past the last sample: evaluate's clamped segments
+    weights = []
+    for u in us:
+        w = np.array([(1 - u) ** 3, 3 * u**3 - 6 * u**2 + 4, -3 * u**3 + 3 * u**2 + 3 * u + 1, u**3]) / 6
+        wd = np.array([-3 * (1 - u) ** 2, 9 * u**2 - 12 * u, -9 * u**2 + 6 * u + 3, 3 * u**2]) / (6 * sp)
+        wdd = np.array([6 * (1 - u), 18 * u - 12, 6 - 18 * u, 6 * u]) / (6 * sp**2)
+        weights.append((w, wd, wdd))
+    c = road.zr
+    cp = jnp.concatenate([c[:1], c, c[-1:], c[-1:]])  # index + 1; the ends clamped by repetition
+    lo_i = min(ints)  # control points ints + d - 1 (d = 0..3), padded: ints + d
+
+    def bspline(k0, length):
+        width = (length - 1) * j + (max(ints) - lo_i) + 4
+        win = jax.lax.dynamic_slice_in_dim(cp, k0 * j + lo_i, width)
+        cols = ([], [], [])
+        for i, wts in zip(ints, weights, strict=True):
+            pts = [win[i - lo_i + d :: j][:length] for d in range(4)]
+            for col, w in zip(cols, wts, strict=True):
+                col.append(sum(float(w[d]) * pts[d] for d in range(4)))
+        return tuple(jnp.stack(col, axis=-1) for col in cols)
+
+    return bspline
+
+
 def _generic_grid(road: Any, dt: float, n: int, offsets: tuple[float, ...]):
     t = (jnp.arange(n)[:, None] + jnp.asarray(offsets)[None, :]) * dt
     return road.evaluate(t)

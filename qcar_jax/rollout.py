@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from .controllers.skyhook import semi_active_force
 from .integrators import ROAD_NODES, balance, etd_weights, step_matrix
 from .loop import N_PLANT, ClosedLoop
-from .roads import stream
+from .roads import stream_block
 
 __all__ = ["Trajectory", "BOUNDS", "PlantState", "Reducer", "drive", "plant_nl", "plant_substep", "rollout"]
 
@@ -135,22 +135,27 @@ def _scan(f, carry, xs, n: int, checkpoint: bool = True, unroll: int = 1, xs_fn=
     ``checkpoint`` is static (a Python bool): it changes the traced program. ``unroll``:
     ``lax.scan``'s unrolling of the (inner) loop over steps.
 
-    ``xs_fn`` (with ``xs`` None): step i's input is ``xs_fn(i)``, formed for a whole chunk at
-    once (``vmap`` over its steps, one vectorised evaluation instead of one per step inside the
-    sequential loop) and held for that chunk only; for n prime, step by step.
+    ``xs_fn`` (with ``xs`` None): ``xs_fn(i0, length)`` -> the inputs of steps i0 .. i0 + length - 1
+    (leading axis ``length``, static), formed for a whole chunk at once (one vectorised
+    evaluation, e.g. :func:`qcar_jax.roads.stream_block`, instead of one per step inside the
+    sequential loop) and held for that chunk only; for n prime, step by step (length 1).
     """
     c = _chunk_size(n)
     if xs_fn is not None:
         if xs is not None:
             raise ValueError("_scan: give xs or xs_fn, not both")
         if c == n:  # (n = 1)
-            xs = jax.vmap(xs_fn)(jnp.arange(n, dtype=jnp.int32))
+            xs = xs_fn(jnp.int32(0), n)
         elif c == 1:  # n prime: no chunks
-            return jax.lax.scan(lambda a, i: f(a, xs_fn(i)), carry, jnp.arange(n, dtype=jnp.int32), unroll=unroll)
+
+            def one(a, i):
+                return f(a, jax.tree.map(lambda v: v[0], xs_fn(i, 1)))
+
+            return jax.lax.scan(one, carry, jnp.arange(n, dtype=jnp.int32), unroll=unroll)
         else:
 
             def chunk_fn(carry, i):
-                xs_chunk = jax.vmap(xs_fn)(i * c + jnp.arange(c, dtype=jnp.int32))
+                xs_chunk = xs_fn(i * c, c)
                 return jax.lax.scan(f, carry, xs_chunk, length=c, unroll=unroll)
 
             if checkpoint:
@@ -194,14 +199,21 @@ class Reducer:
     def finish(self, car, state):
         raise NotImplementedError
 
+    def update_chunk(self, car, state, outs):
+        """Fold a chunk of consecutive samples (``outs``: each signal with a leading axis over the
+        chunk, in time order). By default :meth:`update` sample by sample; a reducer overrides it
+        with a vectorised fold (the rollout then runs only the plant and controller sequentially)."""
+        return jax.lax.scan(lambda s, o: (self.update(car, s, o), None), state, outs)[0]
+
 
 def drive(
-    save_step,
+    advance,
     carry0,
     xs,
     n_save: int,
     first,
     *,
+    outputs,
     car=None,
     reducer: Reducer | None = None,
     checkpoint: bool = True,
@@ -210,23 +222,56 @@ def drive(
 ):
     """Run a rollout's scan over its ``n_save`` save intervals, the ONE loop of every rollout.
 
-    ``save_step(carry, xs_j) -> (carry, out)`` advances one save interval and forms the
-    outputs ``out`` at its end; ``first`` are the outputs at t = 0. Without ``reducer`` the
-    outputs are stacked (shape (n_save + 1, ...), ``first`` prepended: a Trajectory's
-    signals); with one they are folded into its state in the carry and nothing is stored
-    per sample (:func:`qcar_jax.costs.rollout_costs`). ``xs_fn``: interval j's input formed
-    from j, a chunk at a time (see :func:`_scan`), instead of ``xs``.
+    ``advance(carry, xs_j) -> (carry, raw)`` advances one save interval; ``outputs(raw)``
+    forms the outputs at its end from what ``advance`` kept (states, road, flags); ``first``
+    are the outputs at t = 0. Without ``reducer`` the outputs are formed inside the scan and
+    stacked (shape (n_save + 1, ...), ``first`` prepended: a Trajectory's signals). With one,
+    nothing is stored per sample beyond one chunk: the scan runs over chunks of ~sqrt(n_save)
+    intervals (the chunks of :func:`_scan`, each ``jax.checkpoint``-ed with ``checkpoint``),
+    the sequential loop inside a chunk only advances the loop and keeps ``raw``, and after it
+    the chunk's outputs are formed and folded into the reducer's state vectorised
+    (``vmap(outputs)``, :meth:`Reducer.update_chunk`: :func:`qcar_jax.costs.rollout_costs`).
+    For ``n_save`` prime (no chunks) sample by sample. ``xs_fn(j0, length)``: the inputs of
+    intervals j0 .. j0 + length - 1, formed a chunk at a time (see :func:`_scan`), instead of ``xs``.
     """
+
+    def save_step(c, x):
+        c, raw = advance(c, x)
+        return c, outputs(raw)
+
     if reducer is None:
         _, outs = _scan(save_step, carry0, xs, n_save, checkpoint, unroll, xs_fn)
         return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
 
-    def body(c, x):
-        carry, r = c
-        carry, out = save_step(carry, x)
-        return (carry, reducer.update(car, r, out)), None
+    r0 = reducer.init(car, first)
+    c = _chunk_size(n_save)
+    if c == 1 or c == n_save:  # n_save prime (or 1): sample by sample
 
-    (_, r), _ = _scan(body, (carry0, reducer.init(car, first)), xs, n_save, checkpoint, unroll, xs_fn)
+        def body(cr, x):
+            carry, r = cr
+            carry, out = save_step(carry, x)
+            return (carry, reducer.update(car, r, out)), None
+
+        (_, r), _ = _scan(body, (carry0, r0), xs, n_save, checkpoint, unroll, xs_fn)
+        return reducer.finish(car, r)
+
+    n_chunks = n_save // c
+
+    def chunk(cr, x):
+        carry, r = cr
+        i, xs_c = x
+        if xs_fn is not None:
+            xs_c = xs_fn(i * c, c)
+        carry, raws = jax.lax.scan(advance, carry, xs_c, length=c, unroll=unroll)
+        return (carry, reducer.update_chunk(car, r, jax.vmap(outputs)(raws))), None
+
+    if xs_fn is not None and xs is not None:
+        raise ValueError("drive: give xs or xs_fn, not both")
+    if xs is not None:
+        xs = jax.tree.map(lambda a: a.reshape((n_chunks, c) + a.shape[1:]), xs)
+    if checkpoint:
+        chunk = jax.checkpoint(chunk)
+    (_, r), _ = jax.lax.scan(chunk, (carry0, r0), (jnp.arange(n_chunks, dtype=jnp.int32), xs))
     return reducer.finish(car, r)
 
 
@@ -263,14 +308,14 @@ def rollout(
     A_bal = A_y * d[None, :] / d[:, None]
     w = etd_weights(A_bal, (Tm @ cl.b_nl) / d, (Tm @ cl.b_road) / d, h)
 
-    # The road is read inside the scan (nothing per step materialised): the nodes of
-    # integration step k, and (height, slope, curvature) at save point j.
-    nodes = stream(road, h, ROAD_NODES)
-    save_pt = stream(road, n_sub * h)
+    # The road is read inside the scan, a chunk of steps at a time (nothing per step materialised
+    # for the whole horizon): the nodes of integration step k, and (height, slope, curvature) at
+    # save point j, as strided slices of a sampled road's samples (roads.stream_block).
+    nodes = stream_block(road, h, ROAD_NODES, n_save * n_sub)
+    save_pt = stream_block(road, n_sub * h, (0.0,), n_save + 1)
 
-    def zr_save(j):
-        z, zd, zdd = save_pt(j)
-        return jnp.stack([z[0], zd[0], zdd[0]])
+    def zr_save(j0, length):  # (length, 3): height, slope, curvature at save points j0 ..
+        return jnp.concatenate(save_pt(j0, length), axis=-1)
 
     gains = ctrl.semi_gains()
     semi = gains is not None
@@ -289,9 +334,9 @@ def rollout(
     def step(state, zr4):
         return plant_substep(sm, d, nl, n_pred, state, zr4), None
 
-    def road_x(j):  # save interval j's road: its substeps' nodes and save point j + 1 (a chunk at a time)
-        ks = j * n_sub + jnp.arange(n_sub, dtype=jnp.int32)
-        return jax.vmap(lambda k: nodes(k)[0])(ks), zr_save(j + 1)
+    def road_x(j0, length):  # save intervals j0 ..: their substeps' nodes and save points j0 + 1 ..
+        rows = nodes(j0 * n_sub, length * n_sub)[0].reshape(length, n_sub, len(ROAD_NODES))
+        return rows, zr_save(j0 + 1, length)
 
     # Outputs are formed inside the scan, one sample at a time: JAX's scan DCE
     # then drops every signal the caller does not use (a cost needs a few),
@@ -299,24 +344,25 @@ def rollout(
     TiD = Ti * d[None, :]  # X = TiD @ Xb
     signals = _output_fn(cl, ctrl, TiD)
 
-    def outputs(Xb, zr3, ok):
+    def outputs(raw):
+        Xb, zr3, ok = raw
         return signals(Xb, zr3) | {"ok": ok}
 
     X0 = jnp.zeros(N)
     carry0 = (PlantState(X0, jnp.zeros(len(ROAD_NODES)), jnp.array(True)), jnp.array(0, dtype=jnp.int32))
 
-    def save_step(carry, x):
+    def advance(carry, x):
         state, j = carry  # j: save intervals done
         node_rows, zr3 = x
         if n_sub == 1:
             state, _ = step(state, node_rows[0])
         else:
             state, _ = jax.lax.scan(step, state, node_rows)
-        return (state, j + 1), outputs(state.X, zr3, state.ok)
+        return (state, j + 1), (state.X, zr3, state.ok)
 
-    first = outputs(X0, zr_save(0), jnp.array(True))
-    kw = dict(car=car, reducer=reducer, checkpoint=checkpoint, unroll=unroll, xs_fn=road_x)
-    outs = drive(save_step, carry0, None, n_save, first, **kw)
+    first = outputs((X0, zr_save(0, 1)[0], jnp.array(True)))
+    kw = dict(outputs=outputs, car=car, reducer=reducer, checkpoint=checkpoint, unroll=unroll, xs_fn=road_x)
+    outs = drive(advance, carry0, None, n_save, first, **kw)
     if reducer is not None:
         return outs
     t = jnp.arange(n_save + 1) * (n_sub * h)

@@ -76,3 +76,37 @@ def test_costs_on_the_1ms_grid_are_resolved_only_for_a_smooth_road():
         errs[interp] = abs(wk[0] / wk[1] - 1)
     assert errs["linear"] > 0.02
     assert errs["bspline"] < 0.005
+
+
+@pytest.mark.parametrize("interp", ["bspline", "linear"])
+@pytest.mark.parametrize("dt, offsets", [(1e-3, (0.0, 1 / 3, 2 / 3, 1.0)), (2e-3, (0.0,))])
+def test_stream_block_equals_the_rows_of_stream(interp, dt, offsets):
+    """roads.stream_block: a chunk of rows at once (strided slices, fixed weights) equals stream's rows
+    at the road's start, middle and end (the last node on the last sample), for a B-spline to
+    rounding (stream's fraction comes from t, rounded by ~k 1e-16) and for a linear road to 1e-15 of
+    its peak (the same arithmetic, fused differently);
+    rows past the road fall back to stream's own (clamped) evaluation."""
+    import jax.numpy as jnp
+
+    from qcar_jax.roads import _block_on_grid, stream, stream_block
+
+    t = np.arange(2001) * 1e-3
+    z = 0.01 * np.sin(2 * np.pi * 3.0 * t) + 0.002 * np.random.default_rng(1).standard_normal(t.size)
+    road = SampledRoad(t, z, interp=interp)
+    n_rows = round((2.0 - max(offsets) * dt) / dt) + 1  # the most rows inside: the last node on t = 2 s
+    blk, one = stream_block(road, dt, offsets, n_rows), stream(road, dt, offsets)
+    assert _block_on_grid(road, dt, offsets, n_rows) is not None  # the slicing path is the one tested
+    for k0, length in ((0, 50), (n_rows // 2 - 7, 40), (n_rows - 25, 25)):
+        got = jax.jit(lambda k, m=length: blk(k, m))(jnp.int32(k0))
+        ref = jax.vmap(one)(k0 + jnp.arange(length))
+        for g, r in zip(got, ref, strict=True):
+            g, r = np.asarray(g), np.asarray(r)
+            assert g.shape == (length, len(offsets))
+            tol = 1e-15 if interp == "linear" else 1e-12  # linear: the same arithmetic, fused differently
+            np.testing.assert_allclose(g, r, rtol=0, atol=tol * max(np.max(np.abs(r)), 1e-300))
+    # one row more than the road holds: no slicing path, stream's rows exactly
+    assert _block_on_grid(road, dt, offsets, n_rows + 1) is None or interp == "linear"
+    if interp == "bspline":
+        late = stream_block(road, dt, offsets, n_rows + 1)(n_rows - 4, 5)
+        for g, r in zip(late, jax.vmap(one)(n_rows - 4 + jnp.arange(5)), strict=True):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(r))

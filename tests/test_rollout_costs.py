@@ -215,3 +215,39 @@ def test_unrolled_scan_gives_the_same_rollout_and_costs(digital):
             q.simulate(CAR, SLOW, ROAD, unroll=bad, **kw)
         with pytest.raises(ValueError, match="unroll"):
             rollout_costs(CAR, SLOW, ROAD, unroll=bad, **kw)
+
+
+@pytest.mark.parametrize("T", [0.997, 1.2], ids=["n-prime-sample-by-sample", "chunks-of-30"])
+def test_chunked_and_sample_by_sample_folds_equal_the_trajectory_path(T):
+    """The reducer folds a chunk of samples at once (vectorised) where the save count has a divisor
+    near its square root, sample by sample where it is prime (997): both equal the Trajectory path,
+    on an ISO road read a chunk at a time (roads.stream_block)."""
+    from qcar_jax.rollout import _chunk_size
+
+    n = round(T / 1e-3)
+    assert _chunk_size(n) == {997: 1, 1200: 30}[n]
+    road = q.roads.iso8608(jax.random.PRNGKey(2), "D", 30.0, 1.5)
+    kw = dict(scheme="model", T=T, nominal=NOM)
+    got = rollout_costs(CAR, SLOW, road, t_start=0.1, limits=LIMITS, **kw)
+    ref, _ = _check(got, q.simulate(CAR, SLOW, road, **kw), CAR, 0.1)
+    assert ref["vdv"] > 0 and ref["peak_travel"] > LIMITS.rattle_space
+
+
+@pytest.mark.parametrize("b", [1, 7, 40])
+def test_wk_block_products_equal_the_sequential_filter(b):
+    """costs._wk_chunk_matrices: the Wk filter over blocks of b samples as products (from a nonzero
+    state) equals wk_filter's sample-by-sample recursion."""
+    from qcar_jax.costs import _wk_chunk_matrices, wk_filter, wk_filter_matrices
+
+    dt = 1e-3
+    a = np.random.default_rng(0).standard_normal(1 + 5 * b)
+    ref = np.asarray(wk_filter(jnp.asarray(a), dt))
+    Phi, g0, g1, C, D = wk_filter_matrices(dt)
+    x = np.zeros(Phi.shape[0])  # the filter at rest at sample 0 (as wk_filter)
+    Pb, Mx, L, K = _wk_chunk_matrices(dt, b)
+    out = [C @ x + D * a[0]]
+    for q0 in range(0, 5 * b, b):
+        a_ext = a[q0 : q0 + b + 1]
+        out.extend(Mx @ x + L @ a_ext)
+        x = Pb @ x + K @ a_ext
+    np.testing.assert_allclose(np.asarray(out), ref, rtol=0, atol=1e-12 * np.max(np.abs(ref)))

@@ -12,10 +12,14 @@ from qcar_jax.rollout import _chunk_size, _scan
 
 
 def _xs_fn(theta):
-    def xs_fn(i):  # a nonlinear function of the index, as a road read at step i
+    def one(i):  # a nonlinear function of the index, as a road read at step i
         t = 0.01 * (i.astype(jnp.float64) + 1.0)
         return jnp.stack([jnp.sin(theta * t), jnp.cos(t) ** 2]), t
 
+    def xs_fn(i0, length):  # steps i0 .. i0 + length - 1 at once
+        return jax.vmap(one)(i0 + jnp.arange(length, dtype=jnp.int32))
+
+    xs_fn.one = one
     return xs_fn
 
 
@@ -26,7 +30,7 @@ def _f(carry, x):
 
 
 def _plain(theta, n):
-    xs = jax.vmap(_xs_fn(theta))(jnp.arange(n, dtype=jnp.int32))
+    xs = jax.vmap(_xs_fn(theta).one)(jnp.arange(n, dtype=jnp.int32))
     return jax.lax.scan(_f, jnp.array([1.0, -0.5]), xs)
 
 
