@@ -287,14 +287,21 @@ def _block_on_grid(road: Any, dt: float, offsets: tuple[float, ...], n_rows: int
         ints = [int(np.floor(off * j + 1e-9)) for off in offsets]
         fracs = [off * j - s for off, s in zip(offsets, ints, strict=True)]  # stream's arithmetic
         last = (n_rows - 1) * j + max(ints) + 1  # the last sample index read
+        if last > n:  # more than stream's one extrapolated sample past the end
+            return None
         z = road.zr
-        extra = 2 * z[n - 1] - z[n - 2]  # stream's sample(i >= n)
-        zp = jnp.concatenate([z, jnp.broadcast_to(extra, (max(1, last - n + 1),))])
         lo_i = min(ints)
 
         def linear(k0, length):
             width = (length - 1) * j + (max(ints) - lo_i) + 2
-            win = jax.lax.dynamic_slice_in_dim(zp, k0 * j + lo_i, width)
+            start = k0 * j + lo_i
+            # the window read inside the samples (no padded copy of the road), shifted by at most
+            # one sample at the end onto stream's extrapolated sample
+            inner = min(width, n)
+            s0 = jnp.clip(start, 0, n - inner)
+            win = jax.lax.dynamic_slice_in_dim(z, s0, inner)
+            extra = 2 * z[n - 1] - z[n - 2]  # stream's sample(i >= n)
+            win = jax.lax.dynamic_slice_in_dim(jnp.concatenate([win, extra[None]]), start - s0, width)
             heights, slopes = [], []
             for s, frac in zip(ints, fracs, strict=True):
                 lo = win[s - lo_i :: j][:length]
@@ -320,12 +327,18 @@ def _block_on_grid(road: Any, dt: float, offsets: tuple[float, ...], n_rows: int
         wdd = np.array([6 * (1 - u), 18 * u - 12, 6 - 18 * u, 6 * u]) / (6 * sp**2)
         weights.append((w, wd, wdd))
     c = road.zr
-    cp = jnp.concatenate([c[:1], c, c[-1:], c[-1:]])  # index + 1; the ends clamped by repetition
-    lo_i = min(ints)  # control points ints + d - 1 (d = 0..3), padded: ints + d
+    lo_i = min(ints)  # control points ints + d - 1 (d = 0..3), the ends clamped by repetition
 
     def bspline(k0, length):
         width = (length - 1) * j + (max(ints) - lo_i) + 4
-        win = jax.lax.dynamic_slice_in_dim(cp, k0 * j + lo_i, width)
+        start = k0 * j + lo_i - 1  # the window's first control point (-1 at the start: c[0] repeated)
+        # The window read inside the samples (no padded copy of the road), then shifted by at most
+        # one point at the start and two at the end onto the repeated end points.
+        inner = min(width, n)
+        s0 = jnp.clip(start, 0, n - inner)
+        win = jax.lax.dynamic_slice_in_dim(c, s0, inner)
+        padded = jnp.concatenate([win[:1], win, win[-1:], win[-1:]])
+        win = jax.lax.dynamic_slice_in_dim(padded, start - s0 + 1, width)
         cols = ([], [], [])
         for i, wts in zip(ints, weights, strict=True):
             pts = [win[i - lo_i + d :: j][:length] for d in range(4)]

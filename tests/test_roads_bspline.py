@@ -104,6 +104,12 @@ def test_stream_block_equals_the_rows_of_stream(interp, dt, offsets):
             assert g.shape == (length, len(offsets))
             tol = 1e-15 if interp == "linear" else 1e-12  # linear: the same arithmetic, fused differently
             np.testing.assert_allclose(g, r, rtol=0, atol=tol * max(np.max(np.abs(r)), 1e-300))
+    # a road no longer than one block: the window is the whole road, both ends clamped at once
+    short = SampledRoad(t[:31], z[:31], interp=interp)
+    m = round((0.03 - max(offsets) * dt) / dt) + 1
+    got, ref = stream_block(short, dt, offsets, m)(0, m), jax.vmap(stream(short, dt, offsets))(jnp.arange(m))
+    for g, r in zip(got, ref, strict=True):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=0, atol=1e-12 * np.max(np.abs(np.asarray(r))))
     # one row more than the road holds: no slicing path, stream's rows exactly
     assert _block_on_grid(road, dt, offsets, n_rows + 1) is None or interp == "linear"
     if interp == "bspline":
