@@ -380,27 +380,21 @@ def _lse_init() -> tuple[jax.Array, jax.Array]:
 
 
 def _lse_update(state, z, on):
-    """Add ``z`` where ``on``: the same value (and, m carrying no gradient, the same derivative) as
-    :func:`soft_peak`'s ``log sum exp(z - zmax) + zmax`` over the samples added."""
-    m, s = state
-    m_new = jax.lax.stop_gradient(jnp.maximum(m, jnp.where(on, z, -jnp.inf)))
-    M = jnp.where(jnp.isfinite(m), m, 0.0)
-    M_new = jnp.where(jnp.isfinite(m_new), m_new, 0.0)
-    scale = jnp.where(jnp.isfinite(m), jnp.exp(M - M_new), 1.0)  # <= 1; 1 while empty (s = 0)
-    term = jnp.where(on, jnp.exp(jnp.where(on, z, M_new) - M_new), 0.0)
-    return m_new, s * scale + term
-
-
-def _lse_update_many(state, z, on):
-    """:func:`_lse_update` for the samples ``z[on]`` of a chunk at once (the same value and derivative
-    up to rounding)."""
+    """Add the samples ``z`` (a scalar, or a chunk's) where ``on``: the same value (and, m carrying no
+    gradient, the same derivative) as :func:`soft_peak`'s ``log sum exp(z - zmax) + zmax`` over the
+    samples added."""
     m, s = state
     m_new = jax.lax.stop_gradient(jnp.maximum(m, jnp.max(jnp.where(on, z, -jnp.inf))))
     M = jnp.where(jnp.isfinite(m), m, 0.0)
     M_new = jnp.where(jnp.isfinite(m_new), m_new, 0.0)
-    scale = jnp.where(jnp.isfinite(m), jnp.exp(M - M_new), 1.0)
+    scale = jnp.where(jnp.isfinite(m), jnp.exp(M - M_new), 1.0)  # <= 1; 1 while empty (s = 0)
     terms = jnp.where(on, jnp.exp(jnp.where(on, z, M_new) - M_new), 0.0)
     return m_new, s * scale + jnp.sum(terms)
+
+
+def _lse_value(state) -> jax.Array:
+    m, s = state
+    return jnp.log(s) + jnp.where(jnp.isfinite(m), m, 0.0)
 
 
 def _wk_block(c: int, most: int = 64) -> int:
@@ -441,11 +435,6 @@ def _wk_chunk_matrices(dt: float, b: int) -> tuple[np.ndarray, np.ndarray, np.nd
     return powers[b], Mx, L, K
 
 
-def _lse_value(state) -> jax.Array:
-    m, s = state
-    return jnp.log(s) + jnp.where(jnp.isfinite(m), m, 0.0)
-
-
 def _penalty(soft: jax.Array) -> jax.Array:
     e = jnp.maximum(soft - 1.0, 0.0)
     return e**2 / (1.0 + e)
@@ -480,13 +469,14 @@ class CostReducer:
             return (self.t_start,)
         return (self.t_start, self.limits.t_start)
 
-    def _fold(self, car, state, out, aw, j):
+    def _fold(self, car, state, out, aw, js):
+        """Add the samples ``js`` (one index, or a chunk's indices with ``out`` and ``aw`` along them)."""
         x = self._signals(car, out)
-        t = j.astype(jnp.float64) * self.save_dt
+        t = js.astype(jnp.float64) * self.save_dt
         ws = [(x["ok"] & (t >= ts - 1e-12)).astype(jnp.float64) for ts in self._windows()]
         w = ws[0]
         s = dict(state["sums"])
-        s["n"] = s["n"] + w
+        s["n"] = s["n"] + jnp.sum(w)
         for name, v in (
             ("acc", x["acc"] ** 2),
             ("aw", aw**2),
@@ -498,9 +488,12 @@ class CostReducer:
             ("power", x["power"] ** 2),
             ("sat", x["sat"]),
         ):
-            s[name] = s[name] + w * v
-        pk = {k: jnp.maximum(state["peaks"][k], jnp.where(w > 0, jnp.abs(x[k]), 0.0)) for k in ("r", "travel", "u")}
-        new = dict(state, sums=s, peaks=pk, ok=x["ok"])
+            s[name] = s[name] + jnp.sum(w * v)
+        pk = {
+            k: jnp.maximum(state["peaks"][k], jnp.max(jnp.where(w > 0, jnp.abs(x[k]), 0.0)))
+            for k in ("r", "travel", "u")
+        }
+        new = dict(state, sums=s, peaks=pk, ok=jnp.reshape(x["ok"], (-1,))[-1])
         if self.limits is not None:
             lim = self.limits
             on = ws[-1] > 0
@@ -554,40 +547,8 @@ class CostReducer:
 
         (xw, _), aw = jax.lax.scan(block, (state["x"], state["a"]), a.reshape(c // b, b))
         aw = aw.reshape(c)
-        x = self._signals(car, outs)
-        j = state["j"] + c
-        t = (state["j"] + 1 + jnp.arange(c)).astype(jnp.float64) * self.save_dt
-        ws = [(x["ok"] & (t >= ts - 1e-12)).astype(jnp.float64) for ts in self._windows()]
-        w = ws[0]
-        s = dict(state["sums"])
-        s["n"] = s["n"] + jnp.sum(w)
-        for name, v in (
-            ("acc", x["acc"] ** 2),
-            ("aw", aw**2),
-            ("aw4", aw**4),
-            ("r", x["r"] ** 2),
-            ("lift", (x["r"] < -1.0).astype(jnp.float64)),
-            ("travel", x["travel"] ** 2),
-            ("u", x["u"] ** 2),
-            ("power", x["power"] ** 2),
-            ("sat", x["sat"]),
-        ):
-            s[name] = s[name] + jnp.sum(w * v)
-        pk = {
-            k: jnp.maximum(state["peaks"][k], jnp.max(jnp.where(w > 0, jnp.abs(x[k]), 0.0)))
-            for k in ("r", "travel", "u")
-        }
-        new = dict(state, j=j, x=xw, a=a[-1], sums=s, peaks=pk, ok=x["ok"][-1])
-        if self.limits is not None:
-            lim = self.limits
-            on = ws[-1] > 0
-            zs = {
-                "force": jnp.abs(x["u"]) / lim.force_limit,
-                "rattle": jnp.abs(x["travel"]) / lim.rattle_space,
-                "lift_off": -x["r"],
-            }
-            new["soft"] = {k: _lse_update_many(state["soft"][k], zs[k] / _SOFT_TAU, on) for k in zs}
-        return new
+        js = state["j"] + 1 + jnp.arange(c)
+        return self._fold(car, dict(state, j=state["j"] + c, x=xw, a=a[-1]), outs, aw, js)
 
     def finish(self, car, state):
         s, pk = state["sums"], state["peaks"]
