@@ -33,6 +33,7 @@ __all__ = [
     "ISO8608_CLASSES",
     "on_grid",
     "stream",
+    "stream_block",
 ]
 
 # Geometric-mean displacement PSD Gd(n0) [m^3] at n0 = 0.1 cycles/m, ISO 8608.
