@@ -759,9 +759,10 @@ def render_cost_only(res: dict) -> list[str]:
     T = res["horizon_s"]
     L = ["## Cost-only rollouts (costs reduced inside the scan)", ""]
     L.append(
-        f"`costs.rollout_costs` (every cost of `costs.all_costs` and the limit penalties, accumulated in the scan's"
-        f" carry) against the Trajectory path `all_costs(simulate(...))` + `limit_penalties`, {T:g}-s ISO C roads at"
-        " 20 m/s, the moderate design, one device, the same run. Both paths read the road inside the scan now."
+        f"`costs.rollout_costs` (every cost of `costs.all_costs` and the limit penalties, folded into the scan's"
+        f" carry a chunk of samples at a time) against the Trajectory path `all_costs(simulate(...))` +"
+        f" `limit_penalties`, {T:g}-s ISO C roads at 20 m/s, the moderate design, one device, the same run. Both"
+        " paths read the road inside the scan, a chunk of steps at a time."
     )
     L.append("")
     L.append("| path | batch | median [s] | ns per scenario-step | first call [s] |")
