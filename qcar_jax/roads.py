@@ -175,19 +175,26 @@ class SampledRoad:
         z = zs[i] + slope * (t - t0)
         return z, slope, jnp.zeros_like(z)
 
+    def _grid_steps(self, dt: float) -> int | None:
+        """Samples per step ``dt`` if the (uniform, static-start) samples lie on that step's grid, else None."""
+        if self.spacing is None or self.start is None:
+            return None
+        j = dt / self.spacing
+        return round(j) if abs(j - round(j)) <= 1e-9 and round(j) >= 1 else None
+
+    def _linear_steps(self, dt: float) -> int | None:
+        """:meth:`_grid_steps` for a linear road starting at t = 0 (its sliced paths), else None."""
+        return self._grid_steps(dt) if self.interp == "linear" and self.start == 0.0 else None
+
     def grid(self, dt: float, n: int, offsets: tuple[float, ...] = (0.0,)):
         """:func:`on_grid` for this road: strided slices when the samples lie on the grid."""
-        j = None if self.spacing is None else dt / self.spacing
-        if self.interp != "linear" or self.start != 0.0 or j is None or abs(j - round(j)) > 1e-9 or round(j) < 1:
+        j = self._linear_steps(dt)
+        if j is None:
             return _generic_grid(self, dt, n, offsets)
-        j = round(j)
         # One extrapolated sample at the end: the last segment continues, as in evaluate.
         z = jnp.concatenate([self.zr, 2 * self.zr[-1:] - self.zr[-2:-1]])
         heights, slopes = [], []
-        for off in offsets:
-            pos = off * j
-            s = int(np.floor(pos + 1e-9))
-            frac = pos - s
+        for s, frac in _split_offsets(offsets, j):
             lo = z[s : s + (n - 1) * j + 1 : j]
             hi = z[s + 1 : s + (n - 1) * j + 2 : j]
             slope = (hi - lo) / self.spacing
@@ -198,11 +205,10 @@ class SampledRoad:
 
     def stream(self, dt: float, offsets: tuple[float, ...] = (0.0,)):
         """:func:`stream` for this road: gathers of the samples when they lie on the grid (as :meth:`grid`)."""
-        j = None if self.spacing is None else dt / self.spacing
-        if self.interp != "linear" or self.start != 0.0 or j is None or abs(j - round(j)) > 1e-9 or round(j) < 1:
+        j = self._linear_steps(dt)
+        if j is None:
             offs = jnp.asarray(offsets)
             return lambda k: self.evaluate((k + offs) * dt)
-        j = round(j)
         n = self.zr.shape[-1]
 
         def sample(i):  # z[i] of grid's padded samples: one extrapolated sample at the end
@@ -210,10 +216,7 @@ class SampledRoad:
 
         def at(k):
             heights, slopes = [], []
-            for off in offsets:
-                pos = off * j
-                s = int(np.floor(pos + 1e-9))
-                frac = pos - s
+            for s, frac in _split_offsets(offsets, j):
                 lo, hi = sample(s + k * j), sample(s + 1 + k * j)
                 heights.append(lo + frac * (hi - lo))
                 slopes.append((hi - lo) / self.spacing)
@@ -226,6 +229,30 @@ class SampledRoad:
 INTERPOLATIONS = ("linear", "bspline")
 
 
+def _split_offsets(offsets: tuple[float, ...], j: int) -> list[tuple[int, float]]:
+    """(whole samples, fraction) of each offset of a step of ``j`` samples."""
+    out = []
+    for off in offsets:
+        pos = off * j
+        s = int(np.floor(pos + 1e-9))
+        out.append((s, pos - s))
+    return out
+
+
+def _bspline_basis(u):
+    """The uniform cubic B-spline's weights of control points i-1 .. i+2 at fraction ``u`` of segment i,
+    for the height, slope and curvature, before their divisors 6, 6 h and 6 h^2."""
+    z = ((1 - u) ** 3, 3 * u**3 - 6 * u**2 + 4, -3 * u**3 + 3 * u**2 + 3 * u + 1, u**3)
+    zd = (-3 * (1 - u) ** 2, 9 * u**2 - 12 * u, -9 * u**2 + 6 * u + 3, 3 * u**2)
+    zdd = (6 * (1 - u), 18 * u - 12, 6 - 18 * u, 6 * u)
+    return z, zd, zdd
+
+
+def _combine(w, p):
+    """w[0] p[0] + w[1] p[1] + w[2] p[2] + w[3] p[3], in that order."""
+    return w[0] * p[0] + w[1] * p[1] + w[2] * p[2] + w[3] * p[3]
+
+
 def _bspline(c: jax.Array, t0: jax.Array, h: float, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Uniform cubic B-spline with control points ``c`` at t0 + k h (ends clamped by repetition)."""
     n = c.shape[-1]
@@ -234,10 +261,9 @@ def _bspline(c: jax.Array, t0: jax.Array, h: float, t: jax.Array) -> tuple[jax.A
     u = x - i
     # control points i-1 .. i+2, the ends clamped by repetition (clipped gathers, no padded copy)
     p0, p1, p2, p3 = (c[jnp.clip(i + d, 0, n - 1)] for d in (-1, 0, 1, 2))
-    z = ((1 - u) ** 3 * p0 + (3 * u**3 - 6 * u**2 + 4) * p1 + (-3 * u**3 + 3 * u**2 + 3 * u + 1) * p2 + u**3 * p3) / 6
-    zd = (-3 * (1 - u) ** 2 * p0 + (9 * u**2 - 12 * u) * p1 + (-9 * u**2 + 6 * u + 3) * p2 + 3 * u**2 * p3) / (6 * h)
-    zdd = (6 * (1 - u) * p0 + (18 * u - 12) * p1 + (6 - 18 * u) * p2 + 6 * u * p3) / (6 * h**2)
-    return z, zd, zdd
+    w, wd, wdd = _bspline_basis(u)
+    p = (p0, p1, p2, p3)
+    return _combine(w, p) / 6, _combine(wd, p) / (6 * h), _combine(wdd, p) / (6 * h**2)
 
 
 def stream(road: Any, dt: float, offsets: tuple[float, ...] = (0.0,)):
@@ -274,21 +300,18 @@ def stream_block(road: Any, dt: float, offsets: tuple[float, ...] = (0.0,), n_ro
 
 
 def _block_on_grid(road: Any, dt: float, offsets: tuple[float, ...], n_rows: int | None):
-    if not isinstance(road, SampledRoad) or road.spacing is None or road.start is None or n_rows is None:
+    if not isinstance(road, SampledRoad) or n_rows is None or road.zr.ndim != 1:
         return None
-    if road.zr.ndim != 1:
+    j = road._grid_steps(dt)
+    if j is None:
         return None
-    j = dt / road.spacing
-    if abs(j - round(j)) > 1e-9 or round(j) < 1:
-        return None
-    j, n, sp = round(j), road.zr.shape[-1], road.spacing
+    n, sp = road.zr.shape[-1], road.spacing
     if road.interp == "linear":
-        if road.start != 0.0:
+        if road._linear_steps(dt) is None:
             return None
-        ints = [int(np.floor(off * j + 1e-9)) for off in offsets]
-        fracs = [off * j - s for off, s in zip(offsets, ints, strict=True)]  # stream's arithmetic
-        last = (n_rows - 1) * j + max(ints) + 1  # the last sample index read
-        if last > n:  # more than stream's one extrapolated sample past the end
+        split = _split_offsets(offsets, j)  # stream's arithmetic
+        ints = [s for s, _ in split]
+        if (n_rows - 1) * j + max(ints) + 1 > n:  # past stream's one extrapolated sample
             return None
         z = road.zr
         lo_i = min(ints)
@@ -304,7 +327,7 @@ def _block_on_grid(road: Any, dt: float, offsets: tuple[float, ...], n_rows: int
             extra = 2 * z[n - 1] - z[n - 2]  # stream's sample(i >= n)
             win = jax.lax.dynamic_slice_in_dim(jnp.concatenate([win, extra[None]]), start - s0, width)
             heights, slopes = [], []
-            for s, frac in zip(ints, fracs, strict=True):
+            for s, frac in split:
                 lo = win[s - lo_i :: j][:length]
                 hi = win[s - lo_i + 1 :: j][:length]
                 heights.append(lo + frac * (hi - lo))
@@ -317,16 +340,11 @@ def _block_on_grid(road: Any, dt: float, offsets: tuple[float, ...], n_rows: int
         return None
     # x = (t - start) / spacing = k j + b; B-spline segment floor(x), fraction u fixed per offset
     bs = [(off * dt - road.start) / sp for off in offsets]
-    ints = [int(np.floor(b + 1e-9)) for b in bs]
-    us = [max(0.0, b - i) for b, i in zip(bs, ints, strict=True)]
     if min(bs) < -1e-9 or (n_rows - 1) * j + max(bs) > n - 1 + 1e-9:
         return None  # rows before the first or past the last sample: evaluate's clamped segments
-    weights = []
-    for u in us:
-        w = np.array([(1 - u) ** 3, 3 * u**3 - 6 * u**2 + 4, -3 * u**3 + 3 * u**2 + 3 * u + 1, u**3]) / 6
-        wd = np.array([-3 * (1 - u) ** 2, 9 * u**2 - 12 * u, -9 * u**2 + 6 * u + 3, 3 * u**2]) / (6 * sp)
-        wdd = np.array([6 * (1 - u), 18 * u - 12, 6 - 18 * u, 6 * u]) / (6 * sp**2)
-        weights.append((w, wd, wdd))
+    ints = [int(np.floor(b + 1e-9)) for b in bs]
+    bases = [_bspline_basis(max(0.0, b - i)) for b, i in zip(bs, ints, strict=True)]
+    divisors = (6.0, 6.0 * sp, 6.0 * sp**2)  # _bspline's
     c = road.zr
     lo_i = min(ints)  # control points ints + d - 1 (d = 0..3), the ends clamped by repetition
 
@@ -341,10 +359,10 @@ def _block_on_grid(road: Any, dt: float, offsets: tuple[float, ...], n_rows: int
         padded = jnp.concatenate([win[:1], win, win[-1:], win[-1:]])
         win = jax.lax.dynamic_slice_in_dim(padded, start - s0 + 1, width)
         cols = ([], [], [])
-        for i, wts in zip(ints, weights, strict=True):
+        for i, basis in zip(ints, bases, strict=True):
             pts = [win[i - lo_i + d :: j][:length] for d in range(4)]
-            for col, w in zip(cols, wts, strict=True):
-                col.append(sum(float(w[d]) * pts[d] for d in range(4)))
+            for col, w, div in zip(cols, basis, divisors, strict=True):
+                col.append(_combine([float(x) for x in w], pts) / div)
         return tuple(jnp.stack(col, axis=-1) for col in cols)
 
     return bspline

@@ -153,25 +153,36 @@ def _scan(f, carry, xs, n: int, checkpoint: bool = True, unroll: int = 1, xs_fn=
 
             return jax.lax.scan(one, carry, jnp.arange(n, dtype=jnp.int32), unroll=unroll)
         else:
-
-            def chunk_fn(carry, i):
-                xs_chunk = xs_fn(i * c, c)
-                return jax.lax.scan(f, carry, xs_chunk, length=c, unroll=unroll)
-
-            if checkpoint:
-                chunk_fn = jax.checkpoint(chunk_fn)
-            carry, outs = jax.lax.scan(chunk_fn, carry, jnp.arange(n // c, dtype=jnp.int32))
+            body = _inner(f, c, unroll)
+            carry, outs = _over_chunks(body, carry, None, n, c, checkpoint, xs_fn)
             return carry, jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), outs)
     if not checkpoint or c == 1 or c == n:
         return jax.lax.scan(f, carry, xs, length=n, unroll=unroll)
-
-    @jax.checkpoint
-    def chunk(carry, xs_chunk):
-        return jax.lax.scan(f, carry, xs_chunk, length=c, unroll=unroll)
-
-    xs_c = jax.tree.map(lambda a: a.reshape((n // c, c) + a.shape[1:]), xs)
-    carry, outs = jax.lax.scan(chunk, carry, xs_c, length=n // c)
+    carry, outs = _over_chunks(_inner(f, c, unroll), carry, xs, n, c, checkpoint, None)
     return carry, jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), outs)
+
+
+def _inner(f, c: int, unroll: int):
+    """The sequential scan of ``f`` over one chunk of ``c`` steps."""
+    return lambda carry, xs_chunk: jax.lax.scan(f, carry, xs_chunk, length=c, unroll=unroll)
+
+
+def _over_chunks(body, carry, xs, n: int, c: int, checkpoint: bool, xs_fn):
+    """``body(carry, xs_chunk) -> (carry, out)`` scanned over the n // c chunks of c steps, each
+    chunk ``jax.checkpoint``-ed with ``checkpoint``; a chunk's inputs are ``xs`` cut into chunks
+    or ``xs_fn(i0, c)``. Returns the final carry and the outputs stacked over the chunks."""
+
+    def chunk(carry, x):
+        i, xs_c = x
+        if xs_fn is not None:
+            xs_c = xs_fn(i * c, c)
+        return body(carry, xs_c)
+
+    if checkpoint:
+        chunk = jax.checkpoint(chunk)
+    if xs is not None:
+        xs = jax.tree.map(lambda a: a.reshape((n // c, c) + a.shape[1:]), xs)
+    return jax.lax.scan(chunk, carry, (jnp.arange(n // c, dtype=jnp.int32), xs))
 
 
 def _checkpointed_scan(f, carry, xs, n: int, checkpoint: bool = True):
@@ -255,23 +266,14 @@ def drive(
         (_, r), _ = _scan(body, (carry0, r0), xs, n_save, checkpoint, unroll, xs_fn)
         return reducer.finish(car, r)
 
-    n_chunks = n_save // c
-
-    def chunk(cr, x):
+    def chunk(cr, xs_c):
         carry, r = cr
-        i, xs_c = x
-        if xs_fn is not None:
-            xs_c = xs_fn(i * c, c)
         carry, raws = jax.lax.scan(advance, carry, xs_c, length=c, unroll=unroll)
         return (carry, reducer.update_chunk(car, r, jax.vmap(outputs)(raws))), None
 
     if xs_fn is not None and xs is not None:
         raise ValueError("drive: give xs or xs_fn, not both")
-    if xs is not None:
-        xs = jax.tree.map(lambda a: a.reshape((n_chunks, c) + a.shape[1:]), xs)
-    if checkpoint:
-        chunk = jax.checkpoint(chunk)
-    (_, r), _ = jax.lax.scan(chunk, (carry0, r0), (jnp.arange(n_chunks, dtype=jnp.int32), xs))
+    (_, r), _ = _over_chunks(chunk, (carry0, r0), xs, n_save, c, checkpoint, xs_fn)
     return reducer.finish(car, r)
 
 
