@@ -60,6 +60,8 @@ __all__ = [
     "sensor_bound",
     "sensor_controller",
     "sampled_controller",
+    "sampled_loop_rms",
+    "sampled_bound",
     "SENSOR_MEASURES",
 ]
 
@@ -457,19 +459,29 @@ def sensor_bound(
     ``travel_rms_max`` [m]: also keep the RMS suspension travel at or below it (an outer bisection
     on log q_travel; without it the optimum lets the body float far from the wheel: with position
     sensors the travel RMS reaches 0.2-0.3 m)."""
+    kw = dict(band=band, Ts=Ts, actuator_hz=actuator_hz, w_road=w_road)
+
+    def rms(qt: float, q_travel: float) -> dict[str, float]:
+        return sensor_design(car, sensors, qt, r_force, q_travel=q_travel, **kw)["rms"]
+
+    return _bound(rms, car, band, w_road, r_force, tyre_ratio, travel_rms_max, iters, "sensor_bound")
+
+
+def _bound(rms, car, band, w_road, r_force, tyre_ratio, travel_rms_max, iters, who) -> dict[str, float]:
+    """The ``rms(q_tyre, q_travel)`` design with the lowest Wk ratio at the tyre ratio, the RMS travel
+    at most ``travel_rms_max`` (bisections on log q_tyre inside log q_travel)."""
     check_range("tyre_ratio", tyre_ratio, low=0.0)
     passive = passive_sensor_rms(car, band, w_road)
-    kw = dict(band=band, Ts=Ts, actuator_hz=actuator_hz, w_road=w_road)
 
     def at_tyre(q_travel: float) -> dict[str, float]:
         def point(qt: float) -> dict[str, float]:
-            r = sensor_design(car, sensors, qt, r_force, q_travel=q_travel, **kw)["rms"]
+            r = rms(qt, q_travel)
             row = {"q_tyre": qt, "q_travel": q_travel, "r_force": r_force, **r}
             for k in ("aw", "acc", "tyre", "travel"):
                 row[f"{k}_ratio"] = r[k] / passive[k]
             return row
 
-        return _bisect_q_tyre(point, tyre_ratio, iters, "sensor_bound")
+        return _bisect_q_tyre(point, tyre_ratio, iters, who)
 
     free = at_tyre(0.0)
     if travel_rms_max is None or free["travel"] <= travel_rms_max:
@@ -478,7 +490,7 @@ def sensor_bound(
     lo, hi = math.log(1e-4), math.log(1e4)  # RMS travel falls as q_travel grows
     best = at_tyre(math.exp(hi))
     if best["travel"] > travel_rms_max:
-        raise ValueError(f"sensor_bound: travel_rms_max = {travel_rms_max:g} m is below what any q_travel reaches")
+        raise ValueError(f"{who}: travel_rms_max = {travel_rms_max:g} m is below what any q_travel reaches")
     for _ in range(max(8, iters // 2)):
         mid = 0.5 * (lo + hi)
         pt = at_tyre(math.exp(mid))
@@ -719,3 +731,132 @@ def sampled_controller(
         measures=tuple(SENSOR_MEASURES[name] for name, _ in chans),
         label=label,
     )
+
+
+def _dlyap(F: np.ndarray, M: np.ndarray, who: str) -> np.ndarray:
+    """The stationary covariance X = F X F' + M (doubling: X = sum_k F^k M F'^k; F's spectral radius
+    must be < 1; close to 1 takes log2 of 1 / (1 - radius) doublings)."""
+    X, Fk = 0.5 * (M + M.T), F
+    for _ in range(80):
+        dX = Fk @ X @ Fk.T
+        X = X + dX
+        Fk = Fk @ Fk
+        if np.linalg.norm(dX, 1) <= 1e-15 * np.linalg.norm(X, 1) and np.linalg.norm(Fk, 1) < 1e-8:
+            return 0.5 * (X + X.T)
+    raise ValueError(f"{who}: the sampled loop's stationary covariance did not converge (radius too close to 1)")
+
+
+def _within_period(A: np.ndarray, Wn: np.ndarray, Ts: float, nodes: int = 8) -> np.ndarray:
+    """The integral over one period of P(tau), the covariance a white input of intensity ``Wn`` builds up
+    tau after a sample (Gauss-Legendre; P is smooth in tau)."""
+    x, wts = np.polynomial.legendre.leggauss(nodes)
+    taus = 0.5 * Ts * (x + 1.0)
+    return 0.5 * Ts * sum(w * _van_loan_noise(A, Wn, t) for w, t in zip(wts, taus, strict=True))
+
+
+def sampled_loop_rms(
+    car: QuarterCar,
+    ctrl: Any,
+    sensors: Any,
+    *,
+    band: tuple[float, float],
+    delay: bool = False,
+    actuator_hz: float | None = 20.0,
+    w_road: float | None = None,
+    quant_step: float = 0.0,
+) -> dict[str, float]:
+    """Stationary RMS of the linear sampled-data loop: the design model of ``car`` (:func:`sensor_plant`,
+    the band-limited road) under the :class:`~qcar_jax.controllers.DiscreteStateSpace` ``ctrl`` at its
+    period, the command held between samples (applied one period late with ``delay``), each sensor
+    channel white noise of its RMS per sample (+ ``quant_step``^2 / 12 on the position channels,
+    the ADC's rounding as white noise), no saturation.
+
+    Exact between samples: each output's mean square is its integral over the period (the held command
+    and the road noise that arrives within the period included) divided by the period. Returns the RMS
+    of ``aw``, ``acc``, ``tyre``, ``travel``, ``u`` (applied force), ``u_cmd`` (the held command) and
+    ``radius``, the loop's spectral radius (>= 1: a ValueError)."""
+    chans = _sensors(sensors)
+    if chans is None:
+        raise ValueError("sensors = None (full information): sampled_loop_rms needs a sensor set")
+    want = tuple(SENSOR_MEASURES[name] for name, _ in chans)
+    if tuple(ctrl.measures) != want:
+        raise ValueError(f"ctrl.measures = {tuple(ctrl.measures)}; these sensors give {want}")
+    check_range("quant_step", quant_step, low=0.0, low_inclusive=True, unit="m")
+    Ts = float(ctrl.Ts)
+    p = sensor_plant(car, band, actuator_hz)
+    w = iso_road_intensity() if w_road is None else float(w_road)
+    A, B, E, rows = p["A"], p["B"], p["E"], p["rows"]
+    n = A.shape[0]
+    Wn = w * np.outer(E, E)
+    Phi, Gam, _ = _van_loan_cost(A, B[:, None], np.zeros((n + 1, n + 1)), Ts)
+    Gam = Gam[:, 0]
+    Wd = _van_loan_noise(A, Wn, Ts)
+    Cm = np.stack([rows[name][0] for name, _ in chans])
+    pos = np.array([name in ("zs", "zu", "travel") for name, _ in chans])
+    V = np.diag(np.array([r for _, r in chans]) ** 2 + np.where(pos, quant_step**2 / 12.0, 0.0))
+    Ad, Bu, By, C, D = (np.asarray(getattr(ctrl, k), float) for k in ("Ad", "Bu", "By", "C", "D"))
+    nc, ny = Ad.shape[0], len(chans)
+    # xi = [x; w] (+ [c], the command applied now, with the delay); c = Tc xi + tv v
+    if not delay:
+        Tc, tv = np.r_[D @ Cm, C], D
+        F = np.block(
+            [[Phi + np.outer(Gam, D @ Cm), np.outer(Gam, C)], [np.outer(Bu, D @ Cm) + By @ Cm, Ad + np.outer(Bu, C)]]
+        )
+        Gv = np.vstack([np.outer(Gam, D), np.outer(Bu, D) + By])
+        Gw = np.vstack([np.eye(n), np.zeros((nc, n))])
+    else:
+        Tc, tv = np.r_[np.zeros(n + nc), 1.0], np.zeros(ny)
+        F = np.zeros((n + nc + 1,) * 2)
+        F[:n, :n], F[:n, -1] = Phi, Gam
+        F[n : n + nc, :n], F[n : n + nc, n : n + nc], F[n : n + nc, -1] = By @ Cm, Ad, Bu
+        F[-1, :n], F[-1, n : n + nc] = D @ Cm, C
+        Gv = np.vstack([np.zeros((n, ny)), By, D[None, :]])
+        Gw = np.vstack([np.eye(n), np.zeros((nc + 1, n))])
+    radius = float(np.max(np.abs(np.linalg.eigvals(F))))
+    if radius >= 1.0:
+        raise ValueError(f"sampled_loop_rms: the sampled loop is unstable (spectral radius {radius:.8f})")
+    S = _dlyap(F, Gw @ Wd @ Gw.T + Gv @ V @ Gv.T, "sampled_loop_rms")
+    Tx = np.hstack([np.eye(n), np.zeros((n, F.shape[0] - n))])
+    T = np.vstack([Tx, Tc])
+    t = np.vstack([np.zeros((n, ny)), tv[None, :]])
+    Cxc = T @ S @ T.T + t @ V @ t.T  # covariance of [x_k; c_k]
+    Pin = _within_period(A, Wn, Ts)
+    out = {}
+    for name in ("aw", "acc", "tyre", "travel", "u"):
+        c, d = rows[name]
+        h = np.r_[c, d]
+        M = _van_loan_cost(A, B[:, None], np.outer(h, h), Ts)[2]
+        out[name] = float(np.sqrt(max((np.sum(M * Cxc) + c @ Pin @ c) / Ts, 0.0)))
+    out["u_cmd"] = float(np.sqrt(max(Cxc[-1, -1], 0.0)))
+    out["radius"] = radius
+    return out
+
+
+def sampled_bound(
+    car: QuarterCar,
+    sensors: Any,
+    *,
+    band: tuple[float, float],
+    tyre_ratio: float = 1.0,
+    travel_rms_max: float | None = None,
+    r_force: float = 1e-4,
+    Ts: float = 1e-3,
+    delay: bool = False,
+    actuator_hz: float | None = 20.0,
+    w_road: float | None = None,
+    quant_step: float = 0.0,
+    iters: int = 30,
+) -> dict[str, float]:
+    """:func:`sensor_bound` for a controller sampled every ``Ts``: the lowest Wk ratio of the sampled-data
+    LQG (:func:`sampled_controller`, designed for ``car``: the mass known) in its own sampled loop
+    (:func:`sampled_loop_rms`: the command held, with ``delay`` applied a period late, the ADC's
+    rounding as noise), the RMS tyre load at ``tyre_ratio`` x passive. For this linear model and cost
+    no controller sampled at ``Ts`` does better (the discrete separation theorem; the cost between
+    samples is exact)."""
+    kw = dict(band=band, actuator_hz=actuator_hz, w_road=w_road, quant_step=quant_step)
+
+    def rms(qt: float, q_travel: float) -> dict[str, float]:
+        ctrl = sampled_controller(car, sensors, qt, r_force, Ts=Ts, delay=delay, q_travel=q_travel, **kw)
+        return sampled_loop_rms(car, ctrl, sensors, delay=delay, **kw)
+
+    return _bound(rms, car, band, w_road, r_force, tyre_ratio, travel_rms_max, iters, "sampled_bound")

@@ -1,0 +1,155 @@
+"""The sampled-data bound (h2bound.sampled_loop_rms, h2bound.sampled_bound): the stationary RMS of a
+1-kHz LQG loop against a SciPy covariance propagation through substeps, the LQG's optimality in its
+own loop, and the continuous bound as the period shrinks."""
+
+import numpy as np
+import pytest
+import scipy.integrate as si
+import scipy.linalg as sl
+
+import qcar_jax as q
+from qcar_jax import h2bound as hb
+
+CAR = q.QuarterCar.paper()
+BAND = (0.22, 56.6)
+W = hb.iso_road_intensity()
+QUANT = 1e-5
+
+
+def _reference_rms(car, ctrl, sensors, delay, n_sub=40):
+    """Independent of h2bound's sampled-loop code: SciPy's expm and a dense Kronecker solve for the
+    covariance at the samples, then the covariance of [x; c] stepped through ``n_sub`` substeps of the
+    period (the command held) and each output's mean square integrated by Simpson's rule."""
+    p = hb.sensor_plant(car, BAND, 20.0)
+    A, B, E, rows = p["A"], p["B"][:, None], p["E"][:, None], p["rows"]
+    n = A.shape[0]
+    chans = hb.SENSOR_SETS[sensors]
+    Wn = W * E @ E.T
+
+    def zoh(h):
+        M = np.zeros((n + 1, n + 1))
+        M[:n, :n], M[:n, n:] = A, B
+        eM = sl.expm(M * h)
+        return eM[:n, :n], eM[:n, n:]
+
+    def noise(h):
+        H = np.block([[-A, Wn], [np.zeros((n, n)), A.T]])
+        eH = sl.expm(H * h)
+        return eH[n:, n:].T @ eH[:n, n:]
+
+    Phi, Gam = zoh(ctrl.Ts)
+    Wd = noise(ctrl.Ts)
+    Cm = np.stack([rows[name][0] for name, _ in chans])
+    var = [r**2 + (QUANT**2 / 12 if name in ("zs", "zu", "travel") else 0.0) for name, r in chans]
+    V = np.diag(var)
+    Ad, Bu, By, C, D = (np.asarray(getattr(ctrl, k)) for k in ("Ad", "Bu", "By", "C", "D"))
+    Bu, C, D = Bu[:, None], C[None, :], D[None, :]
+    nc, ny = Ad.shape[0], len(chans)
+    if not delay:  # c = C w + D (Cm x + v), applied now
+        Fx = np.hstack([Phi + Gam @ D @ Cm, Gam @ C])
+        Fw = np.hstack([(Bu @ D + By) @ Cm, Ad + Bu @ C])
+        F = np.vstack([Fx, Fw])
+        Gv = np.vstack([Gam @ D, Bu @ D + By])
+        Gw = np.vstack([np.eye(n), np.zeros((nc, n))])
+        Tc, tv = np.hstack([D @ Cm, C]), D
+    else:  # state [x; w; c]: c applied now, the new command applied next period
+        zx, zw = np.zeros((n, nc)), np.zeros((nc, n))
+        F = np.block(
+            [
+                [Phi, zx, Gam],
+                [By @ Cm, Ad, Bu],
+                [D @ Cm, C, np.zeros((1, 1))],
+            ]
+        )
+        del zw
+        Gv = np.vstack([np.zeros((n, ny)), By, D])
+        Gw = np.vstack([np.eye(n), np.zeros((nc + 1, n))])
+        Tc, tv = np.hstack([np.zeros((1, n + nc)), np.ones((1, 1))]), np.zeros((1, ny))
+    # S = F S F' + Q by one dense Kronecker solve (SciPy's solver, a bilinear map, loses the loop's
+    # slowest mode, |1 - radius| ~ 1e-7)
+    Q = Gw @ Wd @ Gw.T + Gv @ V @ Gv.T
+    # in a balanced basis (the physical states span 1e-5 m to 1e3 N)
+    m = F.shape[0]
+    Fb, Tb = sl.matrix_balance(F, permute=False)
+    ti = 1.0 / np.diag(Tb)
+    Qb = ti[:, None] * Q * ti[None, :]
+    Sb = np.linalg.solve(np.eye(m * m) - np.kron(Fb, Fb), Qb.reshape(-1)).reshape(m, m)
+    S = np.diag(Tb)[:, None] * (0.5 * (Sb + Sb.T)) * np.diag(Tb)[None, :]
+    T = np.vstack([np.hstack([np.eye(n), np.zeros((n, F.shape[0] - n))]), Tc])
+    t = np.vstack([np.zeros((n, ny)), tv])
+    Sig = T @ S @ T.T + t @ V @ t.T
+    h = ctrl.Ts / n_sub
+    Ph, Gh = zoh(h)
+    Mh = np.block([[Ph, Gh], [np.zeros((1, n)), np.ones((1, 1))]])
+    Qh = np.zeros((n + 1, n + 1))
+    Qh[:n, :n] = noise(h)
+    vals = {k: [] for k in ("aw", "acc", "tyre", "travel", "u")}
+    for _ in range(n_sub + 1):
+        for k in vals:
+            c = np.r_[rows[k][0], rows[k][1]]
+            vals[k].append(c @ Sig @ c)
+        Sig = Mh @ Sig @ Mh.T + Qh
+    return {k: float(np.sqrt(si.simpson(v, dx=h) / ctrl.Ts)) for k, v in vals.items()}
+
+
+@pytest.mark.parametrize(("sensors", "delay", "ms"), [("S1", False, 260.0), ("S2", False, 200.0), ("S2", True, 200.0)])
+def test_sampled_loop_rms_matches_a_substep_covariance_propagation(sensors, delay, ms):
+    heavy = CAR.replace(ms=ms)  # the plant is not the design car: a general loop, not the LQG's own
+    ctrl = hb.sampled_controller(CAR, sensors, 20.0, 0.1, band=BAND, delay=delay, quant_step=QUANT, noise_scale=3.0)
+    got = hb.sampled_loop_rms(heavy, ctrl, sensors, band=BAND, delay=delay, quant_step=QUANT)
+    want = _reference_rms(heavy, ctrl, sensors, delay)
+    for k in want:
+        assert got[k] == pytest.approx(want[k], rel=2e-6), k
+    assert 0.99 < got["radius"] < 1.0
+
+
+def _cost(r, q_tyre, r_force):
+    return r["aw"] ** 2 + q_tyre * r["tyre"] ** 2 + r_force * (r["u_cmd"] / 1e3) ** 2
+
+
+@pytest.mark.parametrize("delay", [False, True])
+def test_the_sampled_lqg_is_optimal_in_its_own_loop(delay):
+    """The design's own weighted cost, evaluated in the exact sampled loop, rises when its gain is
+    scaled either way (the discrete LQG minimises it over every controller sampled at Ts)."""
+    qt, rf = 20.0, 0.1
+    ctrl = hb.sampled_controller(CAR, "S2", qt, rf, band=BAND, delay=delay, quant_step=QUANT)
+    kw = dict(band=BAND, delay=delay, quant_step=QUANT)
+    J0 = _cost(hb.sampled_loop_rms(CAR, ctrl, "S2", **kw), qt, rf)
+    for s in (0.97, 1.03):
+        if delay:  # the command state's row of Ad is the gain too
+            Ad = np.array(ctrl.Ad)
+            Ad[-1] *= s
+            pert = ctrl.replace(C=ctrl.C * s, D=ctrl.D * s, Ad=Ad, By=np.vstack([ctrl.By[:-1], ctrl.By[-1:] * s]))
+        else:
+            pert = ctrl.replace(C=ctrl.C * s, D=ctrl.D * s)
+        assert _cost(hb.sampled_loop_rms(CAR, pert, "S2", **kw), qt, rf) > J0 * (1 + 1e-6), s
+    # a wrong noise model (the filter trusting the sensors less) costs too
+    worse = hb.sampled_controller(CAR, "S2", qt, rf, band=BAND, delay=delay, quant_step=QUANT, noise_scale=2.0)
+    assert _cost(hb.sampled_loop_rms(CAR, worse, "S2", **kw), qt, rf) > J0 * (1 + 1e-4)
+
+
+def test_the_sampled_bound_tends_to_the_continuous_one_as_the_period_shrinks():
+    """The continuous bound models each channel as white noise of intensity rms^2 Ts: the same
+    information density, so the sampled bound's excess over it is the sampling's own cost and
+    shrinks with Ts; a one-period delay costs more."""
+    kw = dict(band=BAND, travel_rms_max=0.03, r_force=1.0, iters=14)
+    gaps = []
+    for Ts in (2e-3, 1e-3, 2.5e-4):
+        cont = hb.sensor_bound(CAR, "S2", Ts=Ts, **kw)["aw_ratio"]
+        samp = hb.sampled_bound(CAR, "S2", Ts=Ts, **kw)
+        assert samp["tyre_ratio"] == pytest.approx(1.0, abs=2e-3)
+        gaps.append(samp["aw_ratio"] - cont)
+    assert 0 < gaps[2] < gaps[1] < gaps[0]
+    assert gaps[2] < 0.003
+    late = hb.sampled_bound(CAR, "S2", Ts=1e-3, delay=True, **kw)["aw_ratio"]
+    assert late > gaps[1] + hb.sensor_bound(CAR, "S2", Ts=1e-3, **kw)["aw_ratio"]
+
+
+def test_sampled_loop_rms_says_what_is_wrong():
+    ctrl = hb.sampled_controller(CAR, "S2", 20.0, 0.1, band=BAND)
+    with pytest.raises(ValueError, match="measures"):
+        hb.sampled_loop_rms(CAR, ctrl, "S1", band=BAND)
+    with pytest.raises(ValueError, match="full information"):
+        hb.sampled_loop_rms(CAR, ctrl, None, band=BAND)
+    with pytest.raises(ValueError, match="unstable.*spectral radius"):
+        hb.sampled_loop_rms(CAR, ctrl.replace(C=ctrl.C * 40.0, D=ctrl.D * 40.0), "S2", band=BAND)
