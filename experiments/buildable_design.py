@@ -1,7 +1,7 @@
 """A design you could build: every family under one digital spec -> docs/buildable_design.md.
 
     python experiments/buildable_design.py [--config configs/buildable.toml] [--out runs/buildable]
-        [--mc-n N] [--only select,stability,stress,heldout,spread,montecarlo,report]
+        [--mc-n N] [--only select,mass_bounds,stability,stress,heldout,spread,montecarlo,report]
 
 The spec (configs/buildable.toml): a controller sampled at 1 kHz (ZOH or Tustin), a first-order
 20 Hz actuator, 3 kN saturation, a 10 um ADC step, noisy sensors (S1: zs, zu with 0.1 mm RMS; S2:
@@ -18,6 +18,10 @@ mass anywhere in 150-400 kg. For each design:
     road class: how far the worst of the held-out roads lies from a design's mean;
 (c) a Monte Carlo of the body mass, ms ~ U(150, 400) on ISO C at 20 m/s (each sample its own
     road and noise): how many diverged, p50 / p95 of the comfort and tyre ratios.
+
+The bound per body mass and road (step mass_bounds): qcar_jax.h2bound.sensor_bound (continuous) and
+sampled_bound (the sampled-data LQG at Ts in its own sampled loop, without and with the delay), the
+mass known; each tuned design's held-out Wk is divided by it on the same road and mass.
 
 The LQG designs are the H2-optimal controllers of each sensor set (qcar_jax.h2bound.
 sensor_controller) at the force weight that keeps the sampled loop stable over the mass range;
@@ -58,7 +62,7 @@ NOMINAL = q.QuarterCar.paper()
 SENSOR_NOISE = {"zs": "noise_rms_zs", "zu": "noise_rms_zu", "travel": "noise_rms_travel", "acc": "noise_rms_acc"}
 SELECT_META = ("passive", "design_masses", "design_road")
 SAT_LIMIT = 0.01  # a rollout clipped more often than this is a saturation-held limit cycle
-STEPS = ("select", "stability", "stress", "heldout", "spread", "montecarlo", "report")
+STEPS = ("select", "mass_bounds", "stability", "stress", "heldout", "spread", "montecarlo", "report")
 TUNED = ("LQG", "FixedOrder")  # the designs made for the spec (cache keys name their parameters; Monte Carlo)
 FROM_FILE = "tuned robust"  # designs read from configs/tuned_poles.json (cache keys name their poles)
 
@@ -213,6 +217,58 @@ def bounds_step(c: dict, cache: Cache) -> dict:
 def _bound_row(bounds: dict, sname: str, rf: float) -> dict | None:
     row = bounds.get(f"{sname}|{rf:g}")
     return None if row is None or "error" in row else row["bound"]
+
+
+def mass_bounds_step(c: dict, cache: Cache) -> dict:
+    """The bound per sensor set, body mass and road, the mass known: continuous time
+    (h2bound.sensor_bound, on the bound's road) and sampled at Ts (h2bound.sampled_bound, without and
+    with the one-sample delay, the ADC step as noise; on the bound's road and on every held-out road)."""
+    done = cache.get("mass_bounds")
+    B, sp, ev = c["bound"], c["spec"], c["evaluation"]
+    design_road = (B["road_class"], float(B["speed"]))
+    held_roads = [(cl, float(v)) for cl in ev["classes"] for v in ev["speeds"]]
+    masses = sorted({*map(float, B["masses"]), *map(float, ev["masses"])})
+    cases = []
+    for sname in c["sensors"]:
+        for rf in B["mass_r_force"]:
+            for ms in masses:
+                cases.append((sname, rf, ms, *design_road, "continuous"))
+                for road in [design_road] + [r for r in held_roads if r != design_road and ms in ev["masses"]]:
+                    for kind in ("sampled", "sampled, delay"):
+                        cases.append((sname, rf, ms, *road, kind))
+    todo = [cs for cs in cases if "|".join(map(str, cs)) not in done]
+    for sname, rf, ms, cl, v, kind in tqdm(todo, desc="bounds per mass and road", disable=None):
+        key = "|".join(map(str, (sname, rf, ms, cl, v, kind)))
+        car = NOMINAL.replace(ms=ms)
+        kw = dict(
+            band=band(v),
+            w_road=hb.iso_road_intensity(cl, v),
+            tyre_ratio=1.0,
+            travel_rms_max=B["travel_rms_max"],
+            r_force=rf,
+            Ts=sp["Ts"],
+            actuator_hz=sp["actuator_hz"],
+            iters=B["iters"],
+        )
+        t0 = time.perf_counter()
+        try:
+            if kind == "continuous":
+                b = hb.sensor_bound(car, sensor_tuple(c, sname), **kw)
+            else:
+                b = hb.sampled_bound(
+                    car, sensor_tuple(c, sname), delay=kind.endswith("delay"), quant_step=sp["quant_step"], **kw
+                )
+            row = {"aw_ratio": b["aw_ratio"], "tyre_ratio": b["tyre_ratio"], "travel": b["travel"], "u_cmd": b["u_cmd"]}
+        except ValueError as e:
+            row = {"error": str(e)}
+        done[key] = row | {"wall_s": time.perf_counter() - t0}
+        cache.put("mass_bounds", done)
+    return done
+
+
+def mass_bound(mb: dict, sname: str, rf: float, ms: float, cl: str, v: float, kind: str) -> float | None:
+    r = mb.get("|".join(map(str, (sname, rf, float(ms), cl, float(v), kind))))
+    return None if r is None or "error" in r else r["aw_ratio"]
 
 
 def lqg_candidate(c: dict, bounds: dict, sname: str, rf: float, ns: float, qs: float, delay: bool):
@@ -732,7 +788,21 @@ def _mc_arrays(rec: dict, n: int) -> dict[str, np.ndarray]:
 
 
 def report(
-    c, des, bounds, select, stab, stress, held, mc, out_md, out_json, n_mc: int, ranges=None, fixed=None, spread=None
+    c,
+    des,
+    bounds,
+    select,
+    stab,
+    stress,
+    held,
+    mc,
+    out_md,
+    out_json,
+    n_mc: int,
+    ranges=None,
+    fixed=None,
+    spread=None,
+    mbounds=None,
 ) -> None:
     ev = c["evaluation"]
     B = c["bound"]
@@ -895,6 +965,7 @@ def report(
                 }
             L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {div} / {pinned} |")
     L += _spread_section(c, des, spread or {}, summary)
+    L += _mass_bound_section(c, des, held, mbounds or {})
     L += ["", "## (c) Monte Carlo of the body mass", ""]
     if mc:
         L += [
@@ -931,7 +1002,7 @@ def report(
         "",
     ]
     at = L.index("## The bound, and what ignoring the sampling costs")
-    L[at:at] = _brief(c, des, bounds, stab, summary, mc, n_mc, ranges, worst_road)[1:] + [""] + USING
+    L[at:at] = _brief(c, des, bounds, stab, summary, mc, n_mc, ranges, worst_road, held, mbounds)[1:] + [""] + USING
     write_text(out_md, "\n".join(L))
     best = {}
     for sname in c["sensors"]:
@@ -1098,6 +1169,115 @@ USING = [
 TARGET_WK = {"S1": 0.92, "S2": 0.86}
 
 
+
+
+def _f3(x) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def bound_ratios(c: dict, name: str, d: dict, delay: bool, held: dict, mb: dict) -> dict | None:
+    """A design's held-out Wk ratio over the sampled bound (r_force: the smallest of [bound] mass_r_force; the
+    design's delay setting) on the same road and mass: per held-out mass ``here`` (on the bound's road),
+    ``worst`` over the held-out roads and its ``road``; ``lo``, ``hi``: the bound's range."""
+    B, ev = c["bound"], c["evaluation"]
+    rec, pas = held.get(dkey(name, d, delay)), held.get("passive", {})
+    if rec is None:
+        return None
+    rf0 = min(B["mass_r_force"])
+    kind = "sampled, delay" if delay else "sampled"
+    cl0, v0 = B["road_class"], float(B["speed"])
+    out, lo, hi = [], math.inf, -math.inf
+    for ms in ev["masses"]:
+        ratio = {}
+        for cl in ev["classes"]:
+            for v in map(float, ev["speeds"]):
+                lab = f"{cl}|{v:g}|{ms:g}"
+                bnd = mass_bound(mb, d["sensors"], rf0, ms, cl, v, kind)
+                if bnd is None or lab not in rec or lab not in pas:
+                    continue
+                lo, hi = min(lo, bnd), max(hi, bnd)
+                ratio[(cl, v)] = rec[lab]["wk_rms_acc"] / pas[lab]["wk_rms_acc"] / bnd
+        if not ratio:
+            out.append(None)
+            continue
+        (wc, wv), wr = max(ratio.items(), key=lambda kv: kv[1])
+        out.append({"here": ratio.get((cl0, v0)), "worst": wr, "road": f"{wc} {wv:g}"})
+    return {"masses": out, "lo": lo, "hi": hi}
+
+def _mass_bound_section(c: dict, des: dict, held: dict, mb: dict) -> list[str]:
+    """The bound per mass (the bound's road) and each tuned design's held-out Wk against the sampled bound
+    on the same road and mass."""
+    if not mb:
+        return []
+    B, ev = c["bound"], c["evaluation"]
+    cl0, v0 = B["road_class"], float(B["speed"])
+    masses = sorted({*map(float, B["masses"]), *map(float, ev["masses"])})
+    kinds = ("continuous", "sampled", "sampled, delay")
+
+    L = [
+        "",
+        "## The bound per body mass and road",
+        "",
+        "The mass known (the design car is the plant), RMS tyre load = passive, RMS travel <= "
+        f"{B['travel_rms_max'] * 1e3:g} mm; ratios to the linear passive car",
+        "of the same mass and road. Continuous: `h2bound.sensor_bound`; sampled: `h2bound.sampled_bound`, the "
+        f"sampled-data LQG at {c['spec']['Ts'] * 1e3:g} ms",
+        "in its own sampled loop (the command held, the cost between samples exact, the ADC step as noise),",
+        "without and with the one-sample delay. On the bound's road (ISO "
+        f"{cl0} at {v0:g} m/s), Wk x passive:",
+        "",
+        "| sensors | body mass [kg] | "
+        + " | ".join(f"{k}, r_force {rf:g}" for rf in B["mass_r_force"] for k in kinds)
+        + " |",
+        "|---|---|" + "---|" * (len(kinds) * len(B["mass_r_force"])),
+    ]
+    for sname in c["sensors"]:
+        for ms in masses:
+            cells = [_f3(mass_bound(mb, sname, rf, ms, cl0, v0, k)) for rf in B["mass_r_force"] for k in kinds]
+            L.append(f"| {sname} | {ms:g} | " + " | ".join(cells) + " |")
+    rf0 = min(B["mass_r_force"])
+    roads = [(cl, float(v)) for cl in ev["classes"] for v in ev["speeds"]]
+    sname0 = next(iter(c["sensors"]))
+    u = {
+        (cl, v): r["u_cmd"]
+        for (cl, v) in roads
+        if (r := mb.get("|".join(map(str, (sname0, rf0, float(NOMINAL.ms), cl, v, "sampled"))), {})) and "u_cmd" in r
+    }
+    u_lo, u_hi = (min(u.values()), max(u.values())) if u else (math.nan, math.nan)
+    u0 = u.get((cl0, v0), math.nan)
+    L += [
+        "",
+        f"Held-out roads: the sampled bound (r_force {rf0:g}) changes with the road because the sensor noise does not "
+        "(a rough road moves the car",
+        "further above the same noise) and the road's band moves with the speed; each road's bound is the "
+        "LQG designed for that road, so no one",
+        f"controller reaches them all. {sname0}'s RMS command at {NOMINAL.ms:g} kg spans {u_lo:.0f}-{u_hi:.0f} N over "
+        f"the roads ({u0:.0f} N on ISO {cl0} {v0:g} m/s; 3 kN saturation).",
+        "Per tuned design and mass, its held-out Wk ratio divided by the sampled bound "
+        "(its own delay setting) on the same",
+        f"road and mass: on the bound's road (ISO {cl0} {v0:g} m/s) / the worst of the {len(roads)} held-out roads "
+        "(that road). 1.05 is the issue's",
+        "'within about 5 % of its bound'. Last column: the bound's range over the roads and masses.",
+        "",
+        "| design | delay | "
+        + " | ".join(f"{m:g} kg: ISO {cl0} {v0:g} / worst (road)" for m in ev["masses"])
+        + " | bound range |",
+        "|---|---|" + "---|" * (len(ev["masses"]) + 1),
+    ]
+    for name, d in des.items():
+        if not name.startswith(TUNED):
+            continue
+        for delay in d.get("delays", (False, True)):
+            per = bound_ratios(c, name, d, delay, held, mb)
+            if per is None:
+                continue
+            cells = [
+                "-" if r is None else f"{_f3(r['here'])} / {r['worst']:.3f} ({r['road']})" for r in per["masses"]
+            ]
+            rng_ = "-" if per["lo"] > per["hi"] else f"{per['lo']:.3f}-{per['hi']:.3f}"
+            L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {rng_} |")
+    return L
+
 def best_design(c: dict, des: dict, summary: dict, sname: str, delay: bool) -> str | None:
     """The design for ``sname`` (one made for the spec) with the most of the held-out limits met
     (tyre <= 1, peak travel <= the limit, every rollout bounded), then the lowest worst Wk ratio."""
@@ -1125,7 +1305,7 @@ def _road_words(label: str) -> str:
     return f"ISO {cls} at {speed} m/s"
 
 
-def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None, worst_road=None) -> list[str]:
+def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None, worst_road=None, held=None, mb=None) -> list[str]:
     """The results in brief: per LQG design, the targets of issue 17 met or not, with the numbers."""
     L = [
         "",
@@ -1218,6 +1398,25 @@ def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None, worst_road=None
                 f"the LQG's {worst(lq, 'wk'):.3f} / {worst(lq, 'tyre'):.3f} / {worst(lq, 'travel'):.3f} m."
             )
         L.append(line)
+    parts = []
+    for name, d in des.items():
+        if not name.startswith(TUNED) or not mb:
+            continue
+        delay = d["delays"][0]
+        per = bound_ratios(c, name, d, delay, held or {}, mb)
+        here = [r["here"] for r in (per or {}).get("masses", []) if r and r["here"] is not None]
+        if here:
+            worst = max(r["worst"] for r in per["masses"] if r)
+            parts.append(f"{name} {min(here):.3f}-{max(here):.3f} ({worst:.3f})")
+    if parts:
+        B, ev = c["bound"], c["evaluation"]
+        L.append(
+            f"- **Against the bound of its own sensors**, sampled at {c['spec']['Ts'] * 1e3:g} ms with the design's "
+            f"delay setting, the mass known, r_force {min(B['mass_r_force']):g} "
+            "([the bound per body mass and road](#the-bound-per-body-mass-and-road)): Wk / bound at "
+            f"{min(ev['masses']):g}-{max(ev['masses']):g} kg on ISO {B['road_class']} at {B['speed']:g} m/s "
+            "(the worst held-out road): " + "; ".join(parts) + "."
+        )
     return L
 
 
@@ -1255,6 +1454,8 @@ def main(argv=None) -> int:
     print("the sampled-data LQG candidates (radius over the mass grid, the design road)", flush=True)
     select = select_step(c, cache, bounds) if "select" in steps else cache.get("select")
     ranges = ranges_step(c, cache, bounds) if "select" in steps else cache.get("ranges")
+    print("the bound per body mass and road (continuous; sampled at Ts, without and with the delay)", flush=True)
+    mbounds = mass_bounds_step(c, cache) if "mass_bounds" in steps else cache.get("mass_bounds")
     fixed = {sname: cache.get(f"fixed_order_{sname}") for sname in fixed_order_sets(c)}
     des = designs(c, bounds, select, fixed)
     stab = stability_step(c, cache, des) if "stability" in steps else cache.get("stability")
@@ -1265,7 +1466,7 @@ def main(argv=None) -> int:
     mc = montecarlo_step(c, cache, des, n)[0] if "montecarlo" in steps else cache.get("montecarlo")
     if "report" in steps:
         md, js = Path(args.report), Path(args.designs_json)
-        report(c, des, bounds, select, stab, stress, held, mc, md, js, n, ranges, fixed, spread)
+        report(c, des, bounds, select, stab, stress, held, mc, md, js, n, ranges, fixed, spread, mbounds)
         print(f"wrote {args.report} and {args.designs_json}")
     return 0
 

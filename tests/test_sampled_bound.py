@@ -153,3 +153,62 @@ def test_sampled_loop_rms_says_what_is_wrong():
         hb.sampled_loop_rms(CAR, ctrl, None, band=BAND)
     with pytest.raises(ValueError, match="unstable.*spectral radius"):
         hb.sampled_loop_rms(CAR, ctrl.replace(C=ctrl.C * 40.0, D=ctrl.D * 40.0), "S2", band=BAND)
+
+
+def _study():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "buildable_design.py"
+    spec = importlib.util.spec_from_file_location("buildable_design_for_test", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_study_caches_the_bound_per_mass_and_road_and_compares_a_design_with_it(tmp_path, monkeypatch):
+    bd = _study()
+    c = {
+        "spec": {"Ts": 1e-3, "actuator_hz": 20.0, "quant_step": QUANT},
+        "sensors": {"S2": {"acc": 0.02, "travel": 1e-4}},
+        "bound": {"road_class": "C", "speed": 20.0, "travel_rms_max": 0.03, "iters": 6, "masses": [260.0]},
+        "evaluation": {"classes": ["C", "B"], "speeds": [20.0], "masses": [260.0]},
+    }
+    c["bound"]["mass_r_force"] = [1.0]
+    cache = bd.Cache(tmp_path)
+    mb = bd.mass_bounds_step(c, cache)
+    assert len(mb) == 5  # continuous on the bound's road; sampled with and without the delay on both roads
+    car = CAR.replace(ms=260.0)
+    for cl, delay in (("C", False), ("B", True)):
+        want = hb.sampled_bound(
+            car,
+            hb.SENSOR_SETS["S2"],
+            band=bd.band(20.0),
+            w_road=hb.iso_road_intensity(cl, 20.0),
+            travel_rms_max=0.03,
+            r_force=1.0,
+            delay=delay,
+            quant_step=QUANT,
+            iters=6,
+        )["aw_ratio"]
+        kind = "sampled, delay" if delay else "sampled"
+        assert bd.mass_bound(mb, "S2", 1.0, 260.0, cl, 20.0, kind) == want
+    # the smoother road: the same noise hides more, so its bound is higher
+    assert bd.mass_bound(mb, "S2", 1.0, 260, "B", 20, "sampled") > bd.mass_bound(mb, "S2", 1.0, 260, "C", 20, "sampled")
+
+    def boom(*a, **k):
+        raise AssertionError("recomputed a cached bound")
+
+    monkeypatch.setattr(bd.hb, "sampled_bound", boom)
+    monkeypatch.setattr(bd.hb, "sensor_bound", boom)
+    assert bd.mass_bounds_step(c, bd.Cache(tmp_path)) == mb  # resumed from the cache
+    # a design at 1.02 x the bound on ISO C and 1.1 x on ISO B: the section says so, per mass
+    wk = {"C": 1.02 * bd.mass_bound(mb, "S2", 1.0, 260, "C", 20, "sampled")}
+    wk["B"] = 1.1 * bd.mass_bound(mb, "S2", 1.0, 260, "B", 20, "sampled")
+    held = {
+        "passive": {f"{cl}|20|260": {"wk_rms_acc": 2.0} for cl in "CB"},
+        "LQG S2|False|x": {f"{cl}|20|260": {"wk_rms_acc": 2.0 * wk[cl]} for cl in "CB"},
+    }
+    des = {"LQG S2": {"sensors": "S2", "delays": (False,), "note": "x"}}
+    text = "\n".join(bd._mass_bound_section(c, des, held, mb))
+    assert "| LQG S2 | no | 1.020 / 1.100 (B 20) |" in text
