@@ -1,7 +1,7 @@
 """A design you could build: every family under one digital spec -> docs/buildable_design.md.
 
     python experiments/buildable_design.py [--config configs/buildable.toml] [--out runs/buildable]
-        [--mc-n N] [--only select,mass_bounds,stability,stress,heldout,spread,montecarlo,report]
+        [--mc-n N] [--only select,mass_bounds,tradeoff,stability,stress,heldout,spread,montecarlo,report]
 
 The spec (configs/buildable.toml): a controller sampled at 1 kHz (ZOH or Tustin), a first-order
 20 Hz actuator, 3 kN saturation, a 10 um ADC step, noisy sensors (S1: zs, zu with 0.1 mm RMS; S2:
@@ -62,7 +62,7 @@ NOMINAL = q.QuarterCar.paper()
 SENSOR_NOISE = {"zs": "noise_rms_zs", "zu": "noise_rms_zu", "travel": "noise_rms_travel", "acc": "noise_rms_acc"}
 SELECT_META = ("passive", "design_masses", "design_road")
 SAT_LIMIT = 0.01  # a rollout clipped more often than this is a saturation-held limit cycle
-STEPS = ("select", "mass_bounds", "stability", "stress", "heldout", "spread", "montecarlo", "report")
+STEPS = ("select", "mass_bounds", "tradeoff", "stability", "stress", "heldout", "spread", "montecarlo", "report")
 TUNED = ("LQG", "FixedOrder")  # the designs made for the spec (cache keys name their parameters; Monte Carlo)
 FROM_FILE = "tuned robust"  # designs read from configs/tuned_poles.json (cache keys name their poles)
 
@@ -381,6 +381,122 @@ def ranges_step(c: dict, cache: Cache, bounds: dict) -> dict:
             cache.put("ranges", done)
     return done
 
+
+
+# ---------------------------------------------------------------------------------------- trade-off
+
+
+def contiguous_range(ok: np.ndarray, ms: np.ndarray) -> list[float] | None:
+    """The contiguous run of ``ok`` masses around the nominal (None: unstable at the nominal)."""
+    i0 = int(np.argmin(np.abs(ms - NOMINAL.ms)))
+    if not ok[i0]:
+        return None
+    lo = hi = i0
+    while lo > 0 and ok[lo - 1]:
+        lo -= 1
+    while hi < len(ms) - 1 and ok[hi + 1]:
+        hi += 1
+    return [float(ms[lo]), float(ms[hi])]
+
+
+def _linear_radius(car, ctrl, sens, delay, c) -> float:
+    kw = dict(band=band(c["bound"]["speed"]), actuator_hz=c["spec"]["actuator_hz"], quant_step=c["spec"]["quant_step"])
+    try:
+        return hb.sampled_loop_rms(car, ctrl, sens, delay=delay, **kw)["radius"]
+    except ValueError:
+        return math.inf
+
+
+def tradeoff_step(c: dict, cache: Cache, des: dict) -> dict:
+    """Comfort against the stable body-mass range: (a) every design's contiguous stable range around the
+    nominal on a wide mass grid (the linearised sampled loop, as in (a)); (b) the sampled LQG family
+    traced by the filter's noise scale, each point's q_tyre set for a linear tyre ratio at the nominal
+    mass, its comfort and range from the exact linear sampled loop (h2bound.sampled_loop_rms)."""
+    done = cache.get("tradeoff")
+    T, sp, B = c["tradeoff"], c["spec"], c["bound"]
+    wide = np.arange(T["mass_range"][0], T["mass_range"][1] + 1e-9, sp["mass_step"])
+    for name, d in tqdm(des.items(), desc="stable ranges (wide grid)", disable=None):
+        for delay in d.get("delays", (False, True)):
+            key = "design|" + dkey(name, d, delay)
+            if key in done:
+                continue
+            dig = digital_for(c, None, d["method"], delay)
+            ctrl = d["ctrl"]
+            if isinstance(ctrl, StateSpace | DiscreteStateSpace):
+                ctrl = ctrl.replace(label="")
+            r = np.exp(sampled_abscissa_over_mass(NOMINAL, NOMINAL, ctrl, None, dig, wide) * dig.Ts)
+            i0 = int(np.argmin(np.abs(wide - NOMINAL.ms)))
+            done[key] = {"range": contiguous_range(r < 1.0, wide), "radius_at_nominal": float(r[i0])}
+            cache.put("tradeoff", done)
+    kw = dict(band=band(B["speed"]), actuator_hz=sp["actuator_hz"], quant_step=sp["quant_step"])
+    w = hb.iso_road_intensity(B["road_class"], B["speed"])
+    passive = hb.passive_sensor_rms(NOMINAL, kw["band"], w)
+    for name, d in des.items():  # the sampled LQGs' linear comfort: the check of the family's curve below
+        for delay in d.get("delays", (False, True)):
+            rec = done.get("design|" + dkey(name, d, delay))
+            if rec is None or "wk_linear" in rec or not isinstance(d["ctrl"], DiscreteStateSpace):
+                continue
+            r = hb.sampled_loop_rms(NOMINAL, d["ctrl"], sensor_tuple(c, d["sensors"]), delay=delay, w_road=w, **kw)
+            rec["wk_linear"] = r["aw"] / passive["aw"]
+            cache.put("tradeoff", done)
+    masses = [float(m) for m in c["evaluation"]["masses"]]
+    pas_m = {m: hb.passive_sensor_rms(NOMINAL.replace(ms=m), kw["band"], w) for m in masses}
+    cases = [
+        (sname, delay, rf, ns)
+        for sname in c["sensors"]
+        for delay in (False, True)
+        for rf in T["r_force"]
+        for ns in T["noise_scale"]
+    ]
+    for sname, delay, rf, ns in tqdm(cases, desc="the LQG family's trade-off", disable=None):
+        key = f"lqg|{sname}|{delay}|{rf:g}|{ns:g}"
+        if key in done:
+            continue
+        sens = sensor_tuple(c, sname)
+
+        def design(qt, sens=sens, delay=delay, rf=rf, ns=ns):
+            return hb.sampled_controller(
+                NOMINAL, sens, qt, rf, Ts=sp["Ts"], delay=delay, noise_scale=ns, w_road=w, **kw
+            )
+
+        def point(qt, design=design, sens=sens, delay=delay):
+            try:
+                r = hb.sampled_loop_rms(NOMINAL, design(qt), sens, delay=delay, w_road=w, **kw)
+            except ValueError:
+                return {"tyre_ratio": math.inf}
+            return {"q_tyre": qt, "tyre_ratio": r["tyre"] / passive["tyre"], "aw_ratio": r["aw"] / passive["aw"]}
+
+        try:
+            pt = hb._bisect_q_tyre(point, T["tyre_ratio"], 20, "tradeoff")
+        except ValueError as e:
+            done[key] = {"error": str(e)}
+            cache.put("tradeoff", done)
+            continue
+        ctrl = design(pt["q_tyre"])
+        ok = np.array([_linear_radius(NOMINAL.replace(ms=m), ctrl, sens, delay, c) < 1.0 for m in wide])
+        rng_ = contiguous_range(ok, wide)
+        worst = None
+        if rng_ is not None:
+            inside = [m for m in masses if rng_[0] <= m <= rng_[1]]
+            wk = [
+                hb.sampled_loop_rms(NOMINAL.replace(ms=m), ctrl, sens, delay=delay, w_road=w, **kw)["aw"]
+                / pas_m[m]["aw"]
+                for m in inside
+            ]
+            worst = max(wk) if len(inside) == len(masses) else None
+        done[key] = {
+            "sensors": sname,
+            "delay": delay,
+            "r_force": rf,
+            "noise_scale": ns,
+            "q_tyre": pt["q_tyre"],
+            "tyre_ratio": pt["tyre_ratio"],
+            "wk": pt["aw_ratio"],
+            "wk_worst_masses": worst,
+            "range": rng_,
+        }
+        cache.put("tradeoff", done)
+    return done
 
 def chosen_lqg(c: dict, select: dict, sname: str, delay: bool) -> dict | None:
     """The candidate with the lowest worst-case Wk ratio among those stable over the mass grid and
@@ -803,6 +919,7 @@ def report(
     fixed=None,
     spread=None,
     mbounds=None,
+    trade=None,
 ) -> None:
     ev = c["evaluation"]
     B = c["bound"]
@@ -966,6 +1083,7 @@ def report(
             L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {div} / {pinned} |")
     L += _spread_section(c, des, spread or {}, summary)
     L += _mass_bound_section(c, des, held, mbounds or {})
+    L += _tradeoff_section(c, des, held, trade or {}, mbounds or {}, out_md)
     L += ["", "## (c) Monte Carlo of the body mass", ""]
     if mc:
         L += [
@@ -1002,7 +1120,8 @@ def report(
         "",
     ]
     at = L.index("## The bound, and what ignoring the sampling costs")
-    L[at:at] = _brief(c, des, bounds, stab, summary, mc, n_mc, ranges, worst_road, held, mbounds)[1:] + [""] + USING
+    brief = _brief(c, des, bounds, stab, summary, mc, n_mc, ranges, worst_road, held, mbounds, trade)
+    L[at:at] = brief[1:] + [""] + USING
     write_text(out_md, "\n".join(L))
     best = {}
     for sname in c["sensors"]:
@@ -1278,6 +1397,155 @@ def _mass_bound_section(c: dict, des: dict, held: dict, mb: dict) -> list[str]:
             L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {rng_} |")
     return L
 
+
+def _tradeoff_section(c: dict, des: dict, held: dict, trade: dict, mb: dict, out_md) -> list[str]:
+    """Comfort against the stable mass range: a table per design, the LQG family's curve, and a figure."""
+    if not trade:
+        return []
+    T, B, ev = c["tradeoff"], c["bound"], c["evaluation"]
+    cl0, v0 = B["road_class"], float(B["speed"])
+    lab0 = f"{cl0}|{v0:g}|{NOMINAL.ms:g}"
+    pas = held.get("passive", {})
+    lo_s, hi_s = c["spec"]["mass_range"]
+
+    def rng(r):
+        return "none (unstable at the nominal)" if r is None else f"{r[0]:g}-{r[1]:g}"
+
+    L = [
+        "",
+        "## Comfort against the stable mass range",
+        "",
+        f"The contiguous range of body masses around {NOMINAL.ms:g} kg over which the linearised sampled loop is "
+        f"stable, on a {T['mass_range'][0]:g}-{T['mass_range'][1]:g} kg grid",
+        f"(step {c['spec']['mass_step']:g} kg; the spec asks for {lo_s:g}-{hi_s:g} kg), against comfort. "
+        "Per design (rollouts): Wk x passive on the held-out",
+        f"ISO {cl0} road at {v0:g} m/s at {NOMINAL.ms:g} kg, and the worst over the held-out roads and masses.",
+        "",
+        f"| design | delay | stable range [kg] | Wk, ISO {cl0} {v0:g} m/s, {NOMINAL.ms:g} kg | held-out worst Wk | "
+        "Wk, linear sampled loop |",
+        "|---|---|---|---|---|---|",
+    ]
+    points = []  # (sensors, label, delay, wk, range)
+    for name, d in des.items():
+        for delay in d.get("delays", (False, True)):
+            k = dkey(name, d, delay)
+            t = trade.get("design|" + k)
+            rec = held.get(k, {})
+            if t is None:
+                continue
+            wk0 = rec[lab0]["wk_rms_acc"] / pas[lab0]["wk_rms_acc"] if lab0 in rec and lab0 in pas else None
+            labs = [lab for lab in rec if lab in pas]
+            worst = max(rec[lab]["wk_rms_acc"] / pas[lab]["wk_rms_acc"] for lab in labs) if labs else None
+            L.append(
+                f"| {name} | {'yes' if delay else 'no'} | {rng(t['range'])} | {_f3(wk0)} | {_f3(worst)} | "
+                f"{_f3(t.get('wk_linear'))} |"
+            )
+            if t["range"] is not None and wk0 is not None:
+                points.append((d["sensors"], name, delay, wk0, t["range"]))
+    L += [
+        "",
+        "The sampled-LQG family traced by its filter's noise scale (`noise_scale` > 1: the filter trusts the sensors "
+        "less), each point's q_tyre set",
+        f"for a tyre ratio of {T['tyre_ratio']:g} x passive at {NOMINAL.ms:g} kg; comfort and range from the exact "
+        "linear sampled loop (`h2bound.sampled_loop_rms`,",
+        f"ISO {cl0} at {v0:g} m/s, no saturation; the last column above: the same for the chosen LQG designs, "
+        "against their rollouts). Worst Wk: over",
+        f"{', '.join(f'{m:g}' for m in ev['masses'])} kg where all lie in the range.",
+        "",
+        "| sensors | delay | r_force | noise_scale | q_tyre | stable range [kg] | Wk at the nominal | "
+        "worst Wk over the masses |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    curves: dict = {}
+    for key, r in trade.items():
+        if not key.startswith("lqg|") or "error" in r:
+            continue
+        curves.setdefault((r["sensors"], r["delay"], r["r_force"]), []).append(r)
+    for (sname, delay, rf), rows in sorted(curves.items()):
+        rows.sort(key=lambda r: r["noise_scale"])
+        for r in rows:
+            L.append(
+                f"| {sname} | {'yes' if delay else 'no'} | {rf:g} | {r['noise_scale']:g} | {r['q_tyre']:.3g} | "
+                f"{rng(r['range'])} | {r['wk']:.3f} | {_f3(r['wk_worst_masses'])} |"
+            )
+    fig_rel = "figures/buildable_tradeoff.png"
+    _tradeoff_figure(c, points, curves, mb, Path(out_md).parent / fig_rel)
+    L += [
+        "",
+        f"![comfort against the stable mass range]({fig_rel})",
+        "",
+        "Each bar spans a design's stable range (the LQG family: one bar per noise scale, joined at the ends); "
+        f"dashed: the spec's {lo_s:g}-{hi_s:g} kg;",
+        "dotted: the sampled bound at the nominal mass (the mass known, no delay) and the comfort target.",
+    ]
+    return L
+
+
+def _tradeoff_figure(c, points, curves, mb, path: Path) -> None:
+    import io as _io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from qcar_jax.io import atomic_file
+
+    B = c["bound"]
+    lo_s, hi_s = c["spec"]["mass_range"]
+    sets = list(c["sensors"])
+    fig, axes = plt.subplots(1, len(sets), figsize=(5.4 * len(sets), 5.8), sharey=True)
+    axes = np.atleast_1d(axes)
+    colours = {False: "tab:blue", True: "tab:orange"}
+    for ax, sname in zip(axes, sets, strict=True):
+        for (sn, delay, rf), rows in sorted(curves.items()):
+            if sn != sname:
+                continue
+            rows = [r for r in sorted(rows, key=lambda r: r["noise_scale"]) if r["range"] is not None]
+            if not rows:
+                continue
+            x = [r["wk"] for r in rows]
+            ls = "-" if rf == min(c["tradeoff"]["r_force"]) else ":"
+            lab = f"LQG, r_force {rf:g}" + (", delay" if delay else "")
+            ax.plot(x, [r["range"][1] for r in rows], ls, color=colours[delay], lw=1, label=lab)
+            ax.plot(x, [r["range"][0] for r in rows], ls, color=colours[delay], lw=1)
+            ax.vlines(
+                x, [r["range"][0] for r in rows], [r["range"][1] for r in rows], color=colours[delay], lw=0.6, alpha=0.6
+            )
+        marks = iter("osD^v<>p")
+        for sn, name, delay, wk, rg in points:
+            if sn != sname or name.startswith("LQG"):
+                continue
+            m = next(marks, "x")
+            col = "k" if not delay else "0.5"
+            ax.vlines([wk], [rg[0]], [rg[1]], color=col, lw=2.2)
+            lab = name + (" (delay)" if delay and "(delay)" not in name else "")
+            ax.plot([wk], [0.5 * (rg[0] + rg[1])], m, color=col, ms=6, label=lab)
+        for y in (lo_s, hi_s):
+            ax.axhline(y, ls="--", color="0.5", lw=0.8)
+        bnd = mass_bound(mb, sname, min(B["mass_r_force"]), NOMINAL.ms, B["road_class"], float(B["speed"]), "sampled")
+        if bnd is not None:
+            ax.axvline(bnd, ls=":", color="tab:green", lw=1)
+            ax.annotate("bound (mass known)", (bnd, c["tradeoff"]["mass_range"][0] + 5), fontsize=7, rotation=90)
+        tgt = TARGET_WK.get(sname)
+        if tgt is not None:
+            ax.axvline(tgt, ls=":", color="tab:red", lw=1)
+            ax.annotate("target", (tgt, c["tradeoff"]["mass_range"][0] + 5), fontsize=7, rotation=90)
+        ax.set_title(f"{sname}: " + ", ".join(f"{k} {v:g}" for k, v in c["sensors"][sname].items()))
+        ax.set_xlabel(f"Wk x passive (ISO {B['road_class']} {B['speed']:g} m/s, {NOMINAL.ms:g} kg)")
+        ax.set_ylim(*c["tradeoff"]["mass_range"])
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)
+    g0, g1 = c["tradeoff"]["mass_range"]
+    axes[0].set_ylabel(f"stable body mass range [kg] (grid {g0:g}-{g1:g})")
+    fig.tight_layout()
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_file(path, "wb") as fh:
+        fh.write(buf.getvalue())
+
 def best_design(c: dict, des: dict, summary: dict, sname: str, delay: bool) -> str | None:
     """The design for ``sname`` (one made for the spec) with the most of the held-out limits met
     (tyre <= 1, peak travel <= the limit, every rollout bounded), then the lowest worst Wk ratio."""
@@ -1305,7 +1573,9 @@ def _road_words(label: str) -> str:
     return f"ISO {cls} at {speed} m/s"
 
 
-def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None, worst_road=None, held=None, mb=None) -> list[str]:
+def _brief(
+    c, des, bounds, stab, summary, mc, n_mc, ranges=None, worst_road=None, held=None, mb=None, trade=None
+) -> list[str]:
     """The results in brief: per LQG design, the targets of issue 17 met or not, with the numbers."""
     L = [
         "",
@@ -1408,6 +1678,32 @@ def _brief(c, des, bounds, stab, summary, mc, n_mc, ranges=None, worst_road=None
         if here:
             worst = max(r["worst"] for r in per["masses"] if r)
             parts.append(f"{name} {min(here):.3f}-{max(here):.3f} ({worst:.3f})")
+    lo_s, hi_s = c["spec"]["mass_range"]
+    for sname in c["sensors"]:
+        fam = [
+            r
+            for k, r in (trade or {}).items()
+            if k.startswith(f"lqg|{sname}|False|") and "error" not in r and r["range"] is not None
+        ]
+        if not fam:
+            continue
+        best = min(fam, key=lambda r: r["wk"])
+        cover = [r for r in fam if r["range"][0] <= lo_s and r["range"][1] >= hi_s]
+        line = (
+            f"- **Comfort against mass range ({sname})**, the sampled-LQG family without the delay in the linear "
+            f"sampled loop ([the trade-off](#comfort-against-the-stable-mass-range)): the best comfort, "
+            f"{best['wk']:.3f} x passive at {NOMINAL.ms:g} kg, is stable for "
+            f"{best['range'][0]:g}-{best['range'][1]:g} kg"
+        )
+        if cover:
+            bc = min(cover, key=lambda r: r["wk"])
+            line += (
+                f"; the best stable over all of {lo_s:g}-{hi_s:g} kg: {bc['wk']:.3f} "
+                f"(noise_scale {bc['noise_scale']:g}, r_force {bc['r_force']:g})."
+            )
+        else:
+            line += f"; none is stable over all of {lo_s:g}-{hi_s:g} kg."
+        L.append(line)
     if parts:
         B, ev = c["bound"], c["evaluation"]
         L.append(
@@ -1459,6 +1755,8 @@ def main(argv=None) -> int:
     fixed = {sname: cache.get(f"fixed_order_{sname}") for sname in fixed_order_sets(c)}
     des = designs(c, bounds, select, fixed)
     stab = stability_step(c, cache, des) if "stability" in steps else cache.get("stability")
+    print("comfort against the stable mass range (every design; the LQG family by its noise scale)", flush=True)
+    trade = tradeoff_step(c, cache, des) if "tradeoff" in steps else cache.get("tradeoff")
     stress = stress_step(c, cache, des) if "stress" in steps else cache.get("stress")
     held = heldout_step(c, cache, des) if "heldout" in steps else cache.get("heldout")
     spread = spread_step(c, cache, des) if "spread" in steps else cache.get("spread")
@@ -1466,7 +1764,7 @@ def main(argv=None) -> int:
     mc = montecarlo_step(c, cache, des, n)[0] if "montecarlo" in steps else cache.get("montecarlo")
     if "report" in steps:
         md, js = Path(args.report), Path(args.designs_json)
-        report(c, des, bounds, select, stab, stress, held, mc, md, js, n, ranges, fixed, spread, mbounds)
+        report(c, des, bounds, select, stab, stress, held, mc, md, js, n, ranges, fixed, spread, mbounds, trade)
         print(f"wrote {args.report} and {args.designs_json}")
     return 0
 

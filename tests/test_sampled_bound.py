@@ -212,3 +212,63 @@ def test_the_study_caches_the_bound_per_mass_and_road_and_compares_a_design_with
     des = {"LQG S2": {"sensors": "S2", "delays": (False,), "note": "x"}}
     text = "\n".join(bd._mass_bound_section(c, des, held, mb))
     assert "| LQG S2 | no | 1.020 / 1.100 (B 20) |" in text
+
+
+def test_the_linear_sampled_loop_predicts_the_simulated_digital_loop():
+    """The S2 LQG with its one-sample delay on a 260-kg body it was not designed for, run by the
+    simulator's digital loop (noisy sensors sampled at 1 kHz, the 10 um ADC, the 20 Hz actuator; the
+    linear car, no saturation): Wk and tyre ratios to the passive car on two 20-s ISO C roads at
+    20 m/s against sampled_loop_rms's stationary ones."""
+    import jax
+
+    from qcar_jax import costs
+    from qcar_jax.digital import Digital
+
+    band = (0.011 * 20, 2.83 * 20)
+    ctrl = hb.sampled_controller(CAR, "S2", 37.0, 1.0, band=band, delay=True, quant_step=QUANT, noise_scale=10.0)
+    plant = CAR.replace(ms=260.0, kns=0.0, cns=0.0)
+    lin = hb.sampled_loop_rms(plant, ctrl, "S2", band=band, delay=True, quant_step=QUANT)
+    pas = hb.passive_sensor_rms(plant, band)
+    kw = dict(Ts=1e-3, delay=True, actuator_hz=20.0, umax=1e9, quant_step=QUANT, noise_rms_acc=0.02)
+    ratios = []
+    for i in range(2):
+        road = q.roads.iso8608(jax.random.PRNGKey(40 + i), "C", 20.0, 20.0)
+        d = Digital(**kw, noise_rms_travel=1e-4, key=jax.random.PRNGKey(50 + i))
+        act = costs.all_costs(q.simulate(plant, ctrl, road, T=20.0, nominal=CAR, digital=d), plant, 2.0)
+        ref = costs.all_costs(q.simulate(plant, q.Poles.paper(), road, scheme="passive", T=20.0), plant, 2.0)
+        ratios.append((float(act["wk_rms_acc"] / ref["wk_rms_acc"]), float(act["rms_tyre"] / ref["rms_tyre"])))
+    wk, ty = np.mean(ratios, axis=0)
+    assert wk == pytest.approx(lin["aw"] / pas["aw"], rel=0.02)
+    assert ty == pytest.approx(lin["tyre"] / pas["tyre"], rel=0.02)
+
+
+def test_the_study_traces_the_lqg_family_comfort_against_its_stable_mass_range(tmp_path):
+    bd = _study()
+    ms = np.arange(100.0, 301.0, 25.0)
+    ok = np.array([False, True, True, True, False, True, True, False, True])  # 216.75 -> index 5 (225)
+    assert bd.contiguous_range(ok, ms) == [225.0, 250.0]
+    assert bd.contiguous_range(~ok, ms) is None
+    c = {
+        "spec": {"Ts": 1e-3, "actuator_hz": 20.0, "quant_step": QUANT, "mass_step": 5.0},
+        "sensors": {"S2": {"acc": 0.02, "travel": 1e-4}},
+        "bound": {"road_class": "C", "speed": 20.0},
+        "evaluation": {"masses": [216.75]},
+        "tradeoff": {"mass_range": [150.0, 300.0], "noise_scale": [1.0, 10.0], "r_force": [1.0], "tyre_ratio": 0.98},
+    }
+    tr = bd.tradeoff_step(c, bd.Cache(tmp_path), {})
+    for delay in (False, True):
+        trust, doubt = tr[f"lqg|S2|{delay}|1|1"], tr[f"lqg|S2|{delay}|1|10"]
+        for r in (trust, doubt):
+            assert r["tyre_ratio"] == pytest.approx(0.98, abs=2e-3)
+            assert r["range"][0] <= 216.75 <= r["range"][1]
+        # trusting the sensors less buys mass range and costs comfort
+        assert doubt["range"][0] <= trust["range"][0] and doubt["range"][1] > trust["range"][1]
+        assert doubt["wk"] > trust["wk"]
+        # each end of the range: the loop's radius crosses 1 there
+        ctrl = hb.sampled_controller(
+            CAR, "S2", trust["q_tyre"], 1.0, band=bd.band(20.0), delay=delay, quant_step=QUANT, noise_scale=1.0
+        )
+        kw = dict(band=bd.band(20.0), delay=delay, quant_step=QUANT)
+        assert hb.sampled_loop_rms(CAR.replace(ms=trust["range"][1]), ctrl, "S2", **kw)["radius"] < 1
+        with pytest.raises(ValueError, match="unstable"):
+            hb.sampled_loop_rms(CAR.replace(ms=trust["range"][1] + 5.0), ctrl, "S2", **kw)
