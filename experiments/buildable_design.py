@@ -316,8 +316,8 @@ def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
     done.setdefault("design_masses", [float(m) for m in masses])
     done.setdefault("design_road", dr)
 
-    def scales(s_):
-        ns_ = L["noise_scale"]
+    def scales(s_, name="noise_scale"):
+        ns_ = L[name]
         return ns_[s_] if isinstance(ns_, dict) else ns_
 
     grid_ = [
@@ -326,7 +326,7 @@ def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
         for d in (False, True)
         for rf in L["r_force"]
         for ns in scales(s_)
-        for qs in L["q_tyre_scale"]
+        for qs in scales(s_, "q_tyre_scale")
     ]
 
     for sname, rf, ns, qs, delay in tqdm(grid_, desc="LQG candidates", disable=None):
