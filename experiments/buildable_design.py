@@ -1679,30 +1679,65 @@ def _brief(
             worst = max(r["worst"] for r in per["masses"] if r)
             parts.append(f"{name} {min(here):.3f}-{max(here):.3f} ({worst:.3f})")
     lo_s, hi_s = c["spec"]["mass_range"]
+    B0 = c["bound"]
+    rf0 = min(B0.get("mass_r_force", [0.1]))
     for sname in c["sensors"]:
-        fam = [
-            r
-            for k, r in (trade or {}).items()
-            if k.startswith(f"lqg|{sname}|False|") and "error" not in r and r["range"] is not None
-        ]
-        if not fam:
+        fam = {
+            d_: [
+                r
+                for k, r in (trade or {}).items()
+                if k.startswith(f"lqg|{sname}|{d_}|") and "error" not in r and r["range"] is not None
+            ]
+            for d_ in (False, True)
+        }
+        if not fam[False]:
             continue
-        best = min(fam, key=lambda r: r["wk"])
-        cover = [r for r in fam if r["range"][0] <= lo_s and r["range"][1] >= hi_s]
+        best = min(fam[False], key=lambda r: r["wk"])
         line = (
             f"- **Comfort against mass range ({sname})**, the sampled-LQG family without the delay in the linear "
             f"sampled loop ([the trade-off](#comfort-against-the-stable-mass-range)): the best comfort, "
             f"{best['wk']:.3f} x passive at {NOMINAL.ms:g} kg, is stable for "
             f"{best['range'][0]:g}-{best['range'][1]:g} kg"
         )
-        if cover:
-            bc = min(cover, key=lambda r: r["wk"])
+        cover = {
+            d_: [r for r in fam[d_] if r["range"][0] <= lo_s and r["range"][1] >= hi_s] for d_ in (False, True)
+        }
+        if cover[False]:
+            bc = min(cover[False], key=lambda r: r["wk"])
             line += (
                 f"; the best stable over all of {lo_s:g}-{hi_s:g} kg: {bc['wk']:.3f} "
                 f"(noise_scale {bc['noise_scale']:g}, r_force {bc['r_force']:g})."
             )
         else:
             line += f"; none is stable over all of {lo_s:g}-{hi_s:g} kg."
+        # from the bound to the design, one step at a time (the bound's road, the nominal mass)
+        args = (sname, rf0, NOMINAL.ms, B0["road_class"], float(B0["speed"]))
+        chain = [
+            ("the bound (tyre 1), continuous", mass_bound(mb or {}, *args, "continuous")),
+            (f"sampled at {c['spec']['Ts'] * 1e3:g} ms", mass_bound(mb or {}, *args, "sampled")),
+            ("with the delay", mass_bound(mb or {}, *args, "sampled, delay")),
+        ]
+        if cover[True]:
+            chain.append(
+                (
+                    f"one LQG stable over {lo_s:g}-{hi_s:g} kg (delay, linear, tyre {c['tradeoff']['tyre_ratio']:g})",
+                    min(r["wk"] for r in cover[True]),
+                )
+            )
+        held_worst = [
+            max(v["wk"] for v in summary[f"{n}|{d['delays'][0]}"].values())
+            for n, d in des.items()
+            if n.startswith(TUNED) and d["sensors"] == sname and d["delays"][0] and summary.get(f"{n}|True")
+        ]
+        if held_worst:
+            chain.append(("the best tuned design with the delay, held-out worst (rollouts)", min(held_worst)))
+        if all(v is not None for _, v in chain):
+            line += (
+                f" From the bound to the design (Wk x passive, {NOMINAL.ms:g} kg, ISO {B0['road_class']} "
+                f"{B0['speed']:g} m/s, r_force {rf0:g}): "
+                + " -> ".join(f"{what} {v:.3f}" for what, v in chain)
+                + "."
+            )
         L.append(line)
     if parts:
         B, ev = c["bound"], c["evaluation"]
