@@ -371,13 +371,8 @@ def ranges_step(c: dict, cache: Cache, bounds: dict) -> dict:
             ctrl = lqg_candidate(c, bounds, sname, rf, 1.0, 1.0, False)
             if ctrl is None:
                 continue
-            ok = radii(c, ctrl, "zoh", False) < 1.0
-            lo = hi = i0
-            while lo > 0 and ok[lo - 1]:
-                lo -= 1
-            while hi < len(ms) - 1 and ok[hi + 1]:
-                hi += 1
-            done[key] = {"stable_at_nominal": bool(ok[i0]), "range": [float(ms[lo]), float(ms[hi])]}
+            rng_ = contiguous_range(radii(c, ctrl, "zoh", False) < 1.0, ms)
+            done[key] = {"stable_at_nominal": rng_ is not None, "range": rng_ or [float(ms[i0])] * 2}
             cache.put("ranges", done)
     return done
 
