@@ -151,11 +151,13 @@ def mass_grid(c: dict) -> np.ndarray:
     return np.arange(lo, hi + 1e-9, c["spec"]["mass_step"])
 
 
-def radii(c: dict, ctrl, method: str, delay: bool) -> np.ndarray:
+def radii(c: dict, ctrl, method: str, delay: bool, masses: np.ndarray | None = None) -> np.ndarray:
+    """The linearised sampled loop's spectral radius at each body mass (default: the spec's grid)."""
     dig = digital_for(c, None, method, delay)
     if isinstance(ctrl, StateSpace | DiscreteStateSpace):
         ctrl = ctrl.replace(label="")  # one compiled program per structure
-    return np.exp(sampled_abscissa_over_mass(NOMINAL, NOMINAL, ctrl, None, dig, mass_grid(c)) * dig.Ts)
+    ms = mass_grid(c) if masses is None else masses
+    return np.exp(sampled_abscissa_over_mass(NOMINAL, NOMINAL, ctrl, None, dig, ms) * dig.Ts)
 
 
 def bounds_step(c: dict, cache: Cache) -> dict:
@@ -377,7 +379,6 @@ def ranges_step(c: dict, cache: Cache, bounds: dict) -> dict:
     return done
 
 
-
 # ---------------------------------------------------------------------------------------- trade-off
 
 
@@ -394,14 +395,6 @@ def contiguous_range(ok: np.ndarray, ms: np.ndarray) -> list[float] | None:
     return [float(ms[lo]), float(ms[hi])]
 
 
-def _linear_radius(car, ctrl, sens, delay, c) -> float:
-    kw = dict(band=band(c["bound"]["speed"]), actuator_hz=c["spec"]["actuator_hz"], quant_step=c["spec"]["quant_step"])
-    try:
-        return hb.sampled_loop_rms(car, ctrl, sens, delay=delay, **kw)["radius"]
-    except ValueError:
-        return math.inf
-
-
 def tradeoff_step(c: dict, cache: Cache, des: dict) -> dict:
     """Comfort against the stable body-mass range: (a) every design's contiguous stable range around the
     nominal on a wide mass grid (the linearised sampled loop, as in (a)); (b) the sampled LQG family
@@ -410,17 +403,13 @@ def tradeoff_step(c: dict, cache: Cache, des: dict) -> dict:
     done = cache.get("tradeoff")
     T, sp, B = c["tradeoff"], c["spec"], c["bound"]
     wide = np.arange(T["mass_range"][0], T["mass_range"][1] + 1e-9, sp["mass_step"])
+    i0 = int(np.argmin(np.abs(wide - NOMINAL.ms)))
     for name, d in tqdm(des.items(), desc="stable ranges (wide grid)", disable=None):
         for delay in d.get("delays", (False, True)):
             key = "design|" + dkey(name, d, delay)
             if key in done:
                 continue
-            dig = digital_for(c, None, d["method"], delay)
-            ctrl = d["ctrl"]
-            if isinstance(ctrl, StateSpace | DiscreteStateSpace):
-                ctrl = ctrl.replace(label="")
-            r = np.exp(sampled_abscissa_over_mass(NOMINAL, NOMINAL, ctrl, None, dig, wide) * dig.Ts)
-            i0 = int(np.argmin(np.abs(wide - NOMINAL.ms)))
+            r = radii(c, d["ctrl"], d["method"], delay, wide)
             done[key] = {"range": contiguous_range(r < 1.0, wide), "radius_at_nominal": float(r[i0])}
             cache.put("tradeoff", done)
     kw = dict(band=band(B["speed"]), actuator_hz=sp["actuator_hz"], quant_step=sp["quant_step"])
@@ -468,8 +457,7 @@ def tradeoff_step(c: dict, cache: Cache, des: dict) -> dict:
             cache.put("tradeoff", done)
             continue
         ctrl = design(pt["q_tyre"])
-        ok = np.array([_linear_radius(NOMINAL.replace(ms=m), ctrl, sens, delay, c) < 1.0 for m in wide])
-        rng_ = contiguous_range(ok, wide)
+        rng_ = contiguous_range(radii(c, ctrl, "zoh", delay, wide) < 1.0, wide)
         worst = None
         if rng_ is not None:
             inside = [m for m in masses if rng_[0] <= m <= rng_[1]]
@@ -492,6 +480,7 @@ def tradeoff_step(c: dict, cache: Cache, des: dict) -> dict:
         }
         cache.put("tradeoff", done)
     return done
+
 
 def chosen_lqg(c: dict, select: dict, sname: str, delay: bool) -> dict | None:
     """The candidate with the lowest worst-case Wk ratio among those stable over the mass grid and

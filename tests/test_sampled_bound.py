@@ -249,7 +249,7 @@ def test_the_study_traces_the_lqg_family_comfort_against_its_stable_mass_range(t
     assert bd.contiguous_range(ok, ms) == [225.0, 250.0]
     assert bd.contiguous_range(~ok, ms) is None
     c = {
-        "spec": {"Ts": 1e-3, "actuator_hz": 20.0, "quant_step": QUANT, "mass_step": 5.0},
+        "spec": {"Ts": 1e-3, "actuator_hz": 20.0, "umax": 3000.0, "quant_step": QUANT, "mass_step": 5.0},
         "sensors": {"S2": {"acc": 0.02, "travel": 1e-4}},
         "bound": {"road_class": "C", "speed": 20.0},
         "evaluation": {"masses": [216.75]},
