@@ -930,6 +930,8 @@ def render_sweeps(rows: list[dict]) -> list[str]:
             + "). On a CPU, one JAX device per core (`XLA_FLAGS=--xla_force_host_platform_device_count=2`) lets "
             "the sweep run a chunk on each core at once; with one device XLA runs the scan on about one core."
         )
+        verdict = "met" if big[0]["wall_s"] < 20 else "NOT met"
+        L.append(f"- The same in under 20 s (issue 14's target): **{verdict}** (best {big[0]['wall_s']:.1f} s).")
     L.append("")
     return L
 
