@@ -133,16 +133,16 @@ def test_the_sampled_bound_tends_to_the_continuous_one_as_the_period_shrinks():
     information density, so the sampled bound's excess over it is the sampling's own cost and
     shrinks with Ts; a one-period delay costs more."""
     kw = dict(band=BAND, travel_rms_max=0.03, r_force=1.0, iters=14)
-    gaps = []
+    gaps, conts = [], []
     for Ts in (2e-3, 1e-3, 2.5e-4):
-        cont = hb.sensor_bound(CAR, "S2", Ts=Ts, **kw)["aw_ratio"]
+        conts.append(hb.sensor_bound(CAR, "S2", Ts=Ts, **kw)["aw_ratio"])
         samp = hb.sampled_bound(CAR, "S2", Ts=Ts, **kw)
         assert samp["tyre_ratio"] == pytest.approx(1.0, abs=2e-3)
-        gaps.append(samp["aw_ratio"] - cont)
+        gaps.append(samp["aw_ratio"] - conts[-1])
     assert 0 < gaps[2] < gaps[1] < gaps[0]
     assert gaps[2] < 0.003
     late = hb.sampled_bound(CAR, "S2", Ts=1e-3, delay=True, **kw)["aw_ratio"]
-    assert late > gaps[1] + hb.sensor_bound(CAR, "S2", Ts=1e-3, **kw)["aw_ratio"]
+    assert late > gaps[1] + conts[1]
 
 
 def test_sampled_loop_rms_says_what_is_wrong():
