@@ -807,6 +807,12 @@ def render_cost_only(res: dict) -> list[str]:
         L.append(
             "(batch 64; the arguments are the road's samples, t and zr, 8 B each per ms; target <= 256 KiB in all.)"
         )
+        cm = [m for m in res["memory"] if m["path"] == "costs"]
+        if cm:
+            kib = (cm[0]["temp_bytes"] + cm[0]["arg_bytes"] + cm[0]["out_bytes"]) / cm[0]["batch"] / 1024
+            ok = "met" if kib <= 256 else "NOT met"
+            L.append("")
+            L.append(f"- Target <= 256 KiB per scenario for a cost-only rollout: **{ok}** ({kib:.1f} KiB in all).")
     if res["grad"]:
         L.append("")
         L.append(
@@ -823,6 +829,14 @@ def render_cost_only(res: dict) -> list[str]:
         L.append(
             "(Loss: mean of wk_rms_acc + rms_tyre + the three limit penalties, reverse mode w.r.t. the log-poles.)"
         )
+        cg = [g for g in res["grad"] if g["path"] == "costs" and g["checkpoint"]]
+        if cg:
+            ok = "met" if cg[0]["ratio"] <= 3 else "NOT met"
+            L.append("")
+            L.append(
+                f"- Target value + gradient <= 3x the value (cost-only, checkpointed, batch {cg[0]['batch']}): "
+                f"**{ok}** ({cg[0]['ratio']:.2f}x)."
+            )
     if res["unroll"]:
         L.append("")
         L.append(f"One {T:g}-s cost-only rollout (the latency a notebook user sees), against `lax.scan` unrolling:")
