@@ -81,3 +81,36 @@ def test_cli_rejects_unknown_section(capsys):
 def test_cli_rejects_bad_devices(devices, capsys):
     assert cli.main(["bench", "--only", "limits", "--devices", str(devices)]) == 2
     assert "--devices" in capsys.readouterr().err
+
+
+def _cost_only_result(ratio: float, temp_kib: float) -> dict:
+    B = 64
+    mem = {
+        "path": "costs",
+        "batch": B,
+        "temp_bytes": temp_kib * 1024 * B,
+        "arg_bytes": 117.2 * 1024 * B,
+        "out_bytes": 0,
+    }
+    grad = {"path": "costs", "checkpoint": True, "batch": B, "value_s": 0.1, "value_and_grad_s": 0.1 * ratio}
+    return {"horizon_s": 15.0, "throughput": [], "memory": [mem], "grad": [grad | {"ratio": ratio}], "unroll": []}
+
+
+@pytest.mark.parametrize(
+    "ratio, temp, grad_verdict, mem_verdict", [(4.65, 37.1, "NOT met", "met"), (2.9, 150.0, "met", "NOT met")]
+)
+def test_cost_only_report_states_its_gradient_and_memory_verdicts(ratio, temp, grad_verdict, mem_verdict):
+    text = "\n".join(H.render_cost_only(_cost_only_result(ratio, temp)))
+    assert (
+        f"value + gradient <= 3x the value (cost-only, checkpointed, batch 64): **{grad_verdict}** ({ratio:.2f}x)"
+        in text
+    )
+    assert f"256 KiB per scenario for a cost-only rollout: **{mem_verdict}** ({temp + 117.2:.1f} KiB in all)" in text
+
+
+@pytest.mark.parametrize("wall, verdict20, verdict60", [(50.2, "NOT met", "met"), (12.0, "met", "met")])
+def test_sweep_report_states_the_20_s_target(wall, verdict20, verdict60):
+    row = {"n": 10_000, "chunk": 512, "wall_s": wall, "scenario_s_per_wall_s": 1.5e5 / wall, "diverged_rate": 0.1}
+    text = "\n".join(H.render_sweeps([row]))
+    assert f"in under 60 s: **{verdict60}**" in text
+    assert f"in under 20 s (issue 14's target): **{verdict20}** (best {wall:.1f} s)" in text
