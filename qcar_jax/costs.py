@@ -457,8 +457,8 @@ class CostReducer:
     limits: CostLimits | None = None
 
     def _signals(self, car, out):
-        p = out["plant"]  # (9,) for one sample, (c, 9) for a chunk
-        zs, zs_d, zu, zu_d, zr, u, acc = (p[..., i] for i in (0, 1, 2, 3, 4, 6, 7))
+        p = out["plant"]  # the signals by name: scalars for one sample, (c,) for a chunk
+        zs, zs_d, zu, zu_d, zr, u, acc = (p[k] for k in ("zs", "zs_dot", "zu", "zu_dot", "zr", "u", "zs_ddot"))
         static = (jnp.asarray(car.ms) + jnp.asarray(car.mu)) * GRAVITY
         r = (jnp.asarray(car.kt) * (zr - zu)) / static
         sat = out.get("saturated", jnp.zeros_like(acc))
@@ -507,7 +507,7 @@ class CostReducer:
 
     def init(self, car, out0):
         _, _, C, D = (jnp.asarray(v) for v in wk_filter_matrices(float(self.save_dt))[1:])
-        a0 = out0["plant"][7]
+        a0 = out0["plant"]["zs_ddot"]
         zero = jnp.array(0.0)
         state = dict(
             j=jnp.array(0, dtype=jnp.int32),
@@ -524,7 +524,7 @@ class CostReducer:
 
     def update(self, car, state, out):
         Phi, g0, g1, C, D = (jnp.asarray(v) for v in wk_filter_matrices(float(self.save_dt)))
-        a = out["plant"][7]
+        a = out["plant"]["zs_ddot"]
         a_prev = state["a"]
         x = state["x"] @ Phi.T + a_prev * g0 + (a - a_prev) * g1
         aw = x @ C + D * a
@@ -535,7 +535,7 @@ class CostReducer:
         """:meth:`update` for ``c`` consecutive samples at once, vectorised over the chunk: the Wk
         filter as block products (:func:`_wk_chunk_matrices`, blocks of <= 64 samples), the sums,
         peaks and soft peaks as reductions over the chunk (the same values up to rounding)."""
-        a = outs["plant"][:, 7]
+        a = outs["plant"]["zs_ddot"]
         c = a.shape[0]
         b = _wk_block(c)
         Pb, Mx, L, K = (jnp.asarray(v) for v in _wk_chunk_matrices(float(self.save_dt), b))

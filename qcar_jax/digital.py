@@ -56,7 +56,7 @@ from .integrators import ROAD_NODES, balance, etd_weights, phi_weights, step_mat
 from .loop import N_PLANT, SAMPLED_SIGNALS, plant_block, signal_matrix
 from .model import Poles, QuarterCar, check_range
 from .roads import stream_block
-from .rollout import PlantState, Reducer, Trajectory, drive, plant_nl, plant_substep
+from .rollout import _PLANT_SIGNALS, PlantState, Reducer, Trajectory, _packed, drive, plant_nl, plant_substep
 from .sampling import METHODS, Digital, _unchecked_digital, grid, replace_unchecked
 
 _REEXPORTS = (grid, replace_unchecked)
@@ -523,7 +523,7 @@ def rollout_digital(
         out = signals(raw["X"], raw["z_hat"] * dob.d, raw["zr3"]) | {"ok": raw["ok"], "saturated": raw["sat"]}
         if "samples" in raw:
             out["samples"] = raw["samples"]
-        return out
+        return out if reducer is not None else _packed(out)
 
     def kept(carry, z_hat, zr3, sat):
         return dict(X=carry.plant.X, ok=carry.plant.ok, z_hat=z_hat, zr3=zr3, sat=sat)
@@ -563,7 +563,7 @@ def rollout_digital(
     if samples is not None:
         samples = samples[1:]
     plant, est, truth = outs["plant"], outs["estimates"], outs["truth"]
-    names = ("zs", "zs_dot", "zu", "zu_dot", "zr", "zr_dot", "u", "zs_ddot", "zu_ddot")
+    names = _PLANT_SIGNALS
     extra = {"x_hat": outs["x_hat"]} if "x_hat" in outs else {}
     traj = Trajectory(
         t=jnp.arange(n_save + 1) * (k * Ts),
@@ -616,7 +616,7 @@ def _digital_outputs(car, nominal, ctrl, A, bn, br, dp, a_nom, b_nom):
         y4 = ms_n * P3[1] + mu_n * P3[3]
         disturbance = y4 - b_nom * f if ctrl.lumped else y4 + a_nom @ y - b_nom * f
         out = dict(
-            plant=jnp.stack([zs, zs_d, zu, zu_d, zr, zr_d, f, P1[1], P1[3]]),
+            plant=dict(zip(_PLANT_SIGNALS, (zs, zs_d, zu, zu_d, zr, zr_d, f, P1[1], P1[3]), strict=True)),
             estimates=z_hat[:5] if observer else jnp.zeros(5),
             truth=jnp.concatenate([y, disturbance[None]]),
         )

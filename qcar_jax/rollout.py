@@ -196,7 +196,9 @@ class Reducer:
     ``init(car, out0)`` -> state from the sample at t = 0, ``update(car, state, out)`` ->
     state for each further sample, ``finish(car, state)`` -> the rollout's result, ``car``
     the plant (traced). ``out`` is the dict of signal groups the rollout's output function
-    forms (``plant``, ``truth``, ``estimates``, ``ok``, ...); JAX's DCE drops the groups a
+    forms (``plant``, ``truth``, ``estimates``, ``ok``, ...), ``plant`` itself a dict of the
+    signals by name (:data:`_PLANT_SIGNALS`: ``zs`` .. ``zu_ddot``, the names of
+    :class:`Trajectory`'s fields), each its own array; JAX's DCE drops the signals a
     reducer does not read. A reducer is a static argument of the jitted rollouts: make it
     hashable by value (a frozen dataclass of its settings), or each new instance recompiles.
     """
@@ -348,7 +350,8 @@ def rollout(
 
     def outputs(raw):
         Xb, zr3, ok = raw
-        return signals(Xb, zr3) | {"ok": ok}
+        out = signals(Xb, zr3) | {"ok": ok}
+        return out if reducer is not None else _packed(out)
 
     X0 = jnp.zeros(N)
     carry0 = (PlantState(X0, jnp.zeros(len(ROAD_NODES)), jnp.array(True)), jnp.array(0, dtype=jnp.int32))
@@ -381,6 +384,14 @@ def rollout(
         save_dt=n_sub * h,
         **extra,
     )
+
+
+def _packed(out: dict) -> dict:
+    """``out`` with its ``plant`` signals (a dict by name) stacked into one array, in
+    :data:`_PLANT_SIGNALS` order: what a rollout stores per sample (one store per step) for a
+    :class:`Trajectory`. A reducer gets the signals unstacked (each its own array, so a chunk's
+    fold reads only the signals it uses)."""
+    return out | {"plant": jnp.stack([out["plant"][k] for k in _PLANT_SIGNALS], axis=-1)}
 
 
 def _output_fn(cl: ClosedLoop, ctrl, TiD: jax.Array):
@@ -464,9 +475,10 @@ def _output_fn(cl: ClosedLoop, ctrl, TiD: jax.Array):
             disturbance = y4 - cl.b_nom * u
         else:
             disturbance = y4 + cl.a_nom @ y - cl.b_nom * u
-        # Three packed groups (one store each per step); DCE keeps only the groups used.
+        # Groups of signals; the plant's by name (a reducer's chunk fold reads only those it uses),
+        # stacked by _packed into one store per step for a Trajectory. DCE keeps only what is used.
         out = dict(
-            plant=jnp.stack([zs, zs_d, zu, zu_d, zr, zr_d, u, acc[0], acc[1]]),
+            plant=dict(zip(_PLANT_SIGNALS, (zs, zs_d, zu, zu_d, zr, zr_d, u, acc[0], acc[1]), strict=True)),
             estimates=z,
             truth=jnp.concatenate([y, disturbance[None]]),
         )
