@@ -108,6 +108,28 @@ def test_cost_only_report_states_its_gradient_and_memory_verdicts(ratio, temp, g
     assert f"256 KiB per scenario for a cost-only rollout: **{mem_verdict}** ({temp + 117.2:.1f} KiB in all)" in text
 
 
+def _throughput_row(batch: float, median: float, devices: int | None) -> dict:
+    row = {"path": "costs", "batch": batch, "median_s": median, "first_call_s": 5.0}
+    row["ns_per_scenario_step"] = 1e9 * median / (batch * 15000)
+    return row if devices is None else row | {"devices": devices}
+
+
+@pytest.mark.parametrize("two_cores, verdict", [(1.1, "met"), (1.3, "NOT met"), (None, "not measured")])
+def test_cost_only_report_states_the_two_core_target_apart_from_one_device(two_cores, verdict):
+    res = _cost_only_result(4.0, 37.1)
+    res["throughput"] = [_throughput_row(1024, 2.5, None)]  # a one-device row (no "devices": older runs)
+    if two_cores is not None:
+        res["throughput"].append(_throughput_row(1024, two_cores, 2))
+    text = "\n".join(H.render_cost_only(res))
+    # the sharded row does not stand in for the one-device one
+    assert "1024 rollouts < 2 s on one device: **NOT met** (2.50 s)" in text
+    if two_cores is None:
+        assert "1024 rollouts < 1.2 s over the machine's 2 cores: not measured in this run." in text
+    else:
+        assert f"1024 rollouts < 1.2 s over the machine's 2 cores: **{verdict}** ({two_cores:.2f} s)" in text
+        assert f"| costs | 2 | 1024 | {two_cores:.3g} |" in text
+
+
 @pytest.mark.parametrize("wall, verdict20, verdict60", [(50.2, "NOT met", "met"), (12.0, "met", "met")])
 def test_sweep_report_states_the_20_s_target(wall, verdict20, verdict60):
     row = {"n": 10_000, "chunk": 512, "wall_s": wall, "scenario_s_per_wall_s": 1.5e5 / wall, "diverged_rate": 0.1}

@@ -680,6 +680,27 @@ def _cost_fns(T: float, *, unroll: int = 1, checkpoint: bool = True):
     return costs, traj, poles
 
 
+def cost_only_sharded(B: int, T: float, repeats: int) -> dict:
+    """The cost-only rollout of :func:`cost_only` at batch ``B``, the batch axis sharded over every
+    host device (run in a child process with ``--xla_force_host_platform_device_count``)."""
+    import jax
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.devices()
+    costs, _, _ = _cost_fns(T)
+    mesh = Mesh(np.array(devices), ("batch",))
+    roads = jax.device_put(_iso_roads(B, T), NamedSharding(mesh, PartitionSpec("batch")))
+    f = jax.jit(jax.vmap(costs))
+    r = _first_and_median(lambda: f(roads), repeats)
+    n = round(T / 1e-3)
+    return r | {
+        "path": "costs",
+        "batch": B,
+        "devices": len(devices),
+        "ns_per_scenario_step": 1e9 * r["median_s"] / (B * n),
+    }
+
+
 def cost_only(quick: bool) -> dict:
     """The cost-only rollout (``costs.rollout_costs``) against ``all_costs(simulate(...))``, one run."""
     import jax
@@ -701,6 +722,14 @@ def cost_only(quick: bool) -> dict:
             res["throughput"].append(r)
             _log(f"  {name} batch {B}: {r['median_s']:.3g} s")
         del roads
+    if not quick:  # the same over the machine's 2 cores: the batch sharded over 2 host devices
+        _log("  costs batch 1024 sharded over 2 host devices ...")
+        r = _child(f"costonly_sharded:1024:{T}:3", env_devices=2)
+        if "error" in r:
+            _log(f"  sharded cost-only run failed: {r['error']}")
+        else:
+            res["throughput"].append(r)
+            _log(f"  costs batch 1024, 2 devices: {r['median_s']:.3g} s")
     roads = _iso_roads(64, T)
     for name, fn in (("costs", costs), ("trajectory", traj)):
         ma = jax.jit(jax.vmap(fn)).lower(roads).compile().memory_analysis()
@@ -761,19 +790,21 @@ def render_cost_only(res: dict) -> list[str]:
     L.append(
         f"`costs.rollout_costs` (every cost of `costs.all_costs` and the limit penalties, folded into the scan's"
         f" carry a chunk of samples at a time) against the Trajectory path `all_costs(simulate(...))` +"
-        f" `limit_penalties`, {T:g}-s ISO C roads at 20 m/s, the moderate design, one device, the same run. Both"
+        f" `limit_penalties`, {T:g}-s ISO C roads at 20 m/s, the moderate design, one device (devices 2: the"
+        " batch sharded over 2 host devices, one per core, in a child process), the same run. Both"
         " paths read the road inside the scan, a chunk of steps at a time."
     )
     L.append("")
-    L.append("| path | batch | median [s] | ns per scenario-step | first call [s] |")
-    L.append("|---|---|---|---|---|")
+    L.append("| path | devices | batch | median [s] | ns per scenario-step | first call [s] |")
+    L.append("|---|---|---|---|---|---|")
     for r in res["throughput"]:
         L.append(
-            f"| {r['path']} | {r['batch']} | {r['median_s']:.3g} | {r['ns_per_scenario_step']:.0f} | "
-            f"{r['first_call_s']:.1f} |"
+            f"| {r['path']} | {r.get('devices', 1)} | {r['batch']} | {r['median_s']:.3g} | "
+            f"{r['ns_per_scenario_step']:.0f} | {r['first_call_s']:.1f} |"
         )
     L.append("")
-    by = {(r["path"], r["batch"]): r for r in res["throughput"]}
+    by = {(r["path"], r["batch"]): r for r in res["throughput"] if r.get("devices", 1) == 1}
+    two = {r["batch"]: r for r in res["throughput"] if r["path"] == "costs" and r.get("devices", 1) == 2}
     for B in sorted({r["batch"] for r in res["throughput"]}):
         c, t = by.get(("costs", B)), by.get(("trajectory", B))
         if c and t:
@@ -788,6 +819,13 @@ def render_cost_only(res: dict) -> list[str]:
     if c1k:
         ok = "met" if c1k["median_s"] < 2.0 else "NOT met"
         L.append(f"- Target 1024 rollouts < 2 s on one device: **{ok}** ({c1k['median_s']:.2f} s).")
+    if 1024 in two:
+        ok = "met" if two[1024]["median_s"] < 1.2 else "NOT met"
+        L.append(
+            f"- Target 1024 rollouts < 1.2 s over the machine's 2 cores: **{ok}** ({two[1024]['median_s']:.2f} s)."
+        )
+    elif c1k:
+        L.append("- Target 1024 rollouts < 1.2 s over the machine's 2 cores: not measured in this run.")
     if c256 and by.get(("trajectory", 256)):
         ratio = by[("trajectory", 256)]["median_s"] / c256["median_s"]
         L.append(
@@ -1172,6 +1210,9 @@ def main(argv: list[str] | None = None) -> int:
         elif kind == "batch":
             case, n, T, rep, dev = rest
             print(json.dumps(batch_case(case, int(n), float(T), int(rep), int(dev))))
+        elif kind == "costonly_sharded":
+            n, T, rep = rest
+            print(json.dumps(cost_only_sharded(int(n), float(T), int(rep))))
         elif kind == "sweep":
             print(json.dumps(sweep_speed(args.quick)))
         else:
