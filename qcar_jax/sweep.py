@@ -644,7 +644,11 @@ def run_sweep(
     written = 0
     for r in range(max((len(q) for q in queues.values()), default=0)):
         # One chunk per local device at once (asynchronous dispatch), then their abscissas in turn.
-        rnd = [(q[r], _dispatch(cfg, table, q[r], devices[d])) for d, q in queues.items() if r < len(q)]
+        # Every chunk's inputs are formed before any rollout starts: what they compute on the
+        # default device would otherwise queue behind that device's rollout, and the other
+        # devices would start only once it had finished (the devices ran in turn, not at once).
+        inputs = [(q[r], _chunk_inputs(cfg, table, q[r], devices[d])) for d, q in queues.items() if r < len(q)]
+        rnd = [(c, _dispatch(cfg, inp)) for c, inp in inputs]
         jax.block_until_ready([job["pending"] for _, job in rnd])
         for c, job in rnd:
             arrays = _finish(cfg, job)
@@ -708,8 +712,8 @@ def design_digital(cfg: SweepConfig, des: Design) -> tuple[Any, float | None]:
     return dig, (None if dig is None else float(dig.Ts))
 
 
-def _dispatch(cfg: SweepConfig, table: dict[str, np.ndarray], c: int, device: Any) -> dict[str, Any]:
-    """Start every road x design rollout of chunk ``c`` on ``device``; returns the pending results.
+def _chunk_inputs(cfg: SweepConfig, table: dict[str, np.ndarray], c: int, device: Any) -> dict[str, Any]:
+    """Chunk ``c``'s cars, nominal cars, design parameters and scenario indices, on ``device``.
 
     The last chunk is padded to ``chunk_size`` by repeating the last scenario, so every chunk
     has the same batch shape."""
@@ -730,18 +734,35 @@ def _dispatch(cfg: SweepConfig, table: dict[str, np.ndarray], c: int, device: An
             host_poles[des.key] = _as_poles(dict(des.poles), {k: jnp.asarray(v) for k, v in pol_d.items()}, chunk)
         else:
             host_poles[des.key] = _broadcast(des.params, chunk)
+    params = {des.key: jax.tree.map(put, host_poles[des.key]) for des in cfg.designs}
+    digitals = {}
+    for des in cfg.designs:
+        dig, _ = design_digital(cfg, des)
+        digitals[des.key] = None if dig is None else jax.tree.map(put, dig)
+    return {
+        "index": idx[valid],
+        "valid": valid,
+        "car": car_d,
+        "nom": nom_d,
+        "poles": host_poles,
+        "on_device": (cars, noms, params, digitals, put(idx_c), put(idx_c.astype(np.int32))),
+    }
+
+
+def _dispatch(cfg: SweepConfig, inputs: dict[str, Any]) -> dict[str, Any]:
+    """Start every road x design rollout of a chunk (its :func:`_chunk_inputs`) on the chunk's
+    device; returns the inputs with the pending results."""
+    cars, noms, params, digitals, idx_dev, idx32 = inputs["on_device"]
     pending = {}
     for road in cfg.roads:
-        zr = _road_chunk(put(idx_c), road=road, T=cfg.T, dt=cfg.dt)
+        zr = _road_chunk(idx_dev, road=road, T=cfg.T, dt=cfg.dt)
         for des in cfg.designs:
-            dig, Ts = design_digital(cfg, des)
+            _, Ts = design_digital(cfg, des)
             f = _evaluator(
                 des.scheme, cfg.dt, cfg.m, cfg.t_start, cfg.rattle_space, cfg.force_limit, cfg.road_interp, Ts
             )
-            p = jax.tree.map(put, host_poles[des.key])
-            dig = None if dig is None else jax.tree.map(put, dig)
-            pending[(road.name, des.key)] = f(cars, noms, p, zr, dig, put(idx_c.astype(np.int32)))
-    return {"index": idx[valid], "valid": valid, "car": car_d, "nom": nom_d, "poles": host_poles, "pending": pending}
+            pending[(road.name, des.key)] = f(cars, noms, params[des.key], zr, digitals[des.key], idx32)
+    return {k: v for k, v in inputs.items() if k != "on_device"} | {"pending": pending}
 
 
 def _finish(cfg: SweepConfig, job: dict[str, Any]) -> dict[str, np.ndarray]:
