@@ -379,12 +379,14 @@ def _lse_init() -> tuple[jax.Array, jax.Array]:
     return jnp.array(-jnp.inf), jnp.array(0.0)
 
 
-def _lse_update(state, z, on):
+def _lse_update(state, z, on, zmax=None):
     """Add the samples ``z`` (a scalar, or a chunk's) where ``on``: the same value (and, m carrying no
     gradient, the same derivative) as :func:`soft_peak`'s ``log sum exp(z - zmax) + zmax`` over the
-    samples added."""
+    samples added. ``zmax``: their maximum where ``on`` (-inf if none is), if the caller has it."""
     m, s = state
-    m_new = jax.lax.stop_gradient(jnp.maximum(m, jnp.max(jnp.where(on, z, -jnp.inf))))
+    if zmax is None:
+        zmax = jnp.max(jnp.where(on, z, -jnp.inf))
+    m_new = jax.lax.stop_gradient(jnp.maximum(m, zmax))
     M = jnp.where(jnp.isfinite(m), m, 0.0)
     M_new = jnp.where(jnp.isfinite(m_new), m_new, 0.0)
     scale = jnp.where(jnp.isfinite(m), jnp.exp(M - M_new), 1.0)  # <= 1; 1 while empty (s = 0)
@@ -476,7 +478,8 @@ class CostReducer:
         ws = [(x["ok"] & (t >= ts - 1e-12)).astype(jnp.float64) for ts in self._windows()]
         w = ws[0]
         s = dict(state["sums"])
-        s["n"] = s["n"] + jnp.sum(w)
+        n_w = jnp.sum(w)
+        s["n"] = s["n"] + n_w
         for name, v in (
             ("acc", x["acc"] ** 2),
             ("aw", aw**2),
@@ -489,10 +492,8 @@ class CostReducer:
             ("sat", x["sat"]),
         ):
             s[name] = s[name] + jnp.sum(w * v)
-        pk = {
-            k: jnp.maximum(state["peaks"][k], jnp.max(jnp.where(w > 0, jnp.abs(x[k]), 0.0)))
-            for k in ("r", "travel", "u")
-        }
+        peak = {k: jnp.max(jnp.where(w > 0, jnp.abs(x[k]), 0.0)) for k in ("r", "travel", "u")}  # these samples'
+        pk = {k: jnp.maximum(state["peaks"][k], peak[k]) for k in peak}
         new = dict(state, sums=s, peaks=pk, ok=jnp.reshape(x["ok"], (-1,))[-1])
         if self.limits is not None:
             lim = self.limits
@@ -502,7 +503,15 @@ class CostReducer:
                 "rattle": jnp.abs(x["travel"]) / lim.rattle_space,
                 "lift_off": -x["r"],
             }
-            new["soft"] = {k: _lse_update(state["soft"][k], zs[k] / _SOFT_TAU, on) for k in zs}
+            zmax = dict.fromkeys(zs)
+            if len(self._windows()) == 1:
+                # The penalties count the costs' samples: the soft peaks' shifts are the peaks' maxima
+                # (one pass fewer over the samples each). Dividing by positive constants is monotone, so
+                # max(|u|) / c / tau is max(|u| / c / tau) bit for bit.
+                none_on = jnp.where(n_w > 0, 0.0, -jnp.inf)
+                zmax["force"] = peak["u"] / lim.force_limit / _SOFT_TAU + none_on
+                zmax["rattle"] = peak["travel"] / lim.rattle_space / _SOFT_TAU + none_on
+            new["soft"] = {k: _lse_update(state["soft"][k], zs[k] / _SOFT_TAU, on, zmax[k]) for k in zs}
         return new
 
     def init(self, car, out0):
