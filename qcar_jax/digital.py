@@ -563,11 +563,10 @@ def rollout_digital(
     if samples is not None:
         samples = samples[1:]
     plant, est, truth = outs["plant"], outs["estimates"], outs["truth"]
-    names = _PLANT_SIGNALS
     extra = {"x_hat": outs["x_hat"]} if "x_hat" in outs else {}
     traj = Trajectory(
         t=jnp.arange(n_save + 1) * (k * Ts),
-        **{name: plant[:, i] for i, name in enumerate(names)},
+        **{name: plant[:, i] for i, name in enumerate(_PLANT_SIGNALS)},
         disturbance=truth[:, 4],
         disturbance_hat=est[:, 4],
         flat=truth[:, :4],

@@ -117,13 +117,21 @@ def _iso_roads(n: int, horizon: float, seed: int = 0):
     return jax.jit(jax.vmap(lambda k: q.roads.iso8608(k, "C", 20.0, horizon)))(keys)
 
 
+def _shard_batch(arg, devices: int):
+    """``arg`` (a pytree with a leading batch axis) sharded along that axis over the first ``devices`` devices."""
+    import jax
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()[:devices]), ("batch",))
+    return jax.device_put(arg, NamedSharding(mesh, PartitionSpec("batch")))
+
+
 def batch_case(case: str, n: int, horizon: float, repeats: int, devices: int = 1) -> dict:
     """One batched measurement. ``case``: ``roads`` (ISO C roads, one car, costs only),
     ``masses`` (per-scenario sprung masses 0.8-1.0 x, paper road and poles, costs only) or
     ``full`` (ISO roads, whole Trajectory returned)."""
     import jax
     import jax.numpy as jnp
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     import qcar_jax as q
 
@@ -141,8 +149,7 @@ def batch_case(case: str, n: int, horizon: float, repeats: int, devices: int = 1
         else:
             fn = lambda r: q.simulate(car, slow, r, scheme="model", T=horizon)  # noqa: E731
     if devices > 1:
-        mesh = Mesh(np.array(jax.devices()[:devices]), ("batch",))
-        arg = jax.device_put(arg, NamedSharding(mesh, PartitionSpec("batch")))
+        arg = _shard_batch(arg, devices)
     f = jax.jit(jax.vmap(fn))
     row = {"case": case, "batch": n, "horizon_s": horizon, "devices": devices}
     row |= _first_and_median(lambda: f(arg), repeats)
@@ -684,12 +691,10 @@ def cost_only_sharded(B: int, T: float, repeats: int) -> dict:
     """The cost-only rollout of :func:`cost_only` at batch ``B``, the batch axis sharded over every
     host device (run in a child process with ``--xla_force_host_platform_device_count``)."""
     import jax
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     devices = jax.devices()
     costs, _, _ = _cost_fns(T)
-    mesh = Mesh(np.array(devices), ("batch",))
-    roads = jax.device_put(_iso_roads(B, T), NamedSharding(mesh, PartitionSpec("batch")))
+    roads = _shard_batch(_iso_roads(B, T), len(devices))
     f = jax.jit(jax.vmap(costs))
     r = _first_and_median(lambda: f(roads), repeats)
     n = round(T / 1e-3)
