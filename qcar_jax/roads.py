@@ -487,6 +487,25 @@ def _check_key(name: str, key: Any) -> None:
         raise ValueError(f"{name} = {str(key)[:40]}: must be a jax.random.PRNGKey(seed) or jax.random.key(seed)")
 
 
+def _spectrum_bins(n_fft: int, dn: float, n_min: float, n_max: float) -> int:
+    """How many of an ``n_fft``-point real FFT's ``n_fft // 2 + 1`` bins :func:`iso8608` fills: up
+    to the last inside the band (the rest are zero, and ``irfft`` pads its input with zeros).
+
+    Drawing the phases of those bins only is what makes a long road cheap (ISO 8608's band ends
+    at 2.83 cycles/m: at 20 m/s and 1 ms about 1 in 9 bins). It gives the same road, bit for bit,
+    because JAX's partitionable threefry (the default) draws element i of a shape-(n,) uniform
+    array independently of n: the phases drawn are a prefix of the full draw. With
+    ``jax_threefry_partitionable`` off that does not hold, and every bin is drawn as before.
+    """
+    full = n_fft // 2 + 1
+    if not jax.config.jax_threefry_partitionable:
+        return full
+    k = np.arange(full)
+    n = k * dn  # as iso8608 forms it (int64 times float64)
+    inside = np.nonzero((n >= n_min) & (n <= n_max) & (k > 0) & (k < n_fft // 2))[0]
+    return int(inside[-1]) + 1 if inside.size else 1
+
+
 def iso8608(
     key: jax.Array,
     road_class: str,
@@ -561,14 +580,15 @@ def iso8608(
             "is too small to resolve (it underflows)"
         )
     dn = 1.0 / (n_fft * dx)  # frequency resolution [cycles/m]
-    k = jnp.arange(n_fft // 2 + 1)
+    n_bins = _spectrum_bins(n_fft, dn, n_min, n_max)
+    k = jnp.arange(n_bins)
     n = k * dn
     band = (n >= n_min) & (n <= n_max) & (k > 0) & (k < n_fft // 2)
     psd = gd0 * (jnp.where(band, n, 0.1) / 0.1) ** (-waviness)
     amp = jnp.where(band, jnp.sqrt(2.0 * psd * dn), 0.0)
-    phase = jax.random.uniform(key, (k.shape[0],), maxval=2 * jnp.pi, dtype=jnp.float64)
+    phase = jax.random.uniform(key, (n_bins,), maxval=2 * jnp.pi, dtype=jnp.float64)
     spectrum = 0.5 * n_fft * amp * jnp.exp(1j * phase)
-    z = jnp.fft.irfft(spectrum, n=n_fft)[:n_samples]
+    z = jnp.fft.irfft(spectrum, n=n_fft)[:n_samples]  # (the bins above n_bins are zero)
     t = jnp.arange(n_samples) * dt
     if fade_in > 0:
         ramp = jnp.sin(0.5 * jnp.pi * jnp.clip(t / fade_in, 0.0, 1.0)) ** 2

@@ -81,3 +81,46 @@ def test_iso8608_spectrum_matches_the_class_psd():
         gd = 256e-6 * (freq[band] / 0.1) ** -2.0
         ratio = psd[band].sum() / gd.sum()
         assert 0.85 < ratio < 1.15, (lo, ratio)
+
+
+def _iso8608_full_spectrum(key, gd0, speed, duration, dt=1e-3, n_min=0.011, n_max=2.83, fade_in=0.5):
+    """The harmonic superposition drawn over every bin of the FFT (iso8608 before it drew only the
+    band's): the reference its faster form must equal bit for bit."""
+    n_samples = int(np.ceil(duration / dt - 1e-9)) + 1
+    n_fft = int(2 ** np.ceil(np.log2(max(2 * n_samples, 16))))
+    dn = 1.0 / (n_fft * speed * dt)
+    k = jnp.arange(n_fft // 2 + 1)
+    n = k * dn
+    band = (n >= n_min) & (n <= n_max) & (k > 0) & (k < n_fft // 2)
+    amp = jnp.where(band, jnp.sqrt(2.0 * gd0 * (jnp.where(band, n, 0.1) / 0.1) ** -2.0 * dn), 0.0)
+    phase = jax.random.uniform(key, (k.shape[0],), maxval=2 * jnp.pi, dtype=jnp.float64)
+    z = jnp.fft.irfft(0.5 * n_fft * amp * jnp.exp(1j * phase), n=n_fft)[:n_samples]
+    t = jnp.arange(n_samples) * dt
+    return z * jnp.sin(0.5 * jnp.pi * jnp.clip(t / fade_in, 0.0, 1.0)) ** 2
+
+
+@pytest.mark.parametrize(
+    "cls, speed, T, dt, n_max",
+    [
+        ("C", 20.0, 15.0, 1e-3, 2.83),
+        ("D", 10.0, 3.0, 2.5e-4, 2.83),
+        ("B", 30.0, 0.7, 1e-3, 40.0),
+        ("C", 1.0, 8.0, 1e-3, 2.83),
+    ],
+)
+def test_iso8608_draws_only_the_band_and_gives_the_same_road(cls, speed, T, dt, n_max):
+    """The phases of the bins above the band are not drawn (partitionable threefry: a shorter draw is
+    a prefix of the longer one), and the road is the full draw's bit for bit."""
+    from qcar_jax.roads import ISO8608_CLASSES, _spectrum_bins
+
+    for s in range(3):
+        key = jax.random.PRNGKey(70 + s)
+        got = q.roads.iso8608(key, cls, speed, T, dt=dt, n_max=n_max).zr
+        want = _iso8608_full_spectrum(key, ISO8608_CLASSES[cls], speed, T, dt=dt, n_max=n_max)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    n_fft = int(2 ** np.ceil(np.log2(2 * (int(np.ceil(T / dt - 1e-9)) + 1))))
+    bins = _spectrum_bins(n_fft, 1.0 / (n_fft * speed * dt), 0.011, n_max)
+    if n_max * speed * dt < 0.25:  # the band ends well below the sampling's Nyquist frequency
+        assert bins < (n_fft // 2 + 1) / 3
+    with jax.threefry_partitionable(False):  # no prefix property: every bin is drawn, as before
+        assert _spectrum_bins(n_fft, 1.0 / (n_fft * speed * dt), 0.011, n_max) == n_fft // 2 + 1
