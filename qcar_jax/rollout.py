@@ -18,7 +18,18 @@ from .integrators import ROAD_NODES, balance, etd_weights, step_matrix
 from .loop import N_PLANT, ClosedLoop
 from .roads import stream_block
 
-__all__ = ["Trajectory", "BOUNDS", "PlantState", "Reducer", "drive", "plant_nl", "plant_substep", "rollout"]
+__all__ = [
+    "Trajectory",
+    "BOUNDS",
+    "BLOCK",
+    "PlantState",
+    "Reducer",
+    "blocked_vmap",
+    "drive",
+    "plant_nl",
+    "plant_substep",
+    "rollout",
+]
 
 # A rollout is flagged (ok = False) and frozen once a state leaves these bounds.
 BOUNDS = {
@@ -115,6 +126,39 @@ def plant_substep(sm, d: jax.Array, nl, n_pred: int, state: PlantState, zr4: jax
     )
     new_hist = jnp.concatenate([hist[1:], nl(zs - zu, zs_d - zu_d, zs_d, zu_d)[None]])
     return PlantState(jnp.where(good, Xc, Xb), jnp.where(good, new_hist, hist), good)
+
+
+BLOCK = 128  # rollouts vmapped at once by blocked_vmap (see there: measured)
+
+
+def blocked_vmap(f, *xs, block: int = BLOCK):
+    """``jax.vmap(f)(*xs)`` run ``block`` rows at a time (``lax.map`` over blocks, each vmapped).
+
+    A batch of rollouts whose cars differ has a step matrix per scenario (17 x 21 float64, 2.9
+    KiB), read at every step: at 512 scenarios that is 1.5 MiB a step, past the core's L2
+    cache, and the sequential loop waits on memory. Blocks of 128 keep each block's matrices
+    and carries in cache: measured on this 2-core host, 512 Monte Carlo rollouts (one car each)
+    took 230 instead of 291 ns per scenario-step, 1024 took 247 instead of 351 (medians of 9
+    and 5 interleaved runs; docs/benchmarks.md). Rows beyond a multiple of ``block`` are run
+    in a last block padded by repeating the last row (one program, compiled once); batches
+    of at most ``block`` rows are plain ``vmap``. The values equal ``vmap``'s up to rounding:
+    XLA may pick another kernel for a block's batched products than for the whole batch's
+    (measured: <= 4e-16 relative on 1024 15-s cost-only rollouts; 1.4e-11 between batches of
+    256 and 128 on 1-s ones; bit-identical on a 2048-rollout Monte Carlo sweep).
+    """
+    leaves = jax.tree.leaves(xs)
+    if not leaves:
+        raise ValueError("blocked_vmap: no array to map over")
+    n = leaves[0].shape[0]
+    if n <= block:
+        return jax.vmap(f)(*xs)
+    pad = -n % block
+
+    def padded(a):
+        return jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+
+    ys = jax.lax.map(lambda x: f(*x), jax.tree.map(padded, xs), batch_size=block)
+    return jax.tree.map(lambda a: a[:n], ys)
 
 
 def _chunk_size(n: int) -> int:

@@ -53,6 +53,7 @@ from .gains import M_MAX
 from .io import open_run_dir, seal_run_dir, write_json, write_npz, write_text
 from .model import Poles, QuarterCar
 from .roads import INTERPOLATIONS, ISO8608_CLASSES, iso8608, paper
+from .rollout import blocked_vmap
 from .scenarios import CAR_FIELDS, Distribution
 from .simulate import MAX_STEPS
 from .stability import closed_loop_abscissa
@@ -547,7 +548,7 @@ def _evaluate(cars, noms, poles, zr, digital, index, *, scheme, dt, m, t_start, 
         c["lifts_off"] = (c["lift_off"] > 0).astype(jnp.float64)
         return c
 
-    return jax.vmap(one)(cars, noms, poles, zr, index)
+    return blocked_vmap(one, cars, noms, poles, zr, index)  # blocks of rollouts: the step matrices in cache
 
 
 # ---------------------------------------------------------------------------

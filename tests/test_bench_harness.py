@@ -108,8 +108,8 @@ def test_cost_only_report_states_its_gradient_and_memory_verdicts(ratio, temp, g
     assert f"256 KiB per scenario for a cost-only rollout: **{mem_verdict}** ({temp + 117.2:.1f} KiB in all)" in text
 
 
-def _throughput_row(batch: float, median: float, devices: int | None) -> dict:
-    row = {"path": "costs", "batch": batch, "median_s": median, "first_call_s": 5.0}
+def _throughput_row(batch: float, median: float, devices: int | None, path: str = "costs") -> dict:
+    row = {"path": path, "batch": batch, "median_s": median, "first_call_s": 5.0}
     row["ns_per_scenario_step"] = 1e9 * median / (batch * 15000)
     return row if devices is None else row | {"devices": devices}
 
@@ -122,12 +122,36 @@ def test_cost_only_report_states_the_two_core_target_apart_from_one_device(two_c
         res["throughput"].append(_throughput_row(1024, two_cores, 2))
     text = "\n".join(H.render_cost_only(res))
     # the sharded row does not stand in for the one-device one
-    assert "1024 rollouts < 2 s on one device: **NOT met** (2.50 s)" in text
+    assert "1024 rollouts < 2 s on one device: **NOT met** (2.50 s, one `vmap`)" in text
     if two_cores is None:
         assert "1024 rollouts < 1.2 s over the machine's 2 cores: not measured in this run." in text
     else:
-        assert f"1024 rollouts < 1.2 s over the machine's 2 cores: **{verdict}** ({two_cores:.2f} s)" in text
+        assert (
+            f"1024 rollouts < 1.2 s over the machine's 2 cores: **{verdict}** ({two_cores:.2f} s, one `vmap`)" in text
+        )
         assert f"| costs | 2 | 1024 | {two_cores:.3g} |" in text
+
+
+@pytest.mark.parametrize("blocked, verdict, how", [(1.9, "met", "in blocks"), (2.6, "NOT met", "one `vmap`")])
+def test_cost_only_report_takes_the_faster_way_of_running_the_batch_and_names_it(blocked, verdict, how):
+    """The 1024-rollout targets read the faster of one vmap and blocks (rollout.blocked_vmap) on the
+    same device count, and say which; the Trajectory path never counts."""
+    res = _cost_only_result(4.0, 37.1)
+    res["throughput"] = [
+        _throughput_row(1024, 2.5, 1),
+        _throughput_row(1024, blocked, 1, H._BLOCKED),
+        _throughput_row(1024, 0.5, 1, "trajectory"),
+        _throughput_row(1024, 1.5, 2),
+        _throughput_row(1024, blocked / 2, 2, H._BLOCKED),
+    ]
+    text = "\n".join(H.render_cost_only(res))
+    best1 = min(2.5, blocked)
+    assert f"1024 rollouts < 2 s on one device: **{verdict}** ({best1:.2f} s, {how}" in text
+    best2 = min(1.5, blocked / 2)
+    ok2 = "met" if best2 < 1.2 else "NOT met"
+    how2 = "in blocks" if blocked / 2 < 1.5 else "one `vmap`"
+    assert f"2 cores: **{ok2}** ({best2:.2f} s, {how2}" in text
+    assert f"| {H._BLOCKED} | 1 | 1024 | {blocked:.3g} |" in text
 
 
 @pytest.mark.parametrize("wall, verdict20, verdict60", [(50.2, "NOT met", "met"), (12.0, "met", "met")])

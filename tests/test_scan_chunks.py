@@ -60,3 +60,33 @@ def test_chunked_inputs_equal_the_materialised_scan(n, checkpoint):
 def test_xs_and_xs_fn_together_are_refused():
     with pytest.raises(ValueError, match="xs or xs_fn"):
         _scan(_f, jnp.zeros(2), jnp.zeros((4, 2)), 4, xs_fn=_xs_fn(1.0))
+
+
+def test_blocked_vmap_equals_vmap_with_padding_and_gradients():
+    """blocked_vmap: vmap's values (rounding aside) for a batch that is not a multiple of the block
+    (its last block padded), plain vmap's bit for bit at most one block, and reverse mode through it."""
+    import qcar_jax as q
+    from qcar_jax.rollout import blocked_vmap
+
+    car = q.QuarterCar.paper()
+    ms = jnp.linspace(200.0, 235.0, 11)  # the moderate design is stable on all of them (checked below)
+    road = q.roads.iso8608(jax.random.PRNGKey(1), "C", 20.0, 1.0)
+    slow = q.Poles(wc=4.0, zc=0.7, wo=80.0, zo=3.0, po=80.0)
+
+    def one(m, wc):
+        c = q.costs.rollout_costs(car.replace(ms=m), slow.replace(wc=wc), road, scheme="model", T=1.0, nominal=car)
+        return c["wk_rms_acc"] + c["rms_tyre"] + 1e3 * (1.0 - c["stable"])
+
+    wcs = jnp.linspace(3.5, 4.5, 11)
+    ref = jax.vmap(one)(ms, wcs)
+    assert np.all(np.asarray(ref) < 1e3)
+    got = blocked_vmap(one, ms, wcs, block=4)  # blocks 4 + 4 + (3 padded to 4)
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-10)  # rounding (kernels per shape)
+    np.testing.assert_array_equal(np.asarray(blocked_vmap(one, ms, wcs, block=16)), np.asarray(ref))
+    g_ref = jax.grad(lambda w: jnp.sum(jax.vmap(one)(ms, w)))(wcs)
+    g = jax.grad(lambda w: jnp.sum(blocked_vmap(one, ms, w, block=4)))(wcs)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-10)
+    assert np.all(np.asarray(g) != 0.0)
+    with pytest.raises(ValueError, match="no array"):
+        blocked_vmap(one)

@@ -687,23 +687,45 @@ def _cost_fns(T: float, *, unroll: int = 1, checkpoint: bool = True):
     return costs, traj, poles
 
 
-def cost_only_sharded(B: int, T: float, repeats: int) -> dict:
-    """The cost-only rollout of :func:`cost_only` at batch ``B``, the batch axis sharded over every
-    host device (run in a child process with ``--xla_force_host_platform_device_count``)."""
+def _batched(costs, blocked: bool, mesh=None):
+    """``costs`` over a batch: ``jax.vmap``, or ``rollout.blocked_vmap`` (blocks of ``BLOCK``); with
+    ``mesh``, each device's shard of the batch on its own (``shard_map``)."""
     import jax
+    from jax.sharding import PartitionSpec
+
+    from qcar_jax.rollout import blocked_vmap
+
+    def f(r):
+        return blocked_vmap(costs, r) if blocked else jax.vmap(costs)(r)
+
+    if mesh is None:
+        return jax.jit(f)
+    spec = PartitionSpec("batch")
+    return jax.jit(jax.shard_map(f, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+
+
+def cost_only_sharded(B: int, T: float, repeats: int, blocked: bool = False) -> dict:
+    """The cost-only rollout of :func:`cost_only` at batch ``B``, the batch axis sharded over every
+    host device (run in a child process with ``--xla_force_host_platform_device_count``); with
+    ``blocked``, each device runs its shard in blocks (``rollout.blocked_vmap``)."""
+    import jax
+    from jax.sharding import Mesh
 
     devices = jax.devices()
     costs, _, _ = _cost_fns(T)
     roads = _shard_batch(_iso_roads(B, T), len(devices))
-    f = jax.jit(jax.vmap(costs))
+    f = _batched(costs, blocked, Mesh(np.array(devices), ("batch",))) if blocked else jax.jit(jax.vmap(costs))
     r = _first_and_median(lambda: f(roads), repeats)
     n = round(T / 1e-3)
     return r | {
-        "path": "costs",
+        "path": _BLOCKED if blocked else "costs",
         "batch": B,
         "devices": len(devices),
         "ns_per_scenario_step": 1e9 * r["median_s"] / (B * n),
     }
+
+
+_BLOCKED = "costs, blocks"  # the cost-only path run by rollout.blocked_vmap (how qcar_jax.sweep runs a chunk)
 
 
 def cost_only(quick: bool) -> dict:
@@ -712,6 +734,7 @@ def cost_only(quick: bool) -> dict:
     import jax.numpy as jnp
 
     import qcar_jax as q
+    from qcar_jax.rollout import BLOCK
 
     T = 3.0 if quick else 15.0
     n = round(T / 1e-3)
@@ -720,21 +743,24 @@ def cost_only(quick: bool) -> dict:
     res: dict = {"horizon_s": T, "throughput": [], "memory": [], "grad": [], "unroll": []}
     for B in (64,) if quick else (256, 1024):
         roads = _iso_roads(B, T)
-        for name, fn in (("costs", costs), ("trajectory", traj)):
-            f = jax.jit(jax.vmap(fn))
+        paths = [("costs", jax.jit(jax.vmap(costs))), ("trajectory", jax.jit(jax.vmap(traj)))]
+        if B > BLOCK:  # a batch of several blocks: also as qcar_jax.sweep runs it
+            paths.insert(1, (_BLOCKED, _batched(costs, True)))
+        for name, f in paths:
             r = _first_and_median(lambda f=f, roads=roads: f(roads), reps if B <= 256 else 3)
             r |= {"path": name, "batch": B, "ns_per_scenario_step": 1e9 * r["median_s"] / (B * n)}
             res["throughput"].append(r)
             _log(f"  {name} batch {B}: {r['median_s']:.3g} s")
         del roads
     if not quick:  # the same over the machine's 2 cores: the batch sharded over 2 host devices
-        _log("  costs batch 1024 sharded over 2 host devices ...")
-        r = _child(f"costonly_sharded:1024:{T}:3", env_devices=2)
-        if "error" in r:
-            _log(f"  sharded cost-only run failed: {r['error']}")
-        else:
-            res["throughput"].append(r)
-            _log(f"  costs batch 1024, 2 devices: {r['median_s']:.3g} s")
+        for blocked in (False, True):
+            _log(f"  costs batch 1024 sharded over 2 host devices{' in blocks' if blocked else ''} ...")
+            r = _child(f"costonly_sharded:1024:{T}:3{':blocked' if blocked else ''}", env_devices=2)
+            if "error" in r:
+                _log(f"  sharded cost-only run failed: {r['error']}")
+            else:
+                res["throughput"].append(r)
+                _log(f"  {r['path']} batch 1024, 2 devices: {r['median_s']:.3g} s")
     roads = _iso_roads(64, T)
     for name, fn in (("costs", costs), ("trajectory", traj)):
         ma = jax.jit(jax.vmap(fn)).lower(roads).compile().memory_analysis()
@@ -809,7 +835,20 @@ def render_cost_only(res: dict) -> list[str]:
         )
     L.append("")
     by = {(r["path"], r["batch"]): r for r in res["throughput"] if r.get("devices", 1) == 1}
-    two = {r["batch"]: r for r in res["throughput"] if r["path"] == "costs" and r.get("devices", 1) == 2}
+    cost_paths = ("costs", _BLOCKED)
+
+    def fastest(rows):  # the faster cost-only way of running a batch (plain vmap or blocks), or None
+        rows = [r for r in rows if r["path"] in cost_paths]
+        return min(rows, key=lambda r: r["median_s"]) if rows else None
+
+    def how(r):
+        return "in blocks, `rollout.blocked_vmap`" if r["path"] == _BLOCKED else "one `vmap`"
+
+    two = {}
+    for B in {r["batch"] for r in res["throughput"]}:
+        best = fastest([r for r in res["throughput"] if r["batch"] == B and r.get("devices", 1) == 2])
+        if best:
+            two[B] = best
     for B in sorted({r["batch"] for r in res["throughput"]}):
         c, t = by.get(("costs", B)), by.get(("trajectory", B))
         if c and t:
@@ -820,14 +859,15 @@ def render_cost_only(res: dict) -> list[str]:
         L.append(
             f"- Target <= 120 ns per scenario-step at batch 256: **{ok}** ({c256['ns_per_scenario_step']:.0f} ns)."
         )
-    c1k = by.get(("costs", 1024))
+    c1k = fastest([r for r in res["throughput"] if r["batch"] == 1024 and r.get("devices", 1) == 1])
     if c1k:
         ok = "met" if c1k["median_s"] < 2.0 else "NOT met"
-        L.append(f"- Target 1024 rollouts < 2 s on one device: **{ok}** ({c1k['median_s']:.2f} s).")
+        L.append(f"- Target 1024 rollouts < 2 s on one device: **{ok}** ({c1k['median_s']:.2f} s, {how(c1k)}).")
     if 1024 in two:
         ok = "met" if two[1024]["median_s"] < 1.2 else "NOT met"
         L.append(
-            f"- Target 1024 rollouts < 1.2 s over the machine's 2 cores: **{ok}** ({two[1024]['median_s']:.2f} s)."
+            f"- Target 1024 rollouts < 1.2 s over the machine's 2 cores: **{ok}** ({two[1024]['median_s']:.2f} s, "
+            f"{how(two[1024])})."
         )
     elif c1k:
         L.append("- Target 1024 rollouts < 1.2 s over the machine's 2 cores: not measured in this run.")
@@ -1216,8 +1256,8 @@ def main(argv: list[str] | None = None) -> int:
             case, n, T, rep, dev = rest
             print(json.dumps(batch_case(case, int(n), float(T), int(rep), int(dev))))
         elif kind == "costonly_sharded":
-            n, T, rep = rest
-            print(json.dumps(cost_only_sharded(int(n), float(T), int(rep))))
+            n, T, rep, *mode = rest
+            print(json.dumps(cost_only_sharded(int(n), float(T), int(rep), blocked=mode == ["blocked"])))
         elif kind == "sweep":
             print(json.dumps(sweep_speed(args.quick)))
         else:
