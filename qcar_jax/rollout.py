@@ -139,13 +139,17 @@ def blocked_vmap(f, *xs, block: int = BLOCK):
     cache, and the sequential loop waits on memory. Blocks of 128 keep each block's matrices
     and carries in cache: measured on this 2-core host, 512 Monte Carlo rollouts (one car each)
     took 230 instead of 291 ns per scenario-step, 1024 took 247 instead of 351 (medians of 9
-    and 5 interleaved runs; docs/benchmarks.md). Rows beyond a multiple of ``block`` are run
+    and 5 interleaved runs; docs/benchmarks.md). With one car for every scenario (one step
+    matrix, already in cache) blocks were not reliably faster on one device (docs/benchmarks.md,
+    the cost-only section). Rows beyond a multiple of ``block`` are run
     in a last block padded by repeating the last row (one program, compiled once); batches
     of at most ``block`` rows are plain ``vmap``. The values equal ``vmap``'s up to rounding:
     XLA may pick another kernel for a block's batched products than for the whole batch's
     (measured: <= 4e-16 relative on 1024 15-s cost-only rollouts; 1.4e-11 between batches of
     256 and 128 on 1-s ones; bit-identical on a 2048-rollout Monte Carlo sweep).
     """
+    if isinstance(block, bool) or not isinstance(block, int) or block < 1:
+        raise ValueError(f"blocked_vmap block = {block!r}: allowed range is integers >= 1")
     leaves = jax.tree.leaves(xs)
     if not leaves:
         raise ValueError("blocked_vmap: no array to map over")

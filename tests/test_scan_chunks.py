@@ -90,3 +90,6 @@ def test_blocked_vmap_equals_vmap_with_padding_and_gradients():
     assert np.all(np.asarray(g) != 0.0)
     with pytest.raises(ValueError, match="no array"):
         blocked_vmap(one)
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="block = .*integers >= 1"):
+            blocked_vmap(one, ms, wcs, block=bad)
