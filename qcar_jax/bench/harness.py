@@ -688,8 +688,9 @@ def _cost_fns(T: float, *, unroll: int = 1, checkpoint: bool = True):
 
 
 def _batched(costs, blocked: bool, mesh=None):
-    """``costs`` over a batch: ``jax.vmap``, or ``rollout.blocked_vmap`` (blocks of ``BLOCK``); with
-    ``mesh``, each device's shard of the batch on its own (``shard_map``)."""
+    """``costs`` (one rollout's function of its road) over a batch, jitted: ``jax.vmap``, or
+    ``rollout.blocked_vmap`` (blocks of ``BLOCK``); with ``mesh``, each device's shard of the batch
+    on its own (``shard_map``)."""
     import jax
     from jax.sharding import PartitionSpec
 
@@ -714,7 +715,8 @@ def cost_only_sharded(B: int, T: float, repeats: int, blocked: bool = False) -> 
     devices = jax.devices()
     costs, _, _ = _cost_fns(T)
     roads = _shard_batch(_iso_roads(B, T), len(devices))
-    f = _batched(costs, blocked, Mesh(np.array(devices), ("batch",))) if blocked else jax.jit(jax.vmap(costs))
+    # blocks per device need each device's shard on its own (shard_map); one vmap is partitioned by jit
+    f = _batched(costs, blocked, Mesh(np.array(devices), ("batch",)) if blocked else None)
     r = _first_and_median(lambda: f(roads), repeats)
     n = round(T / 1e-3)
     return r | {
@@ -743,7 +745,7 @@ def cost_only(quick: bool) -> dict:
     res: dict = {"horizon_s": T, "throughput": [], "memory": [], "grad": [], "unroll": []}
     for B in (64,) if quick else (256, 1024):
         roads = _iso_roads(B, T)
-        paths = [("costs", jax.jit(jax.vmap(costs))), ("trajectory", jax.jit(jax.vmap(traj)))]
+        paths = [("costs", _batched(costs, False)), ("trajectory", _batched(traj, False))]
         if B > BLOCK:  # a batch of several blocks: also as qcar_jax.sweep runs it
             paths.insert(1, (_BLOCKED, _batched(costs, True)))
         for name, f in paths:
