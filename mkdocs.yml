@@ -95,6 +95,7 @@ nav:
       - Sensor bounds: sensor_bounds.md
       - A design you could build: buildable_design.md
       - The load-scheduled design (S2): buildable_scheduled.md
+      - What the unknown mass costs (S2): mass_information.md
   - How it is tested: testing.md
   - Code layout: layout.md
   - API reference:

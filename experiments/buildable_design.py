@@ -1624,8 +1624,8 @@ def _brief(
                 f" Its sampled LQG trusting the sensors is stable only for {rk['range'][0]:g}-{rk['range'][1]:g} kg: "
                 "robustness to the unknown mass needs the filter to trust them less (noise_scale), which costs most of "
                 "the gain "
-                "(the unknown mass limits it; with a load estimate: [the load-scheduled "
-                "design](buildable_scheduled.md))."
+                "(the unknown mass limits it: [what it costs](mass_information.md); with a load estimate: [the "
+                "load-scheduled design](buildable_scheduled.md))."
             )
         else:
             line += (

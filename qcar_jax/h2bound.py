@@ -627,6 +627,7 @@ def sampled_controller(
     q_travel: float = 0.0,
     quant_step: float = 0.0,
     noise_scale: float = 1.0,
+    estimator: str = "model",
     label: str = "",
 ):
     """The sampled-data LQG of :func:`sensor_design`'s problem as a
@@ -642,6 +643,13 @@ def sampled_controller(
     stores its last command), so the loop is optimal for the delayed implementation too.
     ``noise_scale`` multiplies the sensor noise RMS the filter assumes (> 1: trust the sensors less,
     a robustness margin for a body mass the model does not know).
+    ``estimator = "kinematic"`` (sensor sets with the accelerometer ``acc`` and a position channel):
+    the filter does not use the body mass. The measured zs'' drives the body's states (zs' and the
+    Wk filter) as a known input, its trapezoid over each period, its noise as process noise, and the
+    other channels correct the estimate; the rest of the model (unsprung mass, spring, damper,
+    tyre, road, actuator) is the design car's. The estimation error then evolves the same whatever
+    the plant's body mass (up to the trapezoid's error between samples): only the state feedback
+    ``u = -K x_hat`` (designed for ``car``) meets the mass it was not designed for.
     The continuous-time design of :func:`sensor_controller` ignores the sampling: from an
     accelerometer its loop is fast enough that its 1-kHz version is unstable.
     """
@@ -671,21 +679,29 @@ def sampled_controller(
         raise ValueError("sensors: noise rms must be > 0")
     pos = np.array([name in ("zs", "zu", "travel") for name, _ in chans])
     check_range("noise_scale", noise_scale, low=0.0)
+    if estimator not in ("model", "kinematic"):
+        raise ValueError(f"estimator = {estimator!r}; allowed: 'model', 'kinematic'")
+    if estimator == "kinematic" and not ("acc" in [c for c, _ in chans] and len(chans) >= 2):
+        raise ValueError("estimator = 'kinematic': needs the accelerometer ('acc') and at least one position channel")
     var = (rms * float(noise_scale)) ** 2 + np.where(pos, quant_step**2 / 12.0, 0.0)
     Cm = np.stack([rows[name][0] for name, _ in chans])  # scaled state -> physical signal
     if any(rows[name][1] != 0.0 for name, _ in chans):
         raise AssertionError("sensor rows with a feed-through of u")
     V = np.diag(var)
-    # Kalman filter (a priori covariance P, current-estimate gain Mk)
-    P = _dare(Phi.T, Cm.T, Wd, V)
-    Mk = P @ Cm.T @ np.linalg.inv(Cm @ P @ Cm.T + V)
-    IMC = np.eye(n) - Mk @ Cm
+    if estimator == "model":
+        # Kalman filter (a priori covariance P, current-estimate gain Mk)
+        P = _dare(Phi.T, Cm.T, Wd, V)
+        Mk = P @ Cm.T @ np.linalg.inv(Cm @ P @ Cm.T + V)
+        IMC = np.eye(n) - Mk @ Cm
+        Phi_e, Gam_e, Mz = Phi, Gam[:, 0], Phi @ Mk
+    else:
+        Phi_e, Gam_e, Mk, IMC, Mz = _kinematic_filter(A, B, E, rows, s, w, chans, var, Ts)
     if not delay:
         X = _dare(Phi, Gam, Qd, Rd, Nd)
         K = np.linalg.solve(Rd + Gam.T @ X @ Gam, Gam.T @ X @ Phi + Nd.T)[0]  # u = -K x
-        Ad = Phi @ IMC  # the applied command enters through Bu
-        Bu = Gam[:, 0]
-        By = Phi @ Mk
+        Ad = Phi_e @ IMC  # the applied command enters through Bu
+        Bu = Gam_e
+        By = Mz
         Cc = -K @ IMC
         Dc = -K @ Mk
         T_w = s  # w = x_hat (scaled) -> physical
@@ -706,11 +722,11 @@ def sampled_controller(
         Cc = np.r_[-Kx @ IMC, -Kc]
         Dc = -Kx @ Mk
         Ad = np.zeros((na, na))
-        Ad[:n, :n] = Phi @ IMC
+        Ad[:n, :n] = Phi_e @ IMC
         Ad[n, :] = Cc
-        Bu = np.r_[Gam[:, 0], 0.0]
+        Bu = np.r_[Gam_e, 0.0]
         By = np.zeros((na, len(chans)))
-        By[:n] = Phi @ Mk
+        By[:n] = Mz
         By[n] = Dc
         T_w = np.r_[s, 1.0]
     # to physical units: w_phys = T_w * w; the measurements are already physical
@@ -731,6 +747,37 @@ def sampled_controller(
         measures=tuple(SENSOR_MEASURES[name] for name, _ in chans),
         label=label,
     )
+
+
+def _kinematic_filter(A, B, E, rows, s, w, chans, var, Ts):
+    """The mass-free filter of :func:`sampled_controller` (``estimator = "kinematic"``), in its scaled
+    state: ``(Phi_e, Gam_e, Mk, IMC, Mz)`` with the current estimate x_hat_k = IMC w_k + Mk y_k and the
+    controller's next state w_{k+1} = Phi_e IMC w_k + Mz y_k + Gam_e u_k (w_k = z_{k-1}: the time update
+    up to the half of the acceleration's trapezoid that the next sample brings)."""
+    names = [name for name, _ in chans]
+    n = A.shape[0]
+    ia = names.index("acc")
+    # A = Ae + g c_acc: zs'' drives zs' and the Wk filter (physical state, scaled by s); Ae is free of ms
+    Bw = _wk_state_space()[1]
+    g = np.zeros(n)
+    g[1], g[4 : 4 + Bw.size] = 1.0, Bw
+    g = g / s
+    Ae = A - np.outer(g, rows["acc"][0])
+    Phi_e, G2, _ = _van_loan_cost(Ae, np.c_[B, g], np.zeros((n + 2, n + 2)), Ts)
+    Gam_e, Ga = G2[:, 0], G2[:, 1]
+    We = _van_loan_noise(Ae, w * np.outer(E, E), Ts) + var[ia] * np.outer(Ga, Ga)
+    keep = [i for i in range(len(names)) if i != ia]
+    Cm = np.stack([rows[names[i]][0] for i in keep])
+    Vp = np.diag(var[keep])
+    P = _dare(Phi_e.T, Cm.T, We, Vp)
+    Mp = P @ Cm.T @ np.linalg.inv(Cm @ P @ Cm.T + Vp)
+    IMC = np.eye(n) - Mp @ Cm
+    Mk = np.zeros((n, len(names)))
+    Mk[:, keep] = Mp
+    Mk[:, ia] = IMC @ Ga / 2  # x_hat_{k|k-1} = w_k + Ga a_k / 2, then the position channels correct it
+    Mz = Phi_e @ Mk
+    Mz[:, ia] += Ga / 2  # z_k = Phi_e x_hat_{k|k} + Gam_e u_k + Ga a_k / 2
+    return Phi_e, Gam_e, Mk, IMC, Mz
 
 
 def _dlyap(F: np.ndarray, M: np.ndarray, who: str) -> np.ndarray:

@@ -214,19 +214,23 @@ def test_the_study_caches_the_bound_per_mass_and_road_and_compares_a_design_with
     assert "| LQG S2 | no | 1.020 / 1.100 (B 20) |" in text
 
 
-def test_the_linear_sampled_loop_predicts_the_simulated_digital_loop():
-    """The S2 LQG with its one-sample delay on a 260-kg body it was not designed for, run by the
-    simulator's digital loop (noisy sensors sampled at 1 kHz, the 10 um ADC, the 20 Hz actuator; the
-    linear car, no saturation): Wk and tyre ratios to the passive car on two 20-s ISO C roads at
-    20 m/s against sampled_loop_rms's stationary ones."""
+@pytest.mark.parametrize(("estimator", "noise_scale", "ms"), [("model", 10.0, 260.0), ("kinematic", 1.0, 320.0)])
+def test_the_linear_sampled_loop_predicts_the_simulated_digital_loop(estimator, noise_scale, ms):
+    """The S2 LQG with its one-sample delay on a body it was not designed for, run by the simulator's
+    digital loop (noisy sensors sampled at 1 kHz, the 10 um ADC, the 20 Hz actuator; the linear car,
+    no saturation): Wk and tyre ratios to the passive car on two 20-s ISO C roads at 20 m/s against
+    sampled_loop_rms's stationary ones. The mass-free filter too: what it takes from each sample (the
+    acceleration's trapezoid) is what the digital loop gives it."""
     import jax
 
     from qcar_jax import costs
     from qcar_jax.digital import Digital
 
     band = (0.011 * 20, 2.83 * 20)
-    ctrl = hb.sampled_controller(CAR, "S2", 37.0, 1.0, band=band, delay=True, quant_step=QUANT, noise_scale=10.0)
-    plant = CAR.replace(ms=260.0, kns=0.0, cns=0.0)
+    ctrl = hb.sampled_controller(
+        CAR, "S2", 37.0, 1.0, band=band, delay=True, quant_step=QUANT, noise_scale=noise_scale, estimator=estimator
+    )
+    plant = CAR.replace(ms=ms, kns=0.0, cns=0.0)
     lin = hb.sampled_loop_rms(plant, ctrl, "S2", band=band, delay=True, quant_step=QUANT)
     pas = hb.passive_sensor_rms(plant, band)
     kw = dict(Ts=1e-3, delay=True, actuator_hz=20.0, umax=1e9, quant_step=QUANT, noise_rms_acc=0.02)
@@ -272,3 +276,70 @@ def test_the_study_traces_the_lqg_family_comfort_against_its_stable_mass_range(t
         assert hb.sampled_loop_rms(CAR.replace(ms=trust["range"][1]), ctrl, "S2", **kw)["radius"] < 1
         with pytest.raises(ValueError, match="unstable"):
             hb.sampled_loop_rms(CAR.replace(ms=trust["range"][1] + 5.0), ctrl, "S2", **kw)
+
+
+def test_the_kinematic_filter_does_not_use_the_body_mass_and_pays_for_it():
+    """estimator = "kinematic": the accelerometer drives the body's states as a measured input, so the
+    filter (Ad, Bu, By: no gain in them without the delay) is the same whichever body mass the design
+    car has, where the model-based filter's changes; the loop is stable on bodies far from the design
+    mass that the model-based filter trusting its sensors cannot hold; and in the design car's own loop
+    it costs more than the LQG, which no sampled controller beats."""
+    qt, rf = 25.0, 0.1
+    kw = dict(band=BAND, quant_step=QUANT)
+    kin = {
+        m: hb.sampled_controller(CAR.replace(ms=m), "S2", qt, rf, estimator="kinematic", **kw) for m in (216.75, 320.0)
+    }
+    lqg = {m: hb.sampled_controller(CAR.replace(ms=m), "S2", qt, rf, **kw) for m in (216.75, 320.0)}
+
+    def rel(a, b):  # largest change relative to the largest entry
+        return float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / np.max(np.abs(np.asarray(b))))
+
+    for k in ("Ad", "Bu", "By"):  # measured: <= 7e-15 (rounding)
+        assert rel(getattr(kin[320.0], k), getattr(kin[216.75], k)) < 1e-12, k
+    assert rel(lqg[320.0].Ad, lqg[216.75].Ad) > 1e-4  # measured 4.6e-4 (Ad is near the identity)
+    assert rel(lqg[320.0].By, lqg[216.75].By) > 0.1  # measured 1.75
+    assert rel(kin[320.0].C, kin[216.75].C) > 0.1  # the state feedback is the design car's (0.30)
+    for m in (150.0, 400.0):
+        r = hb.sampled_loop_rms(CAR.replace(ms=m), kin[216.75], "S2", **kw)
+        assert r["radius"] < 1.0 and np.isfinite(r["aw"])
+        with pytest.raises(ValueError, match="unstable"):
+            hb.sampled_loop_rms(CAR.replace(ms=m), lqg[216.75], "S2", **kw)
+    J_lqg = _cost(hb.sampled_loop_rms(CAR, lqg[216.75], "S2", **kw), qt, rf)
+    J_kin = _cost(hb.sampled_loop_rms(CAR, kin[216.75], "S2", **kw), qt, rf)
+    assert J_kin > J_lqg * 1.01
+
+
+def test_the_kinematic_filter_says_what_it_needs():
+    with pytest.raises(ValueError, match="estimator = 'magic'; allowed: 'model', 'kinematic'"):
+        hb.sampled_controller(CAR, "S2", 20.0, 0.1, band=BAND, estimator="magic")
+    with pytest.raises(ValueError, match="accelerometer"):
+        hb.sampled_controller(CAR, "S1", 20.0, 0.1, band=BAND, estimator="kinematic")
+    with pytest.raises(ValueError, match="accelerometer"):
+        hb.sampled_controller(CAR, (("acc", 0.02),), 20.0, 0.1, band=BAND, estimator="kinematic")
+
+
+def test_the_mass_information_page_is_what_the_code_gives():
+    """docs/mass_information.json (experiments/mass_information.py): the nominal-mass rows of its first
+    table redesigned from their stored q_tyre give the stored ratios, at the tyre ratio it states, and
+    the mass-free filter's comfort is the worse one (the LQG is optimal for the mass it knows)."""
+    import json
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    rows = json.loads((root / "docs" / "mass_information.json").read_text())["rows"]
+    spec = tomllib.loads((root / "configs" / "buildable.toml").read_text())["spec"]
+    band = (0.011 * 20, 2.83 * 20)
+    w = hb.iso_road_intensity("C", 20.0)
+    kw = dict(band=band, actuator_hz=spec["actuator_hz"], quant_step=spec["quant_step"], w_road=w)
+    pas = hb.passive_sensor_rms(CAR, band, w)
+    wk = {}
+    for est in ("model", "kinematic"):
+        r = rows[f"known|True|0.1|216.75|{est}"]
+        ctrl = hb.sampled_controller(CAR, "S2", r["q_tyre"], 0.1, Ts=spec["Ts"], delay=True, estimator=est, **kw)
+        got = hb.sampled_loop_rms(CAR, ctrl, "S2", delay=True, **kw)
+        assert got["aw"] / pas["aw"] == pytest.approx(r["wk"], rel=1e-9), est
+        assert got["tyre"] / pas["tyre"] == pytest.approx(r["tyre"], rel=1e-9), est
+        assert 0.97 < r["tyre"] <= 0.98
+        wk[est] = r["wk"]
+    assert wk["kinematic"] > wk["model"] + 0.01
