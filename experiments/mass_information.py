@@ -49,10 +49,24 @@ ONE = {"mass-free filter": ("kinematic", 1.0), "model-based filter, noise x50": 
 
 
 def _setting(config: Path) -> dict:
-    c = tomllib.loads(config.read_text())
-    sp = c["spec"]
+    if not config.is_file():
+        raise SystemExit(
+            f"--config {str(config)!r}: no such file (allowed: a buildable study config, e.g. configs/buildable.toml)"
+        )
+    try:
+        c = tomllib.loads(config.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SystemExit(f"--config {str(config)!r}: not valid TOML ({e})") from None
+    sp = c.get("spec", {})
+    s2 = c.get("sensors", {}).get("S2", {})
+    missing = [k for k in ("Ts", "actuator_hz", "quant_step", "mass_range", "mass_step") if k not in sp]
+    if missing or "acc" not in s2 or len(s2) < 2:
+        raise SystemExit(
+            f"--config {str(config)!r}: needs [spec] {', '.join(missing) or 'Ts, ...'} and [sensors.S2] with 'acc' and "
+            "a position channel (configs/buildable.toml's layout)"
+        )
     return {
-        "sensors": tuple((k, float(v)) for k, v in c["sensors"]["S2"].items()),
+        "sensors": tuple((k, float(v)) for k, v in s2.items()),
         "Ts": float(sp["Ts"]),
         "actuator_hz": float(sp["actuator_hz"]),
         "quant_step": float(sp["quant_step"]),
