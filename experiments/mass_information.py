@@ -23,6 +23,7 @@ Rows are cached in the JSON as they are computed (rerun to resume); a progress b
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -108,12 +109,10 @@ def main(argv=None) -> int:
     w = hb.iso_road_intensity("C", SPEED)
     S2 = st["sensors"]
     kw = dict(band=BAND, actuator_hz=st["actuator_hz"], quant_step=st["quant_step"])
-    passive: dict[float, dict] = {}
 
+    @functools.cache
     def passive_at(m):
-        if m not in passive:
-            passive[m] = hb.passive_sensor_rms(NOMINAL.replace(ms=m), BAND, w)
-        return passive[m]
+        return hb.passive_sensor_rms(NOMINAL.replace(ms=m), BAND, w)
 
     def design(car, qt, rf, delay, estimator, ns):
         return hb.sampled_controller(
@@ -144,7 +143,7 @@ def main(argv=None) -> int:
             return ratios(design(car, qt, rf, delay, est, 1.0), m, delay)[1]
 
         qt = _bisect(tyre, args.iters)
-        row = {"q_tyre": qt, "wall_s": None}
+        row = {"q_tyre": qt}
         if qt is not None:
             row["wk"], row["tyre"] = ratios(design(car, qt, rf, delay, est, 1.0), m, delay)
         row["wall_s"] = time.perf_counter() - t0
