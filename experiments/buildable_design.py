@@ -60,9 +60,10 @@ from qcar_jax.sampling import grid, replace_unchecked
 REPO = Path(__file__).resolve().parents[1]
 NOMINAL = q.QuarterCar.paper()
 SENSOR_NOISE = {"zs": "noise_rms_zs", "zu": "noise_rms_zu", "travel": "noise_rms_travel", "acc": "noise_rms_acc"}
-SELECT_META = ("passive", "design_masses", "design_road")
+SELECT_META = ("passive", "design_masses", "design_road", "rough")
 SAT_LIMIT = 0.01  # a rollout clipped more often than this is a saturation-held limit cycle
 STEPS = ("select", "mass_bounds", "tradeoff", "stability", "stress", "heldout", "spread", "montecarlo", "report")
+REJECTED_ROWS, NEXT_ROWS = 8, 3  # the LQG table of the report: candidates shown per sensor set and delay
 TUNED = ("LQG", "FixedOrder")  # the designs made for the spec (cache keys name their parameters; Monte Carlo)
 FROM_FILE = "tuned robust"  # designs read from configs/tuned_poles.json (cache keys name their poles)
 
@@ -87,7 +88,28 @@ def load_config(path: Path) -> dict:
     lo, hi = c["spec"]["mass_range"]
     if not 0 < lo < hi:
         raise SystemExit(f"spec.mass_range = {[lo, hi]}: allowed 0 < low < high [kg]")
+    _check_lqg(c["lqg"], set(c["sensors"]))
     return c
+
+
+def _check_lqg(L: dict, sets: set) -> None:
+    """[lqg]'s travel weights and rough design roads (the other keys are checked where they are used)."""
+    qt = L.get("q_travel", [])
+    for name, v in qt.items() if isinstance(qt, dict) else [(None, qt)]:
+        field = "lqg.q_travel" + (f".{name}" if name else "")
+        if name is not None and name not in sets:
+            raise SystemExit(f"{field}: unknown sensor set; allowed: {', '.join(sorted(sets))}")
+        if not isinstance(v, list) or not all(isinstance(x, int | float) and x >= 0 for x in v):
+            raise SystemExit(f"{field} = {v!r}: a list of travel weights, allowed range [0, inf)")
+    if L.get("rough_roads"):
+        for i, r in enumerate(L["rough_roads"]):
+            if set(r) != {"road_class", "speed", "T"}:
+                raise SystemExit(f"lqg.rough_roads[{i}] = {r!r}: give road_class, speed and T")
+        if not L.get("rough_masses"):
+            raise SystemExit("lqg.rough_masses: missing; give the body masses [kg] of the rough design roads")
+        sat = L.get("rough_saturated_max")
+        if not (isinstance(sat, int | float) and 0 <= sat <= 1):
+            raise SystemExit(f"lqg.rough_saturated_max = {sat!r}: allowed range [0, 1] (a fraction of the time)")
 
 
 def sensor_tuple(c: dict, name: str) -> tuple[tuple[str, float], ...]:
@@ -273,11 +295,16 @@ def mass_bound(mb: dict, sname: str, rf: float, ms: float, cl: str, v: float, ki
     return None if r is None or "error" in r else r["aw_ratio"]
 
 
-def lqg_candidate(c: dict, bounds: dict, sname: str, rf: float, ns: float, qs: float, delay: bool):
+def lqg_candidate(
+    c: dict, bounds: dict, sname: str, rf: float, ns: float, qs: float, delay: bool, qt: float | None = None
+):
+    """The sampled LQG of sensor set ``sname`` at force weight ``rf``, filter noise scale ``ns``, the
+    bound's tyre weight times ``qs`` and travel weight ``qt`` (None: the bound's)."""
     b = _bound_row(bounds, sname, rf)
     if b is None:
         return None
     B = c["bound"]
+    q_travel = float(b["q_travel"] if qt is None else qt)
     return hb.sampled_controller(
         NOMINAL,
         sensor_tuple(c, sname),
@@ -288,26 +315,74 @@ def lqg_candidate(c: dict, bounds: dict, sname: str, rf: float, ns: float, qs: f
         delay=delay,
         actuator_hz=c["spec"]["actuator_hz"],
         w_road=hb.iso_road_intensity(B["road_class"], B["speed"]),
-        q_travel=b["q_travel"],
+        q_travel=q_travel,
         quant_step=c["spec"]["quant_step"],
         noise_scale=ns,
         label=f"h2bound.sampled_controller({sname}, delay={delay}, r_force={rf:g}, noise_scale={ns:g}, "
-        f"q_tyre={b['q_tyre'] * qs:.4g}, q_travel={b['q_travel']:.4g}) for {NOMINAL.ms:g} kg",
+        f"q_tyre={b['q_tyre'] * qs:.4g}, q_travel={q_travel:.4g}) for {NOMINAL.ms:g} kg",
     )
+
+
+def rough_scenarios(c: dict, rough_roads: list, rough_masses) -> dict:
+    """The rough design roads (not held out) at ``rough_masses``: road i has the seed spec.seed + 300 + i,
+    the noise keys spec.seed + 301; {"masses", "zr", "keys"}, road by road, mass by mass."""
+    seed = c["spec"]["seed"]
+    m_r = np.array(rough_masses, dtype=float)
+    zr = np.concatenate(
+        [
+            np.repeat(
+                _iso_batch([jax.random.PRNGKey(seed + 300 + i)], r["road_class"], r["speed"], r["T"]), len(m_r), 0
+            )
+            for i, r in enumerate(rough_roads)
+        ]
+    )
+    masses = np.tile(m_r, len(rough_roads))
+    return dict(masses=masses, zr=zr, keys=jax.random.split(jax.random.PRNGKey(seed + 301), len(masses)))
+
+
+def _lqg_grid(c: dict) -> list[tuple]:
+    """(sensors, r_force, noise_scale, q_tyre_scale, q_travel, delay) of every LQG candidate; a grid
+    of [lqg] may be given per sensor set."""
+    L = c["lqg"]
+
+    def values(sname, name, default=None):
+        v = L.get(name, default)
+        return v[sname] if isinstance(v, dict) else v
+
+    return [
+        (s_, rf, ns, qs, qt, d)
+        for s_ in c["sensors"]
+        for d in (False, True)
+        for rf in L["r_force"]
+        for ns in values(s_, "noise_scale")
+        for qs in values(s_, "q_tyre_scale")
+        for qt in values(s_, "q_travel", [None])
+    ]
+
+
+def _lqg_key(sname: str, rf: float, ns: float, qs: float, qt: float | None, delay: bool) -> str:
+    return f"{sname}|{delay}|{rf:g}|{ns:g}|{qs:g}" + ("" if qt is None else f"|{qt:g}")
 
 
 def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
     """Every candidate sampled LQG: its radius over the mass grid and, if stable everywhere, its
-    costs on the design road at design_masses (ratios to passive)."""
+    costs on the design road at design_masses (ratios to passive) and, where [lqg] names rough
+    design roads, its peak travel and time at the force limit on them."""
     done = cache.get("select")
     L = c["lqg"]
     dr = L["design_road"]
-    if done and (done.get("design_masses") != [float(m) for m in L["design_masses"]] or done.get("design_road") != dr):
+    rough = {"roads": L.get("rough_roads", []), "masses": [float(m) for m in L.get("rough_masses", [])]}
+    if done and (
+        done.get("design_masses") != [float(m) for m in L["design_masses"]]
+        or done.get("design_road") != dr
+        or done.get("rough", {"roads": [], "masses": []}) != rough
+    ):
         done = {}  # another design setting: start afresh
     zr1 = _iso_batch([jax.random.PRNGKey(c["spec"]["seed"] + 100)], dr["road_class"], dr["speed"], dr["T"])
     masses = np.array(L["design_masses"], dtype=float)
     zr = np.repeat(zr1, len(masses), axis=0)
     keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 101), len(masses))
+    rs = rough_scenarios(c, rough["roads"], rough["masses"]) if rough["roads"] and rough["masses"] else None
     if "passive" not in done:
         done["passive"] = {
             k: v.tolist()
@@ -317,25 +392,13 @@ def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
     pas = done["passive"]
     done.setdefault("design_masses", [float(m) for m in masses])
     done.setdefault("design_road", dr)
+    done.setdefault("rough", rough)
 
-    def scales(s_, name="noise_scale"):
-        ns_ = L[name]
-        return ns_[s_] if isinstance(ns_, dict) else ns_
-
-    grid_ = [
-        (s_, rf, ns, qs, d)
-        for s_ in c["sensors"]
-        for d in (False, True)
-        for rf in L["r_force"]
-        for ns in scales(s_)
-        for qs in scales(s_, "q_tyre_scale")
-    ]
-
-    for sname, rf, ns, qs, delay in tqdm(grid_, desc="LQG candidates", disable=None):
-        key = f"{sname}|{delay}|{rf:g}|{ns:g}|{qs:g}"
+    for sname, rf, ns, qs, qt, delay in tqdm(_lqg_grid(c), desc="LQG candidates", disable=None):
+        key = _lqg_key(sname, rf, ns, qs, qt, delay)
         if key in done:
             continue
-        ctrl = lqg_candidate(c, bounds, sname, rf, ns, qs, delay)
+        ctrl = lqg_candidate(c, bounds, sname, rf, ns, qs, delay, qt)
         if ctrl is None:
             continue
         r = radii(c, ctrl, "zoh", delay)
@@ -345,6 +408,7 @@ def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
             "r_force": rf,
             "noise_scale": ns,
             "q_tyre_scale": qs,
+            "q_travel": qt,
             "max_radius": float(r.max()),
         }
         if r.max() < 1.0:
@@ -354,6 +418,11 @@ def select_step(c: dict, cache: Cache, bounds: dict) -> dict:
             row["tyre"] = float(np.max(res["rms_tyre"] / np.asarray(pas["rms_tyre"])))
             row["travel"] = float(np.max(res["peak_travel"]))
             row["saturated"] = float(np.max(res["saturated"]))
+            if rs is not None:
+                rr = rollout_costs(c, ctrl, sname, "zoh", delay, rs["masses"], rs["zr"], rs["keys"], 1.0)
+                row["rough_stable"] = bool(np.all(rr["stable"]))
+                row["rough_travel"] = float(np.max(rr["peak_travel"]))
+                row["rough_saturated"] = float(np.max(rr["saturated"]))
         done[key] = row
         cache.put("select", done)
     return done
@@ -482,17 +551,43 @@ def tradeoff_step(c: dict, cache: Cache, des: dict) -> dict:
     return done
 
 
-def chosen_lqg(c: dict, select: dict, sname: str, delay: bool) -> dict | None:
-    """The candidate with the lowest worst-case Wk ratio among those stable over the mass grid and
-    within the tyre and travel limits on the design road."""
+def lqg_eligible(c: dict, row: dict) -> bool:
+    """A candidate the chooser may take: stable over the mass grid and in every rollout, within the tyre
+    and travel limits on the design road, and (where [lqg] names rough design roads) the peak travel
+    within the same travel limit and the command at the force limit at most rough_saturated_max of
+    the time on them."""
+    return "wk" in row and not lqg_failures(c, row)
+
+
+def lqg_failures(c: dict, row: dict) -> list[str]:
+    """Why ``lqg_eligible`` refuses a candidate that has design-road figures (empty: eligible)."""
     L = c["lqg"]
+    out = []
+    if not row["stable"] or not row.get("rough_stable", True):
+        out.append("a rollout diverged")
+    if row["tyre"] > L["tyre_max"]:
+        out.append(f"tyre {row['tyre']:.3f}")
+    if row["travel"] > L["travel_max"]:
+        out.append(f"travel {row['travel']:.3f} m")
+    if L.get("rough_roads"):
+        if "rough_travel" not in row:
+            out.append("no rough-road figures")
+        else:
+            if row["rough_travel"] > L["travel_max"]:
+                out.append(f"rough-road travel {row['rough_travel']:.3f} m")
+            if row["rough_saturated"] > L["rough_saturated_max"]:
+                out.append(f"at the force limit {100 * row['rough_saturated']:.1f} % of the time")
+    return out
+
+
+def chosen_lqg(c: dict, select: dict, sname: str, delay: bool) -> dict | None:
+    """The eligible candidate (``lqg_eligible``) with the lowest worst-case Wk ratio on the design road."""
     best = None
     for key, row in select.items():
-        if key in SELECT_META or row["sensors"] != sname or row["delay"] != delay or "wk" not in row:
+        if key in SELECT_META or row["sensors"] != sname or row["delay"] != delay:
             continue
-        if row["stable"] and row["tyre"] <= L["tyre_max"] and row["travel"] <= L["travel_max"]:
-            if best is None or row["wk"] < best["wk"]:
-                best = row
+        if lqg_eligible(c, row) and (best is None or row["wk"] < best["wk"]):
+            best = row
     return best
 
 
@@ -581,7 +676,9 @@ def designs(c: dict, bounds: dict, select: dict, fixed: dict | None = None) -> d
             ch = chosen_lqg(c, select, sname, delay)
             if ch is None:
                 continue
-            ctrl = lqg_candidate(c, bounds, sname, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay)
+            ctrl = lqg_candidate(
+                c, bounds, sname, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay, ch.get("q_travel")
+            )
             out[f"LQG {sname}" + (" (delay)" if delay else "")] = dict(
                 ctrl=ctrl, sensors=sname, method="zoh", delays=(delay,), note=ctrl.label
             )
@@ -953,22 +1050,57 @@ def report(
         f"(ISO {Lq['design_road']['road_class']} at {Lq['design_road']['speed']:g} m/s, not a held-out one) at "
         f"{', '.join(f'{m:g}' for m in Lq['design_masses'])} kg: the lowest",
         f"worst-case Wk ratio among candidates stable over the whole mass grid with tyre <= {Lq['tyre_max']:g} and "
-        "peak travel",
-        f"<= {Lq['travel_max']:g} m. `noise_scale` > 1 makes the filter trust the sensors less (robustness to the "
-        "unknown mass).",
+        f"peak travel <= {Lq['travel_max']:g} m"
+        + (
+            f", and on rough design roads ({_rough_words(Lq)}; seeds of their own, at "
+            f"{' and '.join(f'{m:g}' for m in Lq['rough_masses'])} kg) peak travel <= {Lq['travel_max']:g} m with "
+            f"the command at the force limit at most {100 * Lq['rough_saturated_max']:g} % of the time."
+            if Lq.get("rough_roads")
+            else "."
+        ),
+        "`noise_scale` > 1 makes the filter trust the sensors less (robustness to the unknown mass); `q_travel`",
+        "weights the suspension travel (h2bound's units: ((zs - zu) / 0.1 m)^2; the bound's is 0). Per sensor set",
+        "and delay setting: every candidate with better design-road comfort than the chosen one (and why it was",
+        f"not taken; at most {REJECTED_ROWS} of them), the chosen one and the next {NEXT_ROWS} eligible ones (every",
+        "candidate: the select cache, select.json).",
         "",
-        "| sensors | delay | r_force | noise_scale | q_tyre x | max radius | worst Wk | worst tyre | peak travel | "
-        "chosen |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| sensors | delay | r_force | noise_scale | q_tyre x | q_travel | max radius | worst Wk | worst tyre | "
+        "peak travel | rough: peak travel | rough: at the force limit | chosen |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    chosen = {(sn, d): chosen_lqg(c, select, sn, d) for sn in c["sensors"] for d in (False, True)}
-    for _key, row in sorted((k, r) for k, r in select.items() if k not in SELECT_META):
-        mark = "**yes**" if chosen.get((row["sensors"], row["delay"])) is row else ""
-        perf = f"{row['wk']:.3f} | {row['tyre']:.3f} | {row['travel']:.3f}" if "wk" in row else "- | - | -"
-        L.append(
-            f"| {row['sensors']} | {'yes' if row['delay'] else 'no'} | {row['r_force']:g} | {row['noise_scale']:g} | "
-            f"{row['q_tyre_scale']:g} | {row['max_radius']:.8f} | {perf} | {mark} |"
-        )
+    counts = []
+    for sn in c["sensors"]:
+        for d in (False, True):
+            rows = [r for k, r in select.items() if k not in SELECT_META and r["sensors"] == sn and r["delay"] == d]
+            ch = chosen_lqg(c, select, sn, d)
+            ranked = sorted((r for r in rows if "wk" in r), key=lambda r: r["wk"])
+            better = [r for r in ranked if ch is not None and r["wk"] < ch["wk"]] if ch else ranked
+            after = [r for r in ranked if ch is not None and r["wk"] > ch["wk"] and lqg_eligible(c, r)]
+            shown = better[:REJECTED_ROWS] + ([ch] if ch else []) + after[:NEXT_ROWS]
+            for row in shown:
+                rough = (
+                    f"{row['rough_travel']:.3f} | {100 * row['rough_saturated']:.1f} %"
+                    if "rough_travel" in row
+                    else "- | -"
+                )
+                qt = "bound's" if row.get("q_travel") is None else f"{row['q_travel']:g}"
+                mark = (
+                    "**yes**"
+                    if row is ch
+                    else ("" if lqg_eligible(c, row) else "no: " + ", ".join(lqg_failures(c, row)))
+                )
+                L.append(
+                    f"| {sn} | {'yes' if d else 'no'} | {row['r_force']:g} | {row['noise_scale']:g} | "
+                    f"{row['q_tyre_scale']:g} | {qt} | {row['max_radius']:.8f} | {row['wk']:.3f} | {row['tyre']:.3f} | "
+                    f"{row['travel']:.3f} | {rough} | {mark} |"
+                )
+            counts.append(
+                f"{sn} {'with' if d else 'without'} the delay: {len(rows)} candidates, "
+                f"{sum(1 for r in rows if r['max_radius'] < 1.0)} stable over the mass grid, "
+                f"{sum(1 for r in rows if lqg_eligible(c, r))} eligible"
+                + (f", {len(better)} of them with better comfort rejected" if ch else ", none eligible")
+            )
+    L += ["", "Candidates: " + "; ".join(counts) + "."]
     if ranges:
         L += [
             "",
@@ -1272,8 +1404,6 @@ USING = [
 TARGET_WK = {"S1": 0.92, "S2": 0.86}
 
 
-
-
 def _f3(x) -> str:
     return "-" if x is None else f"{x:.3f}"
 
@@ -1307,6 +1437,7 @@ def bound_ratios(c: dict, name: str, d: dict, delay: bool, held: dict, mb: dict)
         out.append({"here": ratio.get((cl0, v0)), "worst": wr, "road": f"{wc} {wv:g}"})
     return {"masses": out, "lo": lo, "hi": hi}
 
+
 def _mass_bound_section(c: dict, des: dict, held: dict, mb: dict) -> list[str]:
     """The bound per mass (the bound's road) and each tuned design's held-out Wk against the sampled bound
     on the same road and mass."""
@@ -1326,8 +1457,7 @@ def _mass_bound_section(c: dict, des: dict, held: dict, mb: dict) -> list[str]:
         "of the same mass and road. Continuous: `h2bound.sensor_bound`; sampled: `h2bound.sampled_bound`, the "
         f"sampled-data LQG at {c['spec']['Ts'] * 1e3:g} ms",
         "in its own sampled loop (the command held, the cost between samples exact, the ADC step as noise),",
-        "without and with the one-sample delay. On the bound's road (ISO "
-        f"{cl0} at {v0:g} m/s), Wk x passive:",
+        f"without and with the one-sample delay. On the bound's road (ISO {cl0} at {v0:g} m/s), Wk x passive:",
         "",
         "| sensors | body mass [kg] | "
         + " | ".join(f"{k}, r_force {rf:g}" for rf in B["mass_r_force"] for k in kinds)
@@ -1374,9 +1504,7 @@ def _mass_bound_section(c: dict, des: dict, held: dict, mb: dict) -> list[str]:
             per = bound_ratios(c, name, d, delay, held, mb)
             if per is None:
                 continue
-            cells = [
-                "-" if r is None else f"{_f3(r['here'])} / {r['worst']:.3f} ({r['road']})" for r in per["masses"]
-            ]
+            cells = ["-" if r is None else f"{_f3(r['here'])} / {r['worst']:.3f} ({r['road']})" for r in per["masses"]]
             rng_ = "-" if per["lo"] > per["hi"] else f"{per['lo']:.3f}-{per['hi']:.3f}"
             L.append(f"| {name} | {'yes' if delay else 'no'} | " + " | ".join(cells) + f" | {rng_} |")
     return L
@@ -1529,6 +1657,7 @@ def _tradeoff_figure(c, points, curves, mb, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_file(path, "wb") as fh:
         fh.write(buf.getvalue())
+
 
 def best_design(c: dict, des: dict, summary: dict, sname: str, delay: bool) -> str | None:
     """The design for ``sname`` (one made for the spec) with the most of the held-out limits met
@@ -1683,9 +1812,7 @@ def _brief(
             f"{best['wk']:.3f} x passive at {NOMINAL.ms:g} kg, is stable for "
             f"{best['range'][0]:g}-{best['range'][1]:g} kg"
         )
-        cover = {
-            d_: [r for r in fam[d_] if r["range"][0] <= lo_s and r["range"][1] >= hi_s] for d_ in (False, True)
-        }
+        cover = {d_: [r for r in fam[d_] if r["range"][0] <= lo_s and r["range"][1] >= hi_s] for d_ in (False, True)}
         if cover[False]:
             bc = min(cover[False], key=lambda r: r["wk"])
             line += (
@@ -1718,9 +1845,7 @@ def _brief(
         if all(v is not None for _, v in chain):
             line += (
                 f" From the bound to the design (Wk x passive, {NOMINAL.ms:g} kg, ISO {B0['road_class']} "
-                f"{B0['speed']:g} m/s, r_force {rf0:g}): "
-                + " -> ".join(f"{what} {v:.3f}" for what, v in chain)
-                + "."
+                f"{B0['speed']:g} m/s, r_force {rf0:g}): " + " -> ".join(f"{what} {v:.3f}" for what, v in chain) + "."
             )
         L.append(line)
     if parts:

@@ -130,25 +130,21 @@ def design_scenarios(c: dict, s: dict) -> dict:
     """The design road at the design masses (the LQG's choice) and the rough design roads at the rough
     masses: roads, masses, noise keys and the passive car's costs on them."""
     L = c["lqg"]
-    dr, rough = L["design_road"], s["rough_roads"]
+    dr = L["design_road"]
     seed = c["spec"]["seed"]
     m_design = np.array(L["design_masses"], dtype=float)
-    m_r = np.array(s["rough_masses"], dtype=float)
     z1 = bd._iso_batch([jax.random.PRNGKey(seed + 100)], dr["road_class"], dr["speed"], dr["T"])
-    z2 = np.concatenate(
-        [
-            np.repeat(
-                bd._iso_batch([jax.random.PRNGKey(seed + 300 + i)], r["road_class"], r["speed"], r["T"]), len(m_r), 0
-            )
-            for i, r in enumerate(rough)
-        ]
-    )
+    rough = bd.rough_scenarios(c, s["rough_roads"], s["rough_masses"])
     out = {}
-    for name, zr, m, k in (
-        ("design", np.repeat(z1, len(m_design), 0), m_design, 101),
-        ("rough", z2, np.tile(m_r, len(rough)), 301),
+    for name, zr, m, keys in (
+        (
+            "design",
+            np.repeat(z1, len(m_design), 0),
+            m_design,
+            jax.random.split(jax.random.PRNGKey(seed + 101), len(m_design)),
+        ),
+        ("rough", rough["zr"], rough["masses"], rough["keys"]),
     ):
-        keys = jax.random.split(jax.random.PRNGKey(seed + k), len(m))
         pas = bd.rollout_costs(c, None, None, "zoh", False, m, zr, keys, 1.0, passive=True)
         out[name] = dict(masses=m, zr=zr, keys=keys, passive=pas)
     return out
@@ -277,7 +273,9 @@ def start_lqg(c: dict, s: dict, delay: bool, cache: bd.Cache):
         raise SystemExit(
             f"no sampled LQG chosen for {s['sensors']} (delay={delay}): run experiments/buildable_design.py first"
         )
-    return bd.lqg_candidate(c, bounds, s["sensors"], ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay)
+    return bd.lqg_candidate(
+        c, bounds, s["sensors"], ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay, ch.get("q_travel")
+    )
 
 
 def reduce_step(c: dict, s: dict, cache: bd.Cache, sc: dict) -> dict:
@@ -484,13 +482,25 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(bd.REPO / "runs" / "buildable"), help="cache directory (resumable)")
     ap.add_argument("--only", default=",".join(STEPS), help=f"steps to run ({','.join(STEPS)})")
     ap.add_argument("--steps", type=int, default=None, help="tuning steps (default: the config's)")
+    ap.add_argument(
+        "--sensor-sets",
+        default=None,
+        help="comma-separated sensor sets to run (default: fixed_order.sensor_sets); each has its own cache file, "
+        "so two processes may run different sets at once",
+    )
     args = ap.parse_args(argv)
     c = bd.load_config(Path(args.config))
     for st in args.only.split(","):
         if st not in STEPS:
             raise SystemExit(f"--only {st}: unknown step; allowed: {', '.join(STEPS)}")
+    sets = sensor_sets(c)
+    if args.sensor_sets is not None:
+        for sname in args.sensor_sets.split(","):
+            if sname not in sets:
+                raise SystemExit(f"--sensor-sets {sname}: not in fixed_order.sensor_sets; allowed: {', '.join(sets)}")
+        sets = args.sensor_sets.split(",")
     cache = bd.Cache(Path(args.out))
-    for sname in sensor_sets(c):
+    for sname in sets:
         s = settings(c, sname)
         sc = design_scenarios(c, s)
         if "reduce" in args.only and s["start"] is None:
