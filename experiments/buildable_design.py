@@ -551,42 +551,44 @@ def tradeoff_step(c: dict, cache: Cache, des: dict) -> dict:
     return done
 
 
-def lqg_eligible(c: dict, row: dict) -> bool:
+def lqg_eligible(c: dict, row: dict, rough: bool = True) -> bool:
     """A candidate the chooser may take: stable over the mass grid and in every rollout, within the tyre
-    and travel limits on the design road, and (where [lqg] names rough design roads) the peak travel
-    within the same travel limit and the command at the force limit at most rough_saturated_max of
-    the time on them."""
-    return "wk" in row and not lqg_failures(c, row)
+    and travel limits on the design road, and (where [lqg] names rough design roads, unless not
+    ``rough``) the peak travel within the same travel limit and the command at the force limit at
+    most rough_saturated_max of the time on them."""
+    return "wk" in row and not lqg_failures(c, row, rough)
 
 
-def lqg_failures(c: dict, row: dict) -> list[str]:
-    """Why ``lqg_eligible`` refuses a candidate that has design-road figures (empty: eligible)."""
+def lqg_failures(c: dict, row: dict, rough: bool = True) -> list[str]:
+    """Why ``lqg_eligible`` refuses a candidate that has design-road figures (empty: eligible);
+    without ``rough``, the design road's limits alone."""
     L = c["lqg"]
     out = []
-    if not row["stable"] or not row.get("rough_stable", True):
+    if not row["stable"] or (rough and not row.get("rough_stable", True)):
         out.append("a rollout diverged")
     if row["tyre"] > L["tyre_max"]:
-        out.append(f"tyre {row['tyre']:.3f}")
+        out.append(f"tyre {row['tyre']:.4f}")
     if row["travel"] > L["travel_max"]:
-        out.append(f"travel {row['travel']:.3f} m")
-    if L.get("rough_roads"):
+        out.append(f"travel {row['travel']:.4f} m")
+    if rough and L.get("rough_roads"):
         if "rough_travel" not in row:
             out.append("no rough-road figures")
         else:
             if row["rough_travel"] > L["travel_max"]:
-                out.append(f"rough-road travel {row['rough_travel']:.3f} m")
+                out.append(f"rough-road travel {row['rough_travel']:.4f} m")
             if row["rough_saturated"] > L["rough_saturated_max"]:
                 out.append(f"at the force limit {100 * row['rough_saturated']:.1f} % of the time")
     return out
 
 
-def chosen_lqg(c: dict, select: dict, sname: str, delay: bool) -> dict | None:
-    """The eligible candidate (``lqg_eligible``) with the lowest worst-case Wk ratio on the design road."""
+def chosen_lqg(c: dict, select: dict, sname: str, delay: bool, rough: bool = True) -> dict | None:
+    """The eligible candidate (``lqg_eligible``) with the lowest worst-case Wk ratio on the design road
+    (without ``rough``: judged on the design road alone, a FixedOrder start)."""
     best = None
     for key, row in select.items():
         if key in SELECT_META or row["sensors"] != sname or row["delay"] != delay:
             continue
-        if lqg_eligible(c, row) and (best is None or row["wk"] < best["wk"]):
+        if lqg_eligible(c, row, rough) and (best is None or row["wk"] < best["wk"]):
             best = row
     return best
 
@@ -656,6 +658,8 @@ def fixed_order_designs(c: dict, fixed: dict) -> dict[str, dict]:
             _, ctrl = design_from_json(r["design"])
             digest = hashlib.sha256(json.dumps(r["design"], sort_keys=True).encode()).hexdigest()[:10]
             start = "a hand start" if r.get("hand") else "the reduced LQG"
+            if r.get("start_kind") not in (None, "chosen", "hand"):
+                start = f"the reduced {r['start_kind']} LQG"
             if r.get("warm_from"):
                 start = "the tuned no-delay design"
             out[f"FixedOrder {sname}" + (" (delay)" if delay else "")] = dict(
@@ -680,7 +684,7 @@ def designs(c: dict, bounds: dict, select: dict, fixed: dict | None = None) -> d
                 c, bounds, sname, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], delay, ch.get("q_travel")
             )
             out[f"LQG {sname}" + (" (delay)" if delay else "")] = dict(
-                ctrl=ctrl, sensors=sname, method="zoh", delays=(delay,), note=ctrl.label
+                ctrl=ctrl, sensors=sname, method="zoh", delays=(delay,), note=ctrl.label, q_travel=ch.get("q_travel")
             )
     out |= fixed_order_designs(c, fixed or {})
     s1 = "S1" if "S1" in c["sensors"] else None
@@ -1060,8 +1064,9 @@ def report(
         ),
         "`noise_scale` > 1 makes the filter trust the sensors less (robustness to the unknown mass); `q_travel`",
         "weights the suspension travel (h2bound's units: ((zs - zu) / 0.1 m)^2; the bound's is 0). Per sensor set",
-        "and delay setting: every candidate with better design-road comfort than the chosen one (and why it was",
-        f"not taken; at most {REJECTED_ROWS} of them), the chosen one and the next {NEXT_ROWS} eligible ones (every",
+        "and delay setting: the candidates with better design-road comfort than the chosen one (and why each was",
+        f"not taken; the {REJECTED_ROWS} nearest the chosen one), the chosen one and the next {NEXT_ROWS} eligible "
+        "ones (every",
         "candidate: the select cache, select.json).",
         "",
         "| sensors | delay | r_force | noise_scale | q_tyre x | q_travel | max radius | worst Wk | worst tyre | "
@@ -1076,7 +1081,7 @@ def report(
             ranked = sorted((r for r in rows if "wk" in r), key=lambda r: r["wk"])
             better = [r for r in ranked if ch is not None and r["wk"] < ch["wk"]] if ch else ranked
             after = [r for r in ranked if ch is not None and r["wk"] > ch["wk"] and lqg_eligible(c, r)]
-            shown = better[:REJECTED_ROWS] + ([ch] if ch else []) + after[:NEXT_ROWS]
+            shown = better[-REJECTED_ROWS:] + ([ch] if ch else []) + after[:NEXT_ROWS]
             for row in shown:
                 rough = (
                     f"{row['rough_travel']:.3f} | {100 * row['rough_saturated']:.1f} %"
@@ -1327,6 +1332,8 @@ def _fixed_order_section(c: dict, fixed: dict, des: dict) -> list[str]:
     for sname, f in fixed.items():
         for r in sorted(f.get("tune", {}).values(), key=lambda r: (r["delay"], str(r["order"]))):
             what = f"{'hand' if r.get('hand') else 'LQG'} ({r['order']})"
+            if r.get("start_kind") not in (None, "chosen", "hand"):
+                what = f"LQG, {r['start_kind']} ({r['order']})"
             if r.get("warm_from"):
                 what = f"tuned no-delay ({r['order']}), margin {r['margin']:g} 1/s"
                 if _limits(r) != _today_limits(s, False, sname):
@@ -1341,6 +1348,15 @@ def _fixed_order_section(c: dict, fixed: dict, des: dict) -> list[str]:
                 f"| {sname} | {yes[r['delay']]} | {what} | {_rough_words(r)} | {len(r['history']) - 1} | "
                 f"{cell(r['start_spec'])} | {cell(best) if best else 'no stable point'} |"
             )
+    if any(
+        r.get("start_kind") not in (None, "chosen", "hand") for f in fixed.values() for r in f.get("tune", {}).values()
+    ):
+        L += [
+            "",
+            "An `LQG, design road` row starts from the LQG the design road alone chooses (`lqg_starts`): the",
+            "rough design roads' travel check moves the chosen LQG to a travel weight, and L-BFGS from there",
+            "and from here ends in different local optima; the lower loss (design roads only) is kept.",
+        ]
     if any(r.get("warm_from") for f in fixed.values() for r in f.get("tune", {}).values()):
         L += [
             "",
@@ -1762,11 +1778,13 @@ def _brief(
                 "tyre weight that keeps the tyre load <= 1 at every mass and road."
             )
             tr, lab = (worst_road or {}).get(f"LQG {sname}|False", (0.0, ""))
+            qtv = des.get(f"LQG {sname}", {}).get("q_travel")
             if tr > c["evaluation"]["peak_travel_max"]:
-                line += (
-                    f" Its peak travel ({tr:.3f} m, on {_road_words(lab)}) is what it does not hold: the H2 design has "
-                    "no travel weight at this force weight, so on slow rough roads the body floats over long "
-                    "wavelengths."
+                line += f" Its peak travel ({tr:.3f} m, on {_road_words(lab)}) is what it does not hold: " + (
+                    "the H2 design has no travel weight at this force weight, so on slow rough roads the body floats "
+                    "over long wavelengths."
+                    if not qtv
+                    else f"the travel weight chosen on the rough design roads (q_travel {qtv:g}) is not enough there."
                 )
         fo = summary.get(f"FixedOrder {sname}|False")
         lq = summary.get(f"LQG {sname}|False")

@@ -68,6 +68,7 @@ DEFAULTS = dict(
     method="tustin",
     orders=[4, 6, 8, 10],
     tune_orders=[6, 8, "full"],
+    lqg_starts=["chosen"],  # the LQGs the tuning starts from (keys of LQG_STARTS; the lowest loss is kept)
     steps=25,
     tau=0.01,
     tyre_max=0.99,
@@ -107,6 +108,11 @@ def settings(c: dict, sname: str = "S1") -> dict:
     if s["method"] not in ("zoh", "tustin"):
         raise SystemExit(f"fixed_order.method = {s['method']!r}; allowed zoh or tustin")
     s["sensors"] = sname
+    if not isinstance(s["lqg_starts"], list) or not s["lqg_starts"]:
+        raise SystemExit(f"fixed_order.lqg_starts = {s['lqg_starts']!r}: a non-empty list of {', '.join(LQG_STARTS)}")
+    for k in s["lqg_starts"]:
+        if k not in LQG_STARTS:
+            raise SystemExit(f"fixed_order.lqg_starts: {k!r}; allowed: {', '.join(map(repr, LQG_STARTS))}")
     for k in ("warm_delay_tyre_max", "warm_delay_travel_max"):
         if isinstance(s[k], dict):  # per sensor set (a set not named: the other runs' limit)
             if set(s[k]) - set(c["sensors"]):
@@ -266,9 +272,16 @@ class HandStart:
         self.label = f"hand start {digest[:10]}"
 
 
-def start_lqg(c: dict, s: dict, delay: bool, cache: bd.Cache):
+LQG_STARTS = {
+    "chosen": "the chosen LQG (experiments/buildable_design.py's choice, rough design roads included)",
+    "design road": "the LQG chosen on the design road alone (the lowest Wk within its tyre and travel limits)",
+}
+
+
+def start_lqg(c: dict, s: dict, delay: bool, cache: bd.Cache, which: str = "chosen"):
+    """The sampled LQG a tuning run starts from (``which``: a key of LQG_STARTS)."""
     bounds, select = cache.get("bounds"), cache.get("select")
-    ch = bd.chosen_lqg(c, select, s["sensors"], delay)
+    ch = bd.chosen_lqg(c, select, s["sensors"], delay, rough=which == "chosen")
     if ch is None:
         raise SystemExit(
             f"no sampled LQG chosen for {s['sensors']} (delay={delay}): run experiments/buildable_design.py first"
@@ -337,9 +350,16 @@ def tune_step(c: dict, s: dict, cache: bd.Cache, sc: dict, steps: int) -> dict:
 
     for delay in (False, True):
         hand = s.get("start_fo")
-        lqg = HandStart(hand) if hand is not None else start_lqg(c, s, delay, cache)
+        if hand is not None:
+            starts = [(HandStart(hand), "hand")]
+        else:
+            starts = {}
+            for which in s["lqg_starts"]:  # (two kinds may pick the same LQG: tuned once)
+                lqg = start_lqg(c, s, delay, cache, which)
+                starts.setdefault(lqg.label, (lqg, which))
+            starts = list(starts.values())
         orders = ["hand"] if hand is not None else [None if k == "full" else int(k) for k in s["tune_orders"]]
-        for order in orders:
+        for (lqg, which), order in ((st, o) for st in starts for o in orders):
             key = f"{delay}|{order if order is not None else 'full'}|{lqg.label}"
             if setting_digest(s) != setting_digest(DEFAULTS):  # (the first runs used the defaults: their keys stay)
                 key += f"|{setting_digest(s)}"
@@ -352,7 +372,7 @@ def tune_step(c: dict, s: dict, cache: bd.Cache, sc: dict, steps: int) -> dict:
                     cache.put(cache_name(s), done)
                     continue
                 n = fo0.n_real + 2 * fo0.n_pair
-                rec = {"delay": delay, "order": n, "hand": hand is not None, "history": []}
+                rec = {"delay": delay, "order": n, "hand": hand is not None, "start_kind": which, "history": []}
                 rec |= {"rough_roads": s["rough_roads"], "tyre_max": s["tyre_max"], "travel_max": s["travel_max"]}
                 rec["start"] = design_to_json("fixed_order", fo0)
             if "error" in rec or len(rec["history"]) > steps or rec.get("converged"):

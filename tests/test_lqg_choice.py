@@ -49,11 +49,14 @@ def test_the_rough_roads_reject_a_floating_body_the_design_road_accepts(bd):
     }
     with_rough = {"lqg": LQG | ROUGH}
     assert bd.chosen_lqg(with_rough, select, "S1", False) is select["b"]
-    assert bd.lqg_failures(with_rough, select["a"]) == ["rough-road travel 0.121 m"]
+    assert bd.lqg_failures(with_rough, select["a"]) == ["rough-road travel 0.1210 m"]
     assert bd.lqg_failures(with_rough, select["c"]) == ["at the force limit 6.0 % of the time"]
-    assert bd.lqg_failures(with_rough, select["d"]) == ["tyre 0.995"]
-    # without rough roads in [lqg] the design road alone decides (the earlier choice)
+    assert bd.lqg_failures(with_rough, select["d"]) == ["tyre 0.9950"]
+    # without rough roads in [lqg] the design road alone decides (the earlier choice), as it does
+    # for the FixedOrder's "design road" start
     assert bd.chosen_lqg({"lqg": dict(LQG)}, select, "S1", False) is select["a"]
+    assert bd.chosen_lqg(with_rough, select, "S1", False, rough=False) is select["a"]
+    assert bd.lqg_failures(with_rough, select["a"], rough=False) == []
     # a candidate without the rough figures is not taken once the rough roads are asked for
     select["e"] = _row(0.80)
     assert bd.chosen_lqg(with_rough, select, "S1", False) is select["b"]
@@ -137,3 +140,24 @@ def test_select_records_the_rough_roads_and_a_travel_weight_lowers_their_travel(
     c["lqg"]["rough_masses"] = [220.0]
     again = bd.select_step(c, cache, bounds)
     assert again["rough"]["masses"] == [220.0] and again["S1|False|1|1|1|10"]["rough_travel"] != b["rough_travel"]
+
+
+@pytest.mark.parametrize(
+    ("starts", "message"),
+    [
+        (["chosen", "best"], r"fixed_order\.lqg_starts: 'best'; allowed: 'chosen', 'design road'"),
+        ("chosen", r"fixed_order\.lqg_starts = 'chosen': a non-empty list"),
+        ([], r"fixed_order\.lqg_starts = \[\]: a non-empty list"),
+    ],
+)
+def test_bad_fixed_order_starts_name_the_field(bd, starts, message):
+    spec = importlib.util.spec_from_file_location(
+        "buildable_fixed_order_choice", ROOT / "experiments" / "buildable_fixed_order.py"
+    )
+    fo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fo)  # (it puts experiments/ on sys.path for its own buildable_design import)
+    c = bd.load_config(ROOT / "configs" / "buildable.toml")
+    assert fo.settings(c, "S1")["lqg_starts"] == ["chosen", "design road"]
+    c["fixed_order"]["lqg_starts"] = starts
+    with pytest.raises(SystemExit, match=message):
+        fo.settings(c, "S1")
