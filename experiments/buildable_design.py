@@ -634,6 +634,13 @@ def _rough_words(d: dict) -> str:
     return ", ".join(f"{r['road_class']} {r['speed']:g} m/s" for r in _rough(d))
 
 
+def _second_start(r: dict) -> str | None:
+    """The kind of LQG start of a tuned FixedOrder record other than the chosen LQG (buildable_fixed_order's
+    ``lqg_starts``, e.g. "design road"), or None (the chosen LQG, a hand start, a warm start)."""
+    kind = r.get("start_kind")
+    return None if kind in (None, "chosen", "hand") else kind
+
+
 def fixed_order_designs(c: dict, fixed: dict) -> dict[str, dict]:
     """The tuned FixedOrder designs of experiments/buildable_fixed_order.py (``fixed``: sensor set ->
     its cache), one per sensor set and delay setting: the lowest loss (under the whole spec) among
@@ -658,8 +665,8 @@ def fixed_order_designs(c: dict, fixed: dict) -> dict[str, dict]:
             _, ctrl = design_from_json(r["design"])
             digest = hashlib.sha256(json.dumps(r["design"], sort_keys=True).encode()).hexdigest()[:10]
             start = "a hand start" if r.get("hand") else "the reduced LQG"
-            if r.get("start_kind") not in (None, "chosen", "hand"):
-                start = f"the reduced {r['start_kind']} LQG"
+            if _second_start(r):
+                start = f"the reduced {_second_start(r)} LQG"
             if r.get("warm_from"):
                 start = "the tuned no-delay design"
             out[f"FixedOrder {sname}" + (" (delay)" if delay else "")] = dict(
@@ -1079,8 +1086,8 @@ def report(
             rows = [r for k, r in select.items() if k not in SELECT_META and r["sensors"] == sn and r["delay"] == d]
             ch = chosen_lqg(c, select, sn, d)
             ranked = sorted((r for r in rows if "wk" in r), key=lambda r: r["wk"])
-            better = [r for r in ranked if ch is not None and r["wk"] < ch["wk"]] if ch else ranked
-            after = [r for r in ranked if ch is not None and r["wk"] > ch["wk"] and lqg_eligible(c, r)]
+            better = [r for r in ranked if r["wk"] < ch["wk"]] if ch else ranked
+            after = [r for r in ranked if r["wk"] > ch["wk"] and lqg_eligible(c, r)] if ch else []
             shown = better[-REJECTED_ROWS:] + ([ch] if ch else []) + after[:NEXT_ROWS]
             for row in shown:
                 rough = (
@@ -1332,8 +1339,8 @@ def _fixed_order_section(c: dict, fixed: dict, des: dict) -> list[str]:
     for sname, f in fixed.items():
         for r in sorted(f.get("tune", {}).values(), key=lambda r: (r["delay"], str(r["order"]))):
             what = f"{'hand' if r.get('hand') else 'LQG'} ({r['order']})"
-            if r.get("start_kind") not in (None, "chosen", "hand"):
-                what = f"LQG, {r['start_kind']} ({r['order']})"
+            if _second_start(r):
+                what = f"LQG, {_second_start(r)} ({r['order']})"
             if r.get("warm_from"):
                 what = f"tuned no-delay ({r['order']}), margin {r['margin']:g} 1/s"
                 if _limits(r) != _today_limits(s, False, sname):
@@ -1348,9 +1355,7 @@ def _fixed_order_section(c: dict, fixed: dict, des: dict) -> list[str]:
                 f"| {sname} | {yes[r['delay']]} | {what} | {_rough_words(r)} | {len(r['history']) - 1} | "
                 f"{cell(r['start_spec'])} | {cell(best) if best else 'no stable point'} |"
             )
-    if any(
-        r.get("start_kind") not in (None, "chosen", "hand") for f in fixed.values() for r in f.get("tune", {}).values()
-    ):
+    if any(_second_start(r) for f in fixed.values() for r in f.get("tune", {}).values()):
         L += [
             "",
             "An `LQG, design road` row starts from the LQG the design road alone chooses (`lqg_starts`): the",

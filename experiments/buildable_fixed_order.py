@@ -272,10 +272,9 @@ class HandStart:
         self.label = f"hand start {digest[:10]}"
 
 
-LQG_STARTS = {
-    "chosen": "the chosen LQG (experiments/buildable_design.py's choice, rough design roads included)",
-    "design road": "the LQG chosen on the design road alone (the lowest Wk within its tyre and travel limits)",
-}
+# "chosen": experiments/buildable_design.py's choice (rough design roads included); "design road": the LQG
+# the design road alone chooses (the lowest Wk within its tyre and travel limits)
+LQG_STARTS = ("chosen", "design road")
 
 
 def start_lqg(c: dict, s: dict, delay: bool, cache: bd.Cache, which: str = "chosen"):
