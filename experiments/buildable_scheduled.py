@@ -1,7 +1,7 @@
 """The load-scheduled design of issue 17: the S2 sampled-data LQG chosen by a load estimate.
 
     python experiments/buildable_scheduled.py [--config configs/buildable.toml] [--out runs/buildable]
-        [--mc-n N] [--only select,heldout,stress,montecarlo,report]
+        [--mc-n N] [--only select,heldout,stress,montecarlo,gap,report]
 
 Why: trusting its accelerometer, the S2 LQG designed for one body mass is stable only for plants
 between about 0.6 and 1.05 times that mass (qcar_jax.h2bound.sampled_controller, 1 kHz, 20 Hz
@@ -25,7 +25,9 @@ every ms on the 2.5-kg grid of 150-400 kg and every e on a grid of [-err, err], 
 worst-case Wk ratio at the target masses with e = -err and +err on the design road (tyre ratio <=
 tyre_max, peak travel <= travel_max). Then, as for every other design (same roads, same seeds,
 same passive rollouts as experiments/buildable_design.py): held-out roads, the ISO D stress test
-and the Monte Carlo (ms ~ U(150, 400) and e ~ U(-err, err) per sample). Cached per step in
+and the Monte Carlo (ms ~ U(150, 400) and e ~ U(-err, err) per sample). Last, where its comfort goes
+(``gap``): from the sampled bound with the mass known, one departure at a time to the shipped rule,
+mass by mass, on the exact linear sampled loop, then in rollouts. Cached per step in
 ``--out`` (schedule_*.json); the report section goes to docs/buildable_design.md's companion
 ``docs/buildable_scheduled.md``.
 """
@@ -54,7 +56,7 @@ from qcar_jax.io import provenance, write_text  # noqa: E402
 from qcar_jax.sampling import replace_unchecked  # noqa: E402
 
 NOMINAL = bd.NOMINAL
-STEPS = ("select", "heldout", "stress", "montecarlo", "report")
+STEPS = ("select", "heldout", "stress", "montecarlo", "gap", "report")
 
 
 def sched_cfg(c: dict) -> dict:
@@ -213,17 +215,23 @@ def _pm_cases(c, s, road: dict, seed_offset: int, masses) -> tuple[np.ndarray, n
     return np.concatenate([m, m]), errors, np.repeat(zr1, 2 * len(m), axis=0)
 
 
-def select_step(c, cache, bounds, s, banks) -> dict:
-    """Every candidate schedule: stability over (ms, e), then costs on the design road at the target
-    masses with e = -err and +err (the select step's road, seeds and passive rollouts)."""
-    done = cache.get("schedule_select")
+def _design_road_cases(c, s, cache) -> tuple:
+    """The design road's cases (every design mass with e = -err, then +err), their noise keys and
+    the passive car's Wk and tyre RMS on them (the select step's of experiments/buildable_design.py)."""
     L = c["lqg"]
-    sel = cache.get("select")
-    pas = sel["passive"]
+    pas = cache.get("select")["passive"]
     masses, errors, zr = _pm_cases(c, s, L["design_road"], 100, L["design_masses"])
     keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 101), len(L["design_masses"]))
     keys = jnp.concatenate([keys, keys])
     pw, pt = np.tile(np.asarray(pas["wk_rms_acc"]), 2), np.tile(np.asarray(pas["rms_tyre"]), 2)
+    return masses, errors, zr, keys, pw, pt
+
+
+def select_step(c, cache, bounds, s, banks) -> dict:
+    """Every candidate schedule: stability over (ms, e), then costs on the design road at the target
+    masses with e = -err and +err (the select step's road, seeds and passive rollouts)."""
+    done = cache.get("schedule_select")
+    masses, errors, zr, keys, pw, pt = _design_road_cases(c, s, cache)
     # a rough design road (not held out): the peak travel and the time at the force limit
     r_masses, r_errors, zr_r = _pm_cases(c, s, s["rough_road"], 102, s["rough_masses"])
     r_keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 103), len(r_masses))
@@ -393,6 +401,164 @@ def montecarlo_step(c, cache, s, chs, banks, n: int) -> dict:
     return done
 
 
+GAP_ROWS = (
+    ("bound", "sampled bound: the mass known, the bound's travel weight, noise x1"),
+    ("travel", "+ the bank's travel weight q_travel (rough-road travel)"),
+    ("noise", "+ the filter trusting its sensors less (noise_scale)"),
+    ("grid", "+ the bank's grid: the nearest entry's design mass"),
+    ("bias", "+ bias_steps heavier"),
+    ("error", "+ the load estimate's error (e = -err or +err, the worse): the shipped rule"),
+)
+
+
+def _linear_setting(kw: dict) -> tuple[tuple, dict]:
+    """The sensors and the h2bound.sampled_loop_rms keywords of a bank's design_kwargs."""
+    sensors = tuple((str(n), float(r)) for n, r in kw["sensors"])
+    lin = dict(band=tuple(kw["band"]), actuator_hz=kw["actuator_hz"], w_road=kw["w_road"], quant_step=kw["quant_step"])
+    return sensors, lin
+
+
+def _linear_ratios(car, pas: dict, kw: dict, design_ms: float, road: tuple | None = None) -> dict:
+    """Wk and tyre ratios (vs ``pas``, the passive car's RMS) of the bank entry ``kw`` (design_kwargs)
+    designed at ``design_ms``, in the exact linear sampled loop of plant ``car``; inf if unstable.
+    ``road``: (band, w_road) of the road the loop meets (default: the design's)."""
+    sensors, lin = _linear_setting(kw)
+    if road is not None:
+        lin = lin | {"band": tuple(road[0]), "w_road": float(road[1])}
+    try:
+        r = hb.sampled_loop_rms(car, bank_entry(kw, design_ms), sensors, delay=kw["delay"], **lin)
+    except ValueError:  # unstable
+        return {"wk": math.inf, "tyre": math.inf}
+    return {"wk": r["aw"] / pas["aw"], "tyre": r["tyre"] / pas["tyre"]}
+
+
+def _at_tyre(car, pas: dict, kw: dict, design_ms: float, tyre: float, iters: int) -> dict:
+    """:func:`_linear_ratios` with q_tyre bisected to the tyre ratio ``tyre``: on its log, within a
+    factor of 30 of ``kw``'s (the ratio falls as q_tyre grows; an unstable loop counts as above it, and
+    a design off the plant's mass can turn unstable at a heavy tyre weight: then a lighter upper end)."""
+    lo = math.log(kw["q_tyre"] / 30.0)
+    for f in (30.0, 10.0, 3.0, 1.5, 1.0):  # the upper end: the heaviest weight that meets it, stable
+        hi = math.log(kw["q_tyre"] * f)
+        best = _linear_ratios(car, pas, kw | {"q_tyre": math.exp(hi)}, design_ms) | {"q_tyre": math.exp(hi)}
+        if best["tyre"] <= tyre:
+            break
+    else:
+        raise ValueError(f"schedule gap: tyre ratio {tyre:g} not reached by q_tyre in x1..x30 the bank's")
+    for _ in range(iters + 8):
+        mid = 0.5 * (lo + hi)
+        r = _linear_ratios(car, pas, kw | {"q_tyre": math.exp(mid)}, design_ms)
+        if r["tyre"] <= tyre:
+            hi, best = mid, r | {"q_tyre": math.exp(mid)}
+        else:
+            lo = mid
+    return best | {"design_ms": float(design_ms)}
+
+
+def gap_linear(c, s, bounds, ch: dict, delay: bool, ms: float) -> dict:
+    """:func:`gap_step`'s linear rows at body mass ``ms`` for the chosen schedule ``ch``: each of
+    :data:`GAP_ROWS` ({"wk", "tyre", "q_tyre", "design_ms"}), ``shipped`` (the rule with its own q_tyre,
+    at the worse load error ``e``) and ``tyre_target`` (the shipped rule's tyre ratio, at most 1)."""
+    bm = bank_masses(s)
+    kw = design_kwargs(c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay)
+    q_travel0 = bd._bound_row(bounds, s["sensors"], ch["r_force"])["q_travel"]
+    car = NOMINAL.replace(ms=float(ms))
+    pas = hb.passive_sensor_rms(car, tuple(kw["band"]), kw["w_road"])
+    per_e = {}
+    for e in (-s["error"], s["error"]):
+        dm = float(bm[bank_index(s, ms * (1 + e), ch["bias_steps"])])
+        per_e[f"{e:+g}"] = _linear_ratios(car, pas, kw, dm) | {"design_ms": dm}
+    e_worst = max(per_e, key=lambda k: per_e[k]["wk"])
+    shipped = per_e[e_worst] | {"e": e_worst, "q_tyre": kw["q_tyre"]}
+    tyre = min(shipped["tyre"], 1.0)
+    one = kw | {"noise_scale": 1.0, "q_travel": float(q_travel0)}
+    designs = {
+        "bound": (one, ms),
+        "travel": (one | {"q_travel": kw["q_travel"]}, ms),
+        "noise": (kw, ms),
+        "grid": (kw, float(bm[bank_index(s, ms, 0)])),
+        "bias": (kw, float(bm[bank_index(s, ms, ch["bias_steps"])])),
+        "error": (kw, shipped["design_ms"]),
+    }
+    iters = int(c["bound"]["iters"])
+    row = {name: _at_tyre(car, pas, k, dm, tyre, iters) for name, (k, dm) in designs.items()}
+    return row | {"shipped": shipped, "tyre_target": tyre}
+
+
+def gap_step(c, cache, s, chs, bounds, banks) -> dict:
+    """Where the scheduled design's comfort goes, mass by mass, on the exact linear sampled loop
+    (h2bound.sampled_loop_rms: the bound's road, no saturation). From the sampled bound with the mass
+    known, one departure at a time (:data:`GAP_ROWS`) to the shipped rule; in every row q_tyre is
+    bisected to the tyre ratio of the shipped rule at that mass, so each step's Wk is its price at
+    an equal tyre load (:func:`gap_linear`). Then the shipped rule in rollouts on the design road,
+    the worse of e = -err and +err at each mass (``design road``)."""
+    done = cache.get("schedule_gap")
+    for delay in (False, True):
+        ch = chs[delay]
+        for ms in tqdm(c["evaluation"]["masses"], desc=f"gap to the bound, delay={delay}", disable=None):
+            key = f"{tag(ch)}|{delay}|{float(ms):g}"
+            if key not in done:
+                done[key] = gap_linear(c, s, bounds, ch, delay, float(ms))
+                cache.put("schedule_gap", done)
+        # the same design in rollouts on the design road (nonlinear car, 3 kN, ADC, a noise sample)
+        key = f"{tag(ch)}|{delay}|design road"
+        if key not in done:
+            masses, errors, zr, keys, pw, pt = _design_road_cases(c, s, cache)
+            r = run_costs(c, s, bank_of(banks, ch, delay), ch["bias_steps"], delay, masses, errors, zr, keys, 1.0)
+            wk, ty = r["wk_rms_acc"] / pw, r["rms_tyre"] / pt
+            done[key] = {
+                f"{m:g}": {"wk": float(wk[masses == m].max()), "tyre": float(ty[masses == m].max())}
+                for m in np.unique(masses)
+            }
+            cache.put("schedule_gap", done)
+        # the worst held-out road at each mass: the shipped rule's linear loop there, and the bound there
+        held = cache.get("schedule_heldout") | {"passive": cache.get("heldout")["passive"]}
+        for ms in c["evaluation"]["masses"]:
+            key = f"{tag(ch)}|{delay}|{float(ms):g}|worst road"
+            if key not in done:
+                done[key] = gap_worst_road(c, s, bounds, ch, delay, float(ms), held)
+                cache.put("schedule_gap", done)
+    return done
+
+
+def gap_worst_road(c, s, bounds, ch: dict, delay: bool, ms: float, held: dict) -> dict:
+    """At body mass ``ms``: the held-out road where the shipped rule's rollouts have the worst Wk
+    (over both load errors), the rule's exact linear sampled loop on that road (its band and
+    intensity; the worse load error), and the sampled bound there (the mass known) at that loop's
+    tyre ratio."""
+    wk, tyre, road = _held_by_mass(held, f"{tag(ch)}|{delay}", ms, c["evaluation"], s["error"])
+    cl, v = road.split("|")
+    rd = (bd.band(float(v)), hb.iso_road_intensity(cl, float(v)))
+    kw = design_kwargs(c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay)
+    car = NOMINAL.replace(ms=ms)
+    pas = hb.passive_sensor_rms(car, rd[0], rd[1])
+    bm = bank_masses(s)
+    per_e = [
+        _linear_ratios(car, pas, kw, float(bm[bank_index(s, ms * (1 + e), ch["bias_steps"])]), rd)
+        for e in (-s["error"], s["error"])
+    ]
+    lin = max(per_e, key=lambda r: r["wk"])
+    sensors, _ = _linear_setting(kw)
+    b = hb.sampled_bound(
+        car,
+        sensors,
+        band=rd[0],
+        w_road=rd[1],
+        tyre_ratio=min(lin["tyre"], 1.0),
+        r_force=ch["r_force"],
+        Ts=kw["Ts"],
+        delay=delay,
+        actuator_hz=kw["actuator_hz"],
+        quant_step=kw["quant_step"],
+        iters=int(c["bound"]["iters"]),
+    )
+    return {
+        "road": road,
+        "rollouts": {"wk": wk, "tyre": tyre},
+        "linear": lin,
+        "bound": {"wk": b["aw_ratio"], "tyre": b["tyre_ratio"]},
+    }
+
+
 def _worst(held: dict, key: str, labels: list[str]) -> dict:
     pas = held["passive"]
     rows = [held[key][lab] for lab in labels]
@@ -407,7 +573,107 @@ def _worst(held: dict, key: str, labels: list[str]) -> dict:
     }
 
 
-def report(c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict) -> dict | None:
+def _held_by_mass(held: dict, key: str, ms: float, ev: dict, err: float) -> tuple[float, float, str]:
+    """The worst held-out road at body mass ``ms`` (over the roads and both load errors): Wk ratio,
+    tyre ratio there, and its road class and speed."""
+    best = (-math.inf, math.nan, "")
+    for cl in ev["classes"]:
+        for sp in ev["speeds"]:
+            lab = f"{cl}|{sp:g}|{ms:g}"
+            pas = held["passive"][lab]
+            for k in (f"{key}|{e:+g}" for e in (-err, err)):
+                r = held[k][lab]
+                w = r["wk_rms_acc"] / pas["wk_rms_acc"]
+                if w > best[0]:
+                    best = (w, r["rms_tyre"] / pas["rms_tyre"], f"{cl}|{sp:g}")
+    return best
+
+
+def _gap_section(c, chs, gap: dict) -> list[str]:
+    """The report's tables of :func:`gap_step` (and :func:`gap_worst_road`)."""
+    ev = c["evaluation"]
+    masses = [float(m) for m in ev["masses"]]
+    L = [
+        "## Where the comfort goes: the gap to the bound, mass by mass",
+        "",
+        "From `gap_step`. Rows 1-6: the exact linear sampled loop (h2bound.sampled_loop_rms) on the bound's",
+        f"road (ISO {c['bound']['road_class']} at {c['bound']['speed']:g} m/s through the generator's band, no"
+        " saturation), one departure",
+        "from the bound at a time; in each, q_tyre is bisected so the tyre ratio equals the shipped rule's at",
+        "that mass (the tyre row), so a step's change in Wk is its price at an equal tyre load. Row 7: the",
+        "shipped rule in rollouts on the design road (the nonlinear car, 3 kN, ADC, a noise sample). Rows",
+        "8-10: the held-out road where its rollouts are worst at that mass (over both load errors), the",
+        "rule's linear loop on that road (its band and intensity), and the sampled bound there (the mass",
+        "and the road known) at that loop's tyre ratio.",
+        "",
+    ]
+    for delay in (False, True):
+        ch = chs[delay]
+        t = tag(ch)
+        rows = {m: gap.get(f"{t}|{delay}|{m:g}") for m in masses}
+        if any(r is None for r in rows.values()):
+            L += [f"(delay {delay}: the gap step has not run for this design)", ""]
+            continue
+        L += [
+            f"**{'With' if delay else 'Without'} the one-sample delay** (r_force {ch['r_force']:g}, noise x"
+            f"{ch['noise_scale']:g}, q_tyre x{ch['q_tyre_scale']:g}, q_travel {ch.get('q_travel')}, bias "
+            f"{ch['bias_steps']} steps): Wk x passive",
+            "",
+            "| | " + " | ".join(f"{m:g} kg" for m in masses) + " |",
+            "|---" * (len(masses) + 1) + "|",
+            "| tyre ratio of the shipped rule (linear) | "
+            + " | ".join(f"{rows[m]['tyre_target']:.3f}" for m in masses)
+            + " |",
+        ]
+        for i, (name, text) in enumerate(GAP_ROWS):
+            L.append(f"| {i + 1}. {text} | " + " | ".join(f"{rows[m][name]['wk']:.3f}" for m in masses) + " |")
+        dr = gap.get(f"{t}|{delay}|design road", {})
+        L.append(
+            "| 7. rollouts, the design road (worse e) | "
+            + " | ".join(f"{dr[f'{m:g}']['wk']:.3f}" if f"{m:g}" in dr else "-" for m in masses)
+            + " |"
+        )
+        worst = {m: gap.get(f"{t}|{delay}|{m:g}|worst road") for m in masses}
+        if all(w is not None for w in worst.values()):
+            L += [
+                "| 8. the worst held-out road at that mass (rollouts; class, speed) | "
+                + " | ".join(
+                    f"{worst[m]['rollouts']['wk']:.3f} ({worst[m]['road'].replace('|', ', ')})" for m in masses
+                )
+                + " |",
+                "| 9. the shipped rule's linear loop on that road (worse e) | "
+                + " | ".join(f"{worst[m]['linear']['wk']:.3f}" for m in masses)
+                + " |",
+                "| 10. the sampled bound on that road, at row 9's tyre ratio | "
+                + " | ".join(f"{worst[m]['bound']['wk']:.3f}" for m in masses)
+                + " |",
+            ]
+        L.append("")
+        steps = {name: np.mean([rows[m][name]["wk"] for m in masses]) for name, _ in GAP_ROWS}
+        names = [n for n, _ in GAP_ROWS]
+        diffs = {names[i]: steps[names[i]] - steps[names[i - 1]] for i in range(1, len(names))}
+        L.append(
+            "Mean over the masses, each step's price in Wk x passive: "
+            + ", ".join(f"{k} {v:+.3f}" for k, v in diffs.items())
+            + f"; rows 6 -> 7 (rollouts on the design road) "
+            f"{np.mean([dr[f'{m:g}']['wk'] for m in masses]) - steps['error']:+.3f}."
+        )
+        if all(w is not None for w in worst.values()):
+            wb, wl, wr = (np.mean([worst[m][k]["wk"] for m in masses]) for k in ("bound", "linear", "rollouts"))
+            d69 = max(abs(worst[m]["linear"]["wk"] - rows[m]["shipped"]["wk"]) for m in masses)
+            L.append(
+                f"On the worst held-out road (mean over the masses): the bound there {wb:.3f}; the rule's linear "
+                f"loop {wl:.3f} ({wl - wb:+.3f}); its rollouts {wr:.3f} ({wr - wl:+.3f}: saturation, the "
+                "nonlinear car, one road and noise sample). The rule's linear ratios hardly depend on the road "
+                f"(rows 6 and 9 differ by at most {d69:.1e}: the sensor noise that passes its filter is a "
+                "negligible part of its Wk), while the bound improves on a rougher road: a filter designed for "
+                "that road trusts the same sensors more, their noise being smaller against the signal."
+            )
+        L.append("")
+    return L
+
+
+def report(c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict, gap=None) -> dict | None:
     ch = None if chs is None else chs[False]
     ev = c["evaluation"]
     L = [
@@ -525,6 +791,10 @@ def report(c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict) 
         "<= 0.12 m; 0 Monte Carlo divergences. The continuous-time bound of these sensors with the mass",
         "known (buildable_design.md): 0.823 (r_force 0.1), 0.857 (r_force 1).",
         "",
+    ]
+    if gap:
+        L += _gap_section(c, chs, gap)
+    L += [
         "Provenance: " + ", ".join(f"{k} {v}" for k, v in provenance(config=s)["versions"].items()),
     ]
     write_text(out, "\n".join(L) + "\n")
@@ -602,8 +872,9 @@ def main(argv=None) -> int:
     stress = stress_step(c, cache, s, chs, banks) if "stress" in steps else cache.get("schedule_stress")
     n = int(args.mc_n if args.mc_n is not None else 2000)
     mc = montecarlo_step(c, cache, s, chs, banks, n) if "montecarlo" in steps else cache.get("schedule_montecarlo")
+    gap = gap_step(c, cache, s, chs, bounds, banks) if "gap" in steps else cache.get("schedule_gap")
     if "report" in steps:
-        res = report(c, s, select, chs, held, stress, mc, n, Path(args.report), mc["passive"])
+        res = report(c, s, select, chs, held, stress, mc, n, Path(args.report), mc["passive"], gap)
         write_schedule_json(c, s, bounds, chs, res, Path(args.designs_json))
         print(res)
     return 0

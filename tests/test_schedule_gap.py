@@ -1,0 +1,78 @@
+"""The gap step of the load-scheduled study (experiments/buildable_scheduled.py): from the sampled
+bound with the mass known, one departure at a time to the shipped rule, each at an equal tyre load."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from qcar_jax import h2bound as hb
+
+ROOT = Path(__file__).resolve().parents[1]
+# the bound's weights the bank scales (any positive q_tyre makes a valid bank: these tests check
+# properties that hold for every one)
+BOUNDS = {"S2|0.1": {"bound": {"q_tyre": 20.0, "q_travel": 0.0}}}
+CHOICE = dict(r_force=0.1, noise_scale=2.0, q_tyre_scale=1.25, q_travel=3.0, bias_steps=4)
+
+
+@pytest.fixture(scope="module")
+def bs():
+    spec = importlib.util.spec_from_file_location(
+        "buildable_scheduled_gap", ROOT / "experiments" / "buildable_scheduled.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def setting(bs):
+    c = bs.bd.load_config(ROOT / "configs" / "buildable.toml")
+    return c, bs.sched_cfg(c)
+
+
+@pytest.fixture(scope="module")
+def row(bs, setting):
+    c, s = setting
+    return bs.gap_linear(c, s, BOUNDS, CHOICE, False, 180.0)
+
+
+def test_every_row_sits_at_the_shipped_rules_tyre_load(bs, row):
+    target = row["tyre_target"]
+    assert 0.5 < target <= 1.0
+    assert abs(row["shipped"]["tyre"] - target) < 1e-12 or row["shipped"]["tyre"] > 1.0
+    for name, _ in bs.GAP_ROWS:
+        assert target - 5e-3 <= row[name]["tyre"] <= target, name
+
+
+def test_the_bound_is_below_every_departure(bs, row):
+    """At an equal tyre load no controller with these sensors beats the mass-known LQG (the discrete
+    separation theorem); the bisection's resolution is far below the margin."""
+    for name, _ in bs.GAP_ROWS[1:]:
+        assert row["bound"]["wk"] <= row[name]["wk"] + 1e-3, name
+
+
+def test_the_bound_row_is_h2bounds_sampled_bound(bs, setting, row):
+    """The same number by h2bound.sampled_bound's own bisection (over q_tyre 1e-3..1e5)."""
+    c, s = setting
+    kw = bs.design_kwargs(c, BOUNDS, s, 0.1, 1.0, 1.0, 0.0, False)
+    sensors, lin = bs._linear_setting(kw)
+    car = bs.NOMINAL.replace(ms=180.0)
+    b = hb.sampled_bound(car, sensors, tyre_ratio=row["tyre_target"], r_force=0.1, Ts=kw["Ts"], iters=30, **lin)
+    assert abs(b["aw_ratio"] - row["bound"]["wk"]) < 2e-3
+
+
+def test_the_last_row_is_the_shipped_rule(bs, setting, row):
+    """Re-bisecting q_tyre to the shipped rule's own tyre ratio, with its design mass, finds the
+    shipped rule again: its q_tyre and its Wk."""
+    c, s = setting
+    assert row["error"]["design_ms"] == row["shipped"]["design_ms"]
+    assert abs(row["error"]["wk"] - row["shipped"]["wk"]) < 2e-3
+    assert abs(row["error"]["q_tyre"] / row["shipped"]["q_tyre"] - 1.0) < 0.05
+    # the bank's grid, then bias_steps heavier, then the load error's entry
+    grid, bias = row["grid"]["design_ms"], row["bias"]["design_ms"]
+    assert abs(grid / 180.0 - 1.0) <= 0.5 * s["grid_step"] + 1e-12
+    assert bias / grid == pytest.approx((1 + s["grid_step"]) ** CHOICE["bias_steps"], rel=1e-12)
+    assert row["bound"]["design_ms"] == row["noise"]["design_ms"] == 180.0
