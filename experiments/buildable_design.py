@@ -748,8 +748,8 @@ def _iso_batch(keys, road_class: str, speed: float, T: float) -> np.ndarray:
     )
 
 
-def _one_costs(ctrl, dig, ms, z, key, *, n_save, k, n_sub, h, t_start, passive):
-    car = NOMINAL.replace(ms=ms)
+def _one_costs(ctrl, dig, ms, z, key, *, n_save, k, n_sub, h, t_start, passive, base=None):
+    car = (NOMINAL if base is None else base).replace(ms=ms)  # base: another plant (e.g. a linear car)
     road = _road(z, 1e-3)
     if passive:
         from qcar_jax.simulate import _simulate
@@ -773,16 +773,18 @@ def _batch_costs(ctrl, dig, masses, zr, keys, **kw):
     return jax.vmap(lambda ms, z, key: _one_costs(ctrl, dig, ms, z, key, **kw))(masses, zr, keys)
 
 
-def rollout_costs(c: dict, ctrl, sensors, method, delay, masses, zr, keys, t_start: float, passive: bool = False):
+def rollout_costs(
+    c: dict, ctrl, sensors, method, delay, masses, zr, keys, t_start: float, passive: bool = False, base=None
+):
     """Costs (and the fraction of samples whose command is clipped) of rollouts in a batch; the
-    passive car's for ``passive``. ``masses`` (b,), ``zr`` (b, n) road samples every 1 ms.
-    (Controllers of one structure share one compiled program: their label is dropped.)"""
+    passive car's for ``passive``. ``masses`` (b,), ``zr`` (b, n) road samples every 1 ms; ``base``:
+    the plant's other parameters (default the Table 1 car). (Controllers of one structure share one
+    compiled program: their label is dropped.)"""
     dig, steps = rollout_setup(c, sensors, method, delay, zr)
     if isinstance(ctrl, StateSpace | DiscreteStateSpace):
         ctrl = ctrl.replace(label="")
-    r = _batch_costs(
-        ctrl, dig, jnp.asarray(masses), jnp.asarray(zr), keys, **steps, t_start=float(t_start), passive=passive
-    )
+    kw = dict(t_start=float(t_start), passive=passive, base=base)
+    r = _batch_costs(ctrl, dig, jnp.asarray(masses), jnp.asarray(zr), keys, **steps, **kw)
     return {k2: np.asarray(v) for k2, v in r.items()}
 
 

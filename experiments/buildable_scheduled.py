@@ -1,7 +1,7 @@
 """The load-scheduled design of issue 17: the S2 sampled-data LQG chosen by a load estimate.
 
     python experiments/buildable_scheduled.py [--config configs/buildable.toml] [--out runs/buildable]
-        [--mc-n N] [--only select,heldout,stress,montecarlo,gap,report]
+        [--mc-n N] [--only select,heldout,stress,montecarlo,gap,load_error,report]
 
 Why: trusting its accelerometer, the S2 LQG designed for one body mass is stable only for plants
 between about 0.6 and 1.05 times that mass (qcar_jax.h2bound.sampled_controller, 1 kHz, 20 Hz
@@ -27,7 +27,9 @@ tyre_max, peak travel <= travel_max). Then, as for every other design (same road
 same passive rollouts as experiments/buildable_design.py): held-out roads, the ISO D stress test
 and the Monte Carlo (ms ~ U(150, 400) and e ~ U(-err, err) per sample). Last, where its comfort goes
 (``gap``): from the sampled bound with the mass known, one departure at a time to the shipped rule,
-mass by mass, on the exact linear sampled loop, then in rollouts. Cached per step in
+mass by mass, on the exact linear sampled loop, then in rollouts; and what a better load estimate
+buys (``load_error``: the choice and the held-out roads again for each error bound of
+``whatif_errors``, without the delay). Cached per step in
 ``--out`` (schedule_*.json); the report section goes to docs/buildable_design.md's companion
 ``docs/buildable_scheduled.md``.
 """
@@ -56,7 +58,7 @@ from qcar_jax.io import provenance, write_text  # noqa: E402
 from qcar_jax.sampling import replace_unchecked  # noqa: E402
 
 NOMINAL = bd.NOMINAL
-STEPS = ("select", "heldout", "stress", "montecarlo", "gap", "report")
+STEPS = ("select", "heldout", "stress", "montecarlo", "gap", "load_error", "report")
 
 
 def sched_cfg(c: dict) -> dict:
@@ -76,6 +78,8 @@ def sched_cfg(c: dict) -> dict:
         rough_masses=[180.0, 260.0],
         rough_saturated_max=0.05,
         delay_grid={},  # overrides of the candidate lists for the delayed loop
+        whatif_errors=[],  # load-estimate error bounds of the what-if study (load_error_step)
+        whatif_grid={},  # its overrides of the candidate lists
     )
     given = c.get("schedule", {})
     unknown = sorted(set(given) - set(s))
@@ -89,6 +93,14 @@ def sched_cfg(c: dict) -> dict:
             raise SystemExit(f"schedule.{k} = {s[k]!r}: allowed range (0, 0.5)")
     if not 0 < s["grid_low"] < s["grid_high"]:
         raise SystemExit("schedule.grid_low, grid_high: allowed 0 < grid_low < grid_high [kg]")
+    errs = s["whatif_errors"]
+    if not isinstance(errs, list) or not all(isinstance(e, (int, float)) and 0 <= e < 0.5 for e in errs):
+        raise SystemExit(f"schedule.whatif_errors = {errs!r}: allowed a list of numbers in [0, 0.5)")
+    lists = ("r_force", "noise_scale", "q_tyre_scale", "q_travel", "bias_steps")
+    for name in ("delay_grid", "whatif_grid"):
+        bad = sorted(set(s[name]) - set(lists)) if isinstance(s[name], dict) else [repr(s[name])]
+        if bad:
+            raise SystemExit(f"schedule.{name}: unknown key {bad[0]} (allowed: a table of {', '.join(lists)})")
     return s
 
 
@@ -151,22 +163,27 @@ def _radii(bank, idx, dig, masses):
 
 
 @partial(jax.jit, static_argnames=("n_save", "k", "n_sub", "h", "t_start"))
-def _costs(bank, idx, dig, masses, zr, keys, *, n_save, k, n_sub, h, t_start):
-    """Cost-only digital rollouts, scenario i with bank entry idx[i], plant mass masses[i], road zr[i]."""
+def _costs(bank, idx, dig, masses, zr, keys, base, *, n_save, k, n_sub, h, t_start):
+    """Cost-only digital rollouts, scenario i with bank entry idx[i], plant ``base`` at mass masses[i],
+    road zr[i]."""
 
     def one(i, ms, z, key):
         ctrl = jax.tree.map(lambda a: a[i], bank)
         red = costs.CostReducer(save_dt=k * (n_sub * h), t_start=t_start)
         d = replace_unchecked(dig, key=key)
-        car = NOMINAL.replace(ms=ms)
+        car = base.replace(ms=ms)
         return rollout_digital(car, NOMINAL, ctrl, _road(z, 1e-3), d, n_save=n_save, k=k, n_sub=n_sub, h=h, reducer=red)
 
     return jax.vmap(one)(idx, masses, zr, keys)
 
 
-def run_costs(c, s, bank, bias_steps, delay, masses, errors, zr, keys, t_start):
+def run_costs(c, s, bank, bias_steps, delay, masses, errors, zr, keys, t_start, base=None, umax=None):
+    """Rollouts of the schedule ``bank`` (the entry each load estimate picks); ``base``: the plant's
+    other parameters (default the Table 1 car), ``umax``: another force limit [N] (default the spec's)."""
     idx = bank_index(s, np.asarray(masses) * (1.0 + np.asarray(errors)), bias_steps)
     dig, steps = bd.rollout_setup(c, s["sensors"], "zoh", delay, zr)
+    if umax is not None:
+        dig = replace_unchecked(dig, umax=float(umax))
     r = _costs(
         bank,
         jnp.asarray(idx),
@@ -174,6 +191,7 @@ def run_costs(c, s, bank, bias_steps, delay, masses, errors, zr, keys, t_start):
         jnp.asarray(masses, dtype=float),
         jnp.asarray(zr),
         keys,
+        NOMINAL if base is None else base,
         **steps,
         t_start=float(t_start),
     )
@@ -227,17 +245,12 @@ def _design_road_cases(c, s, cache) -> tuple:
     return masses, errors, zr, keys, pw, pt
 
 
-def select_step(c, cache, bounds, s, banks) -> dict:
-    """Every candidate schedule: stability over (ms, e), then costs on the design road at the target
-    masses with e = -err and +err (the select step's road, seeds and passive rollouts)."""
-    done = cache.get("schedule_select")
-    masses, errors, zr, keys, pw, pt = _design_road_cases(c, s, cache)
-    # a rough design road (not held out): the peak travel and the time at the force limit
-    r_masses, r_errors, zr_r = _pm_cases(c, s, s["rough_road"], 102, s["rough_masses"])
-    r_keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 103), len(r_masses))
+def _candidates(s: dict, delays=(False, True)) -> list[tuple]:
+    """(r_force, noise_scale, q_tyre_scale, q_travel, bias_steps, delay) over the grid of ``s`` (the
+    delayed loop's own candidates from ``delay_grid``)."""
     grid_ = []
-    for delay in (False, True):
-        g = s | (s["delay_grid"] if delay else {})  # the delayed loop's own candidates
+    for delay in delays:
+        g = s | (s["delay_grid"] if delay else {})
         grid_ += [
             (rf, ns, qs, qt, b, delay)
             for rf in g["r_force"]
@@ -246,8 +259,19 @@ def select_step(c, cache, bounds, s, banks) -> dict:
             for qt in g["q_travel"]
             for b in g["bias_steps"]
         ]
-    for rf, ns, qs, qt, b, delay in tqdm(grid_, desc="schedule candidates", disable=None):
-        key = cand_key(rf, ns, qs, b, delay, qt)
+    return grid_
+
+
+def _evaluate(c, cache, s, banks, grid_, done: dict, save, prefix: str = "", desc: str = "schedule candidates"):
+    """Each candidate of ``grid_`` not yet in ``done`` (under ``prefix`` + its key): stability over
+    (ms, e), then costs on the design road at the target masses with e = -err and +err (the select
+    step's road, seeds and passive rollouts) and on a rough design road; ``save()`` after each."""
+    masses, errors, zr, keys, pw, pt = _design_road_cases(c, s, cache)
+    # a rough design road (not held out): the peak travel and the time at the force limit
+    r_masses, r_errors, zr_r = _pm_cases(c, s, s["rough_road"], 102, s["rough_masses"])
+    r_keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 103), len(r_masses))
+    for rf, ns, qs, qt, b, delay in tqdm(grid_, desc=desc, disable=None):
+        key = prefix + cand_key(rf, ns, qs, b, delay, qt)
         if key in done and (done[key]["max_radius"] >= 1.0 or "rough_travel" in done[key]):
             continue
         bank = banks(rf, ns, qs, qt, delay)
@@ -266,34 +290,51 @@ def select_step(c, cache, bounds, s, banks) -> dict:
             row["rough_travel"] = float(np.max(rough["peak_travel"]))
             row["rough_saturated"] = float(np.max(rough["saturated"]))
         done[key] = row
-        cache.put("schedule_select", done)
+        save()
     return done
 
 
+def select_step(c, cache, bounds, s, banks) -> dict:
+    """Every candidate schedule (:func:`_evaluate`)."""
+    done = cache.get("schedule_select")
+    return _evaluate(c, cache, s, banks, _candidates(s), done, lambda: cache.put("schedule_select", done))
+
+
 def chosen(c, s, select: dict, delay: bool = False) -> dict | None:
-    """The eligible candidate with the lowest worst-case Wk on the design road. A rough road may
-    put the command at the force limit for a while (rough_saturated_max of the time): a limit
-    cycle is excluded by the spectral radius over every (ms, e), not by the saturation."""
-    L = c["lqg"]
-    travel_max = c["evaluation"]["peak_travel_max"]
-    ok = [
-        r
-        for r in select.values()
-        if r.get("delay", False) == delay
-        and r.get("stable")
-        and "rough_travel" in r
-        and r["tyre"] <= L["tyre_max"]
-        and r["travel"] <= L["travel_max"]
-        and r["saturated"] < bd.SAT_LIMIT
-        and r["rough_travel"] <= travel_max
-        and r["rough_saturated"] <= s["rough_saturated_max"]
-    ]
+    """The eligible candidate (:func:`eligible`) with the lowest worst-case Wk on the design road."""
+    ok = eligible(c, s, select, delay)
     return min(ok, key=lambda r: r["wk"]) if ok else None
 
 
-def heldout_step(c, cache, s, chs, banks) -> dict:
-    """The held-out roads and masses of experiments/buildable_design.py, each at e = -err and +err."""
-    done = cache.get("schedule_heldout")
+def eligible(c, s, select: dict, delay: bool = False) -> list[dict]:
+    """The candidates (of this delay setting) that meet every constraint (:func:`failures`)."""
+    return [r for r in select.values() if r.get("delay", False) == delay and not failures(c, s, r)]
+
+
+def failures(c, s, r: dict) -> list[str]:
+    """The constraints candidate ``r`` misses: unstable (radius >= 1 or a rollout unbounded), no rough-road
+    figures, the design road's tyre ratio, peak travel or time at the force limit, the rough design
+    road's peak travel or time at the force limit. A rough road may put the command at the force limit
+    for a while (rough_saturated_max of the time): a limit cycle is excluded by the spectral radius
+    over every (ms, e), not by the saturation."""
+    L = c["lqg"]
+    if r["max_radius"] >= 1.0 or not r.get("stable"):
+        return ["unstable"]
+    if "rough_travel" not in r:
+        return ["no rough-road figures"]
+    checks = (
+        ("tyre", r["tyre"] <= L["tyre_max"]),
+        ("travel", r["travel"] <= L["travel_max"]),
+        ("time at the force limit", r["saturated"] < bd.SAT_LIMIT),
+        ("rough-road travel", r["rough_travel"] <= c["evaluation"]["peak_travel_max"]),
+        ("rough-road time at the force limit", r["rough_saturated"] <= s["rough_saturated_max"]),
+    )
+    return [name for name, ok in checks if not ok]
+
+
+def _heldout_cases(c) -> tuple[np.ndarray, np.ndarray, jax.Array, list[str]]:
+    """The held-out roads and masses of experiments/buildable_design.py: masses, road samples, noise
+    keys and labels ("class|speed|mass")."""
     ev = c["evaluation"]
     key0 = jax.random.PRNGKey(c["spec"]["seed"] + 3)
     cases = [(cl, sp, ms) for cl in ev["classes"] for sp in ev["speeds"] for ms in ev["masses"]]
@@ -305,7 +346,13 @@ def heldout_step(c, cache, s, chs, banks) -> dict:
     masses = np.array([m for _, _, m in cases], dtype=float)
     zr = np.stack([roads_z[(cl, sp)] for cl, sp, _ in cases])
     keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 4), len(cases))
-    labels = [f"{cl}|{sp:g}|{ms:g}" for cl, sp, ms in cases]
+    return masses, zr, keys, [f"{cl}|{sp:g}|{ms:g}" for cl, sp, ms in cases]
+
+
+def heldout_step(c, cache, s, chs, banks) -> dict:
+    """The held-out roads and masses of experiments/buildable_design.py, each at e = -err and +err."""
+    done = cache.get("schedule_heldout")
+    masses, zr, keys, labels = _heldout_cases(c)
     for delay in (False, True):
         ch = chs[delay]
         for e in (-s["error"], s["error"]):
@@ -313,9 +360,54 @@ def heldout_step(c, cache, s, chs, banks) -> dict:
             if key in done:
                 continue
             bank = bank_of(banks, ch, delay)
-            r = run_costs(c, s, bank, ch["bias_steps"], delay, masses, np.full(len(cases), e), zr, keys, ev["t_start"])
+            es = np.full(len(masses), e)
+            r = run_costs(c, s, bank, ch["bias_steps"], delay, masses, es, zr, keys, c["evaluation"]["t_start"])
             done[key] = bd._pack(r, labels)
             cache.put("schedule_heldout", done)
+    return done
+
+
+def load_error_step(c, cache, s, banks) -> dict:
+    """What a better load estimate buys (no delay): for each error bound in ``whatif_errors``, the
+    choice of :func:`chosen` over ``whatif_grid`` (the same constraints, the stability check over
+    that error's range), then the chosen schedule on the held-out roads at e = -err and +err."""
+    done = cache.get("schedule_load_error")
+    held_pas = cache.get("heldout")["passive"]
+    masses, zr, keys, labels = _heldout_cases(c)
+    for err in s["whatif_errors"]:
+        s_e = s | {"error": float(err)} | s["whatif_grid"]
+        prefix = f"e{err:g}|"
+        _evaluate(
+            c,
+            cache,
+            s_e,
+            banks,
+            _candidates(s_e, (False,)),
+            done,
+            lambda: cache.put("schedule_load_error", done),
+            prefix=prefix,
+            desc=f"schedule candidates, load error {err:g}",
+        )
+        hk = f"{prefix}heldout"
+        ch = chosen(c, s_e, {k: v for k, v in done.items() if k.startswith(prefix) and k != hk})
+        if ch is None or (hk in done and done[hk]["tag"] == tag(ch)):
+            continue
+        rows = {}
+        for e in (-float(err), float(err)):
+            es = np.full(len(masses), e)
+            bank = bank_of(banks, ch, False)
+            r = run_costs(c, s_e, bank, ch["bias_steps"], False, masses, es, zr, keys, c["evaluation"]["t_start"])
+            rows[f"{e:+g}"] = bd._pack(r, labels)
+        wk = {(e, lab): rows[e][lab]["wk_rms_acc"] / held_pas[lab]["wk_rms_acc"] for e in rows for lab in labels}
+        w = [_worst({"passive": held_pas, "rows": rows[e]}, "rows", labels) for e in rows]
+        done[hk] = {
+            "tag": tag(ch),
+            "chosen": ch,
+            "worst": {k: max(x[k] for x in w) for k in ("wk", "tyre", "travel", "saturated")},
+            "stable": all(x["stable"] for x in w),
+            "worst_road": max(wk, key=wk.get)[1],
+        }
+        cache.put("schedule_load_error", done)
     return done
 
 
@@ -514,19 +606,49 @@ def gap_step(c, cache, s, chs, bounds, banks) -> dict:
         held = cache.get("schedule_heldout") | {"passive": cache.get("heldout")["passive"]}
         for ms in c["evaluation"]["masses"]:
             key = f"{tag(ch)}|{delay}|{float(ms):g}|worst road"
-            if key not in done:
-                done[key] = gap_worst_road(c, s, bounds, ch, delay, float(ms), held)
+            if key not in done or "fresh" not in done[key]:
+                done[key] = gap_worst_road(c, s, bounds, ch, delay, float(ms), held, bank_of(banks, ch, delay))
                 cache.put("schedule_gap", done)
     return done
 
 
-def gap_worst_road(c, s, bounds, ch: dict, delay: bool, ms: float, held: dict) -> dict:
+FRESH_ROADS = 16  # fresh samples of the worst held-out road's class and speed (gap_worst_road)
+UNLIMITED = 1e6  # [N]: a force limit no rollout here reaches
+
+
+def _worst_road_rollouts(c, s, ch, delay, ms, zr, keys, bank, base=None) -> np.ndarray:
+    """Wk ratios of the shipped rule vs the passive car (both the plant ``base``), the force
+    unlimited, on each road of ``zr`` at mass ``ms``: the worse of e = -err and +err, per road."""
+    n = len(zr)
+    t0 = float(c["evaluation"]["t_start"])
+    m = np.full(2 * n, ms)
+    es = np.repeat([-s["error"], s["error"]], n)
+    zz, kk = np.concatenate([zr, zr]), jnp.concatenate([keys, keys])
+    r = run_costs(c, s, bank, ch["bias_steps"], delay, m, es, zz, kk, t0, base=base, umax=UNLIMITED)
+    p = bd.rollout_costs(c, None, None, "zoh", False, m[:n], zr, keys, t0, passive=True, base=base)
+    return np.maximum(*(r["wk_rms_acc"].reshape(2, n) / p["wk_rms_acc"]))
+
+
+def gap_worst_road(c, s, bounds, ch: dict, delay: bool, ms: float, held: dict, bank) -> dict:
     """At body mass ``ms``: the held-out road where the shipped rule's rollouts have the worst Wk
-    (over both load errors), the rule's exact linear sampled loop on that road (its band and
-    intensity; the worse load error), and the sampled bound there (the mass known) at that loop's
-    tyre ratio."""
+    (over both load errors); its rollouts there again with the force unlimited, then with a linear
+    car (kns = cns = 0; against the passive linear car), then the same on ``FRESH_ROADS`` fresh
+    samples of that road's class and speed (median, max); the rule's exact linear sampled loop on
+    that road (its band and intensity; the worse load error), and the sampled bound there (the mass
+    known) at that loop's tyre ratio."""
     wk, tyre, road = _held_by_mass(held, f"{tag(ch)}|{delay}", ms, c["evaluation"], s["error"])
     cl, v = road.split("|")
+    masses, zr, keys, labels = _heldout_cases(c)
+    i = labels.index(f"{road}|{ms:g}")
+    lin_car = NOMINAL.replace(kns=0.0, cns=0.0)
+    one = (zr[i : i + 1], keys[i : i + 1])
+    unlimited = float(_worst_road_rollouts(c, s, ch, delay, ms, *one, bank)[0])
+    linear_car = float(_worst_road_rollouts(c, s, ch, delay, ms, *one, bank, base=lin_car)[0])
+    key0 = jax.random.PRNGKey(c["spec"]["seed"] + 900)
+    fk = [jax.random.fold_in(key0, j) for j in range(FRESH_ROADS)]
+    fz = bd._iso_batch(fk, cl, float(v), c["evaluation"]["T"])
+    nk = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 901), FRESH_ROADS)
+    fresh = _worst_road_rollouts(c, s, ch, delay, ms, fz, nk, bank, base=lin_car)
     rd = (bd.band(float(v)), hb.iso_road_intensity(cl, float(v)))
     kw = design_kwargs(c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay)
     car = NOMINAL.replace(ms=ms)
@@ -554,6 +676,9 @@ def gap_worst_road(c, s, bounds, ch: dict, delay: bool, ms: float, held: dict) -
     return {
         "road": road,
         "rollouts": {"wk": wk, "tyre": tyre},
+        "unlimited": unlimited,
+        "linear_car": linear_car,
+        "fresh": {"median": float(np.median(fresh)), "max": float(np.max(fresh)), "n": FRESH_ROADS},
         "linear": lin,
         "bound": {"wk": b["aw_ratio"], "tyre": b["tyre_ratio"]},
     }
@@ -602,9 +727,10 @@ def _gap_section(c, chs, gap: dict) -> list[str]:
         "from the bound at a time; in each, q_tyre is bisected so the tyre ratio equals the shipped rule's at",
         "that mass (the tyre row), so a step's change in Wk is its price at an equal tyre load. Row 7: the",
         "shipped rule in rollouts on the design road (the nonlinear car, 3 kN, ADC, a noise sample). Rows",
-        "8-10: the held-out road where its rollouts are worst at that mass (over both load errors), the",
-        "rule's linear loop on that road (its band and intensity), and the sampled bound there (the mass",
-        "and the road known) at that loop's tyre ratio.",
+        "8-13: the held-out road where its rollouts are worst at that mass (over both load errors); those",
+        "rollouts without the force limit, then with a linear car as well, then on fresh samples of that",
+        "road's class and speed; the rule's linear loop on that road (its band and intensity), and the",
+        "sampled bound there (the mass and the road known) at that loop's tyre ratio.",
         "",
     ]
     for delay in (False, True):
@@ -641,10 +767,20 @@ def _gap_section(c, chs, gap: dict) -> list[str]:
                     f"{worst[m]['rollouts']['wk']:.3f} ({worst[m]['road'].replace('|', ', ')})" for m in masses
                 )
                 + " |",
-                "| 9. the shipped rule's linear loop on that road (worse e) | "
+                "| 9. the same rollouts, the force unlimited | "
+                + " | ".join(f"{worst[m]['unlimited']:.3f}" for m in masses)
+                + " |",
+                "| 10. + a linear car (kns = cns = 0), against the passive linear car | "
+                + " | ".join(f"{worst[m]['linear_car']:.3f}" for m in masses)
+                + " |",
+                f"| 11. row 10 on {worst[masses[0]]['fresh']['n']} fresh samples of that class and speed: "
+                "median (max) | "
+                + " | ".join(f"{worst[m]['fresh']['median']:.3f} ({worst[m]['fresh']['max']:.3f})" for m in masses)
+                + " |",
+                "| 12. the shipped rule's linear loop on that road (stationary, worse e) | "
                 + " | ".join(f"{worst[m]['linear']['wk']:.3f}" for m in masses)
                 + " |",
-                "| 10. the sampled bound on that road, at row 9's tyre ratio | "
+                "| 13. the sampled bound on that road, at row 12's tyre ratio | "
                 + " | ".join(f"{worst[m]['bound']['wk']:.3f}" for m in masses)
                 + " |",
             ]
@@ -659,13 +795,23 @@ def _gap_section(c, chs, gap: dict) -> list[str]:
             f"{np.mean([dr[f'{m:g}']['wk'] for m in masses]) - steps['error']:+.3f}."
         )
         if all(w is not None for w in worst.values()):
-            wb, wl, wr = (np.mean([worst[m][k]["wk"] for m in masses]) for k in ("bound", "linear", "rollouts"))
-            d69 = max(abs(worst[m]["linear"]["wk"] - rows[m]["shipped"]["wk"]) for m in masses)
+
+            def mean(f, worst=worst):
+                return float(np.mean([f(worst[m]) for m in masses]))
+
+            wb, wl, wr = (mean(lambda w, k=k: w[k]["wk"]) for k in ("bound", "linear", "rollouts"))
+            wu, wc, wf = (
+                mean(lambda w: w["unlimited"]),
+                mean(lambda w: w["linear_car"]),
+                mean(lambda w: w["fresh"]["median"]),
+            )
+            d = max(abs(worst[m]["linear"]["wk"] - rows[m]["shipped"]["wk"]) for m in masses)
             L.append(
-                f"On the worst held-out road (mean over the masses): the bound there {wb:.3f}; the rule's linear "
-                f"loop {wl:.3f} ({wl - wb:+.3f}); its rollouts {wr:.3f} ({wr - wl:+.3f}: saturation, the "
-                "nonlinear car, one road and noise sample). The rule's linear ratios hardly depend on the road "
-                f"(rows 6 and 9 differ by at most {d69:.1e}: the sensor noise that passes its filter is a "
+                f"On the worst held-out road (means over the masses): rollouts {wr:.3f}; without the force limit "
+                f"{wu:.3f} ({wu - wr:+.3f}); with a linear car too {wc:.3f} ({wc - wu:+.3f}); the median of fresh "
+                f"samples of that road {wf:.3f} ({wf - wc:+.3f}: this one sample's draw); the stationary linear "
+                f"loop {wl:.3f}; the bound there {wb:.3f}. The rule's linear ratios hardly depend on the road "
+                f"(rows 6 and 12 differ by at most {d:.1e}: the sensor noise that passes its filter is a "
                 "negligible part of its Wk), while the bound improves on a rougher road: a filter designed for "
                 "that road trusts the same sensors more, their noise being smaller against the signal."
             )
@@ -673,7 +819,75 @@ def _gap_section(c, chs, gap: dict) -> list[str]:
     return L
 
 
-def report(c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict, gap=None) -> dict | None:
+def _load_error_section(c, s, whatif: dict, shipped: dict | None) -> list[str]:
+    """The report's table of :func:`load_error_step` (and the shipped schedule's row)."""
+    g = s["whatif_grid"]
+    L = [
+        "## What a better load estimate buys (without the delay)",
+        "",
+        "From `load_error_step`: for each bound on the load estimate's error, the same choice as above (the",
+        "stability check over that error's range, the same design-road constraints) over the grid "
+        + ", ".join(f"{k} {v}" for k, v in g.items())
+        + ", then the chosen schedule on the held-out roads at e = -err and +err. Error 0: the mass known",
+        "exactly, the bank's 2 % grid still in use.",
+        "",
+        "| load error | candidates stable / eligible | chosen: noise x, bias steps, q_tyre x | max radius "
+        "| design road worst Wk / tyre | held-out worst Wk / tyre / peak travel [m] (worst road) | held-out: most "
+        "time at 3 kN |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for err in s["whatif_errors"]:
+        prefix = f"e{err:g}|"
+        hk = f"{prefix}heldout"
+        cands = {k: v for k, v in whatif.items() if k.startswith(prefix) and k != hk}
+        n_stable = sum(1 for r in cands.values() if r["max_radius"] < 1.0)
+        s_e = s | {"error": float(err)} | g
+        ch, n_ok = chosen(c, s_e, cands), len(eligible(c, s_e, cands))
+        if ch is None or hk not in whatif:
+            L.append(f"| +-{100 * err:g} % | {n_stable} / 0 | none eligible | | | | |")
+            continue
+        h = whatif[hk]
+        w = h["worst"]
+        L.append(
+            f"| +-{100 * err:g} % | {n_stable} / {n_ok} | {ch['noise_scale']:g}, {ch['bias_steps']}, "
+            f"{ch['q_tyre_scale']:g} | {ch['max_radius']:.6f} | {ch['wk']:.3f} / {ch['tyre']:.3f} | "
+            f"{w['wk']:.3f} / {w['tyre']:.3f} / {w['travel']:.3f} ({h['worst_road'].replace('|', ', ')} kg) | "
+            f"{100 * w['saturated']:.1f} % |"
+        )
+    if shipped is not None:
+        ch, hw = shipped["chosen"], shipped["heldout"]
+        L.append(
+            f"| +-{100 * s['error']:g} % (the shipped schedule, its own grid) | | {ch['noise_scale']:g}, "
+            f"{ch['bias_steps']}, {ch['q_tyre_scale']:g} | {ch['max_radius']:.6f} | {ch['wk']:.3f} / "
+            f"{ch['tyre']:.3f} | {hw['wk']:.3f} / {hw['tyre']:.3f} / {hw['travel']:.3f} | "
+            f"{100 * hw['saturated']:.1f} % |"
+        )
+    e0 = min(s["whatif_errors"])
+    best = whatif.get(f"e{e0:g}|heldout")
+    if best is not None:
+        road = best["worst_road"].split("|")
+        prefix = f"e{e0:g}|"
+        cands = [v for k, v in whatif.items() if k.startswith(prefix) and k != f"{prefix}heldout"]
+        s_e = s | {"error": float(e0)} | g
+        better = [r for r in cands if "wk" in r and r["wk"] < best["chosen"]["wk"]]
+        why: dict[str, int] = {}
+        for r in better:
+            for f in failures(c, s_e, r):
+                why[f] = why.get(f, 0) + 1
+        L += [
+            "",
+            f"With the smallest error here (+-{100 * e0:g} %) the held-out worst is still "
+            f"{best['worst']['wk']:.3f} x passive, on ISO {road[0]} at {road[1]} m/s ({road[2]} kg); its design "
+            f"road's is {best['chosen']['wk']:.3f}. {len(better)} candidates more comfortable on the design road "
+            "were rejected"
+            + (": " + ", ".join(f"{n} for {k}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])) if why else "")
+            + " (a candidate can miss several).",
+        ]
+    L.append("")
+    return L
+
+
+def report(c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict, gap=None, whatif=None) -> dict | None:
     ch = None if chs is None else chs[False]
     ev = c["evaluation"]
     L = [
@@ -794,6 +1008,8 @@ def report(c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict, 
     ]
     if gap:
         L += _gap_section(c, chs, gap)
+    if whatif and s["whatif_errors"]:
+        L += _load_error_section(c, s, whatif, {"chosen": chs[False], "heldout": results["S2 scheduled"]["heldout"]})
     L += [
         "Provenance: " + ", ".join(f"{k} {v}" for k, v in provenance(config=s)["versions"].items()),
     ]
@@ -873,8 +1089,9 @@ def main(argv=None) -> int:
     n = int(args.mc_n if args.mc_n is not None else 2000)
     mc = montecarlo_step(c, cache, s, chs, banks, n) if "montecarlo" in steps else cache.get("schedule_montecarlo")
     gap = gap_step(c, cache, s, chs, bounds, banks) if "gap" in steps else cache.get("schedule_gap")
+    whatif = load_error_step(c, cache, s, banks) if "load_error" in steps else cache.get("schedule_load_error")
     if "report" in steps:
-        res = report(c, s, select, chs, held, stress, mc, n, Path(args.report), mc["passive"], gap)
+        res = report(c, s, select, chs, held, stress, mc, n, Path(args.report), mc["passive"], gap, whatif)
         write_schedule_json(c, s, bounds, chs, res, Path(args.designs_json))
         print(res)
     return 0

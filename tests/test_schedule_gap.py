@@ -4,6 +4,7 @@ bound with the mass known, one departure at a time to the shipped rule, each at 
 from __future__ import annotations
 
 import importlib.util
+import math
 from pathlib import Path
 
 import pytest
@@ -76,3 +77,69 @@ def test_the_last_row_is_the_shipped_rule(bs, setting, row):
     assert abs(grid / 180.0 - 1.0) <= 0.5 * s["grid_step"] + 1e-12
     assert bias / grid == pytest.approx((1 + s["grid_step"]) ** CHOICE["bias_steps"], rel=1e-12)
     assert row["bound"]["design_ms"] == row["noise"]["design_ms"] == 180.0
+
+
+@pytest.mark.parametrize(
+    "given, field",
+    [
+        ({"whatif_errors": [0.6]}, "schedule.whatif_errors"),
+        ({"whatif_errors": 0.02}, "schedule.whatif_errors"),
+        ({"whatif_grid": {"noise": [1.0]}}, "schedule.whatif_grid"),
+        ({"delay_grid": {"bias": [4]}}, "schedule.delay_grid"),
+    ],
+)
+def test_bad_what_if_settings_name_the_field(bs, setting, given, field):
+    c, _ = setting
+    with pytest.raises(SystemExit, match=field):
+        bs.sched_cfg(c | {"schedule": c["schedule"] | given})
+
+
+def test_the_choice_is_the_best_eligible_candidate(bs, setting):
+    """chosen() is the lowest design-road Wk among eligible(); a candidate over a limit (here the
+    rough road's travel, or unstable rollouts) is not eligible however comfortable."""
+    c, s = setting
+    base = dict(delay=False, max_radius=0.9, stable=True, tyre=0.98, travel=0.03, saturated=0.0)
+    base |= dict(rough_travel=0.09, rough_saturated=0.0)
+    rows = {
+        "a": base | {"wk": 0.90},
+        "b": base | {"wk": 0.88},
+        "c": base | {"wk": 0.80, "rough_travel": c["evaluation"]["peak_travel_max"] + 0.01},
+        "d": base | {"wk": 0.79, "stable": False},
+        "e": base | {"wk": 0.70, "delay": True},
+    }
+    assert [r["wk"] for r in bs.eligible(c, s, rows)] == [0.90, 0.88]
+    assert bs.chosen(c, s, rows)["wk"] == 0.88
+    assert bs.chosen(c, s, rows, delay=True)["wk"] == 0.70
+    assert bs.failures(c, s, rows["c"]) == ["rough-road travel"]
+    assert bs.failures(c, s, rows["d"]) == bs.failures(c, s, rows["a"] | {"max_radius": 1.0}) == ["unstable"]
+    g = s | s["whatif_grid"]
+    sizes = [len(g[k]) for k in ("r_force", "noise_scale", "q_tyre_scale", "q_travel", "bias_steps")]
+    cands = bs._candidates(g, (False,))
+    assert len(cands) == len(set(cands)) == math.prod(sizes) and not any(x[-1] for x in cands)
+
+
+def test_rollouts_take_another_plant_and_force_limit(bs, setting):
+    """run_costs' ``base`` reaches the plant and ``umax`` the actuator (the gap step's rows 9-11 rest on
+    them): a 1-N limit holds the command at the limit nearly all the time, a linear car (kns = cns
+    = 0) on a rough road gives other costs than the Table 1 car, and 3 kN vs an unlimited force on a
+    smooth road changes nothing (never reached)."""
+    import jax
+
+    c, s = setting
+    kw = bs.design_kwargs(c, BOUNDS, s, 0.1, 2.0, 1.25, 3.0, False)
+    bank = jax.tree.map(lambda *a: jax.numpy.stack(a), *[bs.bank_entry(kw, m) for m in bs.bank_masses(s)])
+    rough = bs.bd._iso_batch([jax.random.PRNGKey(3)], "D", 20.0, 2.0)
+    smooth = bs.bd._iso_batch([jax.random.PRNGKey(4)], "A", 10.0, 2.0)
+    keys = jax.random.split(jax.random.PRNGKey(5), 1)
+    args = (c, s, bank, 4, False, [216.75], [0.0])
+
+    def run(zr, **kw):
+        return bs.run_costs(*args, zr, keys, 0.5, **kw)
+
+    assert run(rough, umax=1.0)["saturated"][0] > 0.9
+    lin = run(rough, base=bs.NOMINAL.replace(kns=0.0, cns=0.0))
+    nom = run(rough)
+    assert abs(lin["wk_rms_acc"][0] / nom["wk_rms_acc"][0] - 1.0) > 1e-4
+    a, b = run(smooth), run(smooth, umax=bs.UNLIMITED)
+    assert a["saturated"][0] == 0.0
+    assert a["wk_rms_acc"][0] == b["wk_rms_acc"][0]
