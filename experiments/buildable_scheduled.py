@@ -747,43 +747,46 @@ def _gap_section(c, chs, gap: dict) -> list[str]:
             "",
             "| | " + " | ".join(f"{m:g} kg" for m in masses) + " |",
             "|---" * (len(masses) + 1) + "|",
-            "| tyre ratio of the shipped rule (linear) | "
-            + " | ".join(f"{rows[m]['tyre_target']:.3f}" for m in masses)
-            + " |",
         ]
+
+        def row(label, cell, masses=masses):
+            return f"| {label} | " + " | ".join(cell(m) for m in masses) + " |"
+
+        L.append(row("tyre ratio of the shipped rule (linear)", lambda m, rows=rows: f"{rows[m]['tyre_target']:.3f}"))
         for i, (name, text) in enumerate(GAP_ROWS):
-            L.append(f"| {i + 1}. {text} | " + " | ".join(f"{rows[m][name]['wk']:.3f}" for m in masses) + " |")
+            L.append(row(f"{i + 1}. {text}", lambda m, rows=rows, name=name: f"{rows[m][name]['wk']:.3f}"))
         dr = gap.get(f"{t}|{delay}|design road", {})
         L.append(
-            "| 7. rollouts, the design road (worse e) | "
-            + " | ".join(f"{dr[f'{m:g}']['wk']:.3f}" if f"{m:g}" in dr else "-" for m in masses)
-            + " |"
+            row(
+                "7. rollouts, the design road (worse e)",
+                lambda m, dr=dr: f"{dr[f'{m:g}']['wk']:.3f}" if f"{m:g}" in dr else "-",
+            )
         )
         worst = {m: gap.get(f"{t}|{delay}|{m:g}|worst road") for m in masses}
         if all(w is not None for w in worst.values()):
-            L += [
-                "| 8. the worst held-out road at that mass (rollouts; class, speed) | "
-                + " | ".join(
-                    f"{worst[m]['rollouts']['wk']:.3f} ({worst[m]['road'].replace('|', ', ')})" for m in masses
-                )
-                + " |",
-                "| 9. the same rollouts, the force unlimited | "
-                + " | ".join(f"{worst[m]['unlimited']:.3f}" for m in masses)
-                + " |",
-                "| 10. + a linear car (kns = cns = 0), against the passive linear car | "
-                + " | ".join(f"{worst[m]['linear_car']:.3f}" for m in masses)
-                + " |",
-                f"| 11. row 10 on {worst[masses[0]]['fresh']['n']} fresh samples of that class and speed: "
-                "median (max) | "
-                + " | ".join(f"{worst[m]['fresh']['median']:.3f} ({worst[m]['fresh']['max']:.3f})" for m in masses)
-                + " |",
-                "| 12. the shipped rule's linear loop on that road (stationary, worse e) | "
-                + " | ".join(f"{worst[m]['linear']['wk']:.3f}" for m in masses)
-                + " |",
-                "| 13. the sampled bound on that road, at row 12's tyre ratio | "
-                + " | ".join(f"{worst[m]['bound']['wk']:.3f}" for m in masses)
-                + " |",
-            ]
+            n_fresh = worst[masses[0]]["fresh"]["n"]
+            cells = (
+                (
+                    "8. the worst held-out road at that mass (rollouts; class, speed)",
+                    lambda w: f"{w['rollouts']['wk']:.3f} ({w['road'].replace('|', ', ')})",
+                ),
+                ("9. the same rollouts, the force unlimited", lambda w: f"{w['unlimited']:.3f}"),
+                (
+                    "10. + a linear car (kns = cns = 0), against the passive linear car",
+                    lambda w: f"{w['linear_car']:.3f}",
+                ),
+                (
+                    f"11. row 10 on {n_fresh} fresh samples of that class and speed: median (max)",
+                    lambda w: f"{w['fresh']['median']:.3f} ({w['fresh']['max']:.3f})",
+                ),
+                (
+                    "12. the shipped rule's linear loop on that road (stationary, worse e)",
+                    lambda w: f"{w['linear']['wk']:.3f}",
+                ),
+                ("13. the sampled bound on that road, at row 12's tyre ratio", lambda w: f"{w['bound']['wk']:.3f}"),
+            )
+            for label, f in cells:
+                L.append(row(label, lambda m, f=f, worst=worst: f(worst[m])))
         L.append("")
         steps = {name: np.mean([rows[m][name]["wk"] for m in masses]) for name, _ in GAP_ROWS}
         names = [n for n, _ in GAP_ROWS]

@@ -265,3 +265,24 @@ def pytest_collection_modifyitems(config, items):
                     f"QCAR_JAX_TEST_FAST_CODEGEN=1: {len(out)} default_codegen tests deselected "
                     "(run them without it: .ci/run's second pass)"
                 )
+
+
+@pytest.fixture(scope="session")
+def experiment():
+    """``experiment(name)``: the study script experiments/<name>.py loaded as a module (once per
+    session; the scripts are not a package: each puts experiments/ on sys.path for its siblings)."""
+    import importlib.util
+    from pathlib import Path
+
+    loaded: dict = {}
+
+    def load(name: str):
+        if name not in loaded:
+            path = Path(__file__).resolve().parents[1] / "experiments" / f"{name}.py"
+            spec = importlib.util.spec_from_file_location(f"experiment_{name}", path)
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            loaded[name] = mod
+        return loaded[name]
+
+    return load

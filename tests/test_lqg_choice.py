@@ -4,7 +4,6 @@ roads' travel check, the travel-weight grid, and the [lqg] table's bad input."""
 from __future__ import annotations
 
 import copy
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -14,13 +13,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def bd():
-    spec = importlib.util.spec_from_file_location(
-        "buildable_design_choice", ROOT / "experiments" / "buildable_design.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def bd(experiment):
+    return experiment("buildable_design")
 
 
 LQG = {"tyre_max": 0.99, "travel_max": 0.10}
@@ -150,12 +144,8 @@ def test_select_records_the_rough_roads_and_a_travel_weight_lowers_their_travel(
         ([], r"fixed_order\.lqg_starts = \[\]: a non-empty list"),
     ],
 )
-def test_bad_fixed_order_starts_name_the_field(bd, starts, message):
-    spec = importlib.util.spec_from_file_location(
-        "buildable_fixed_order_choice", ROOT / "experiments" / "buildable_fixed_order.py"
-    )
-    fo = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fo)  # (it puts experiments/ on sys.path for its own buildable_design import)
+def test_bad_fixed_order_starts_name_the_field(bd, starts, message, experiment):
+    fo = experiment("buildable_fixed_order")
     c = bd.load_config(ROOT / "configs" / "buildable.toml")
     assert fo.settings(c, "S1")["lqg_starts"] == ["chosen", "design road"]
     c["fixed_order"]["lqg_starts"] = starts

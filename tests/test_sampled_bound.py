@@ -155,19 +155,8 @@ def test_sampled_loop_rms_says_what_is_wrong():
         hb.sampled_loop_rms(CAR, ctrl.replace(C=ctrl.C * 40.0, D=ctrl.D * 40.0), "S2", band=BAND)
 
 
-def _study():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "buildable_design.py"
-    spec = importlib.util.spec_from_file_location("buildable_design_for_test", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_the_study_caches_the_bound_per_mass_and_road_and_compares_a_design_with_it(tmp_path, monkeypatch):
-    bd = _study()
+def test_the_study_caches_the_bound_per_mass_and_road_and_compares_a_design_with_it(tmp_path, monkeypatch, experiment):
+    bd = experiment("buildable_design")
     c = {
         "spec": {"Ts": 1e-3, "actuator_hz": 20.0, "quant_step": QUANT},
         "sensors": {"S2": {"acc": 0.02, "travel": 1e-4}},
@@ -246,8 +235,8 @@ def test_the_linear_sampled_loop_predicts_the_simulated_digital_loop(estimator, 
     assert ty == pytest.approx(lin["tyre"] / pas["tyre"], rel=0.02)
 
 
-def test_the_study_traces_the_lqg_family_comfort_against_its_stable_mass_range(tmp_path):
-    bd = _study()
+def test_the_study_traces_the_lqg_family_comfort_against_its_stable_mass_range(tmp_path, experiment):
+    bd = experiment("buildable_design")
     ms = np.arange(100.0, 301.0, 25.0)
     ok = np.array([False, True, True, True, False, True, True, False, True])  # 216.75 -> index 5 (225)
     assert bd.contiguous_range(ok, ms) == [225.0, 250.0]

@@ -3,7 +3,6 @@ bound with the mass known, one departure at a time to the shipped rule, each at 
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 
@@ -19,13 +18,8 @@ CHOICE = dict(r_force=0.1, noise_scale=2.0, q_tyre_scale=1.25, q_travel=3.0, bia
 
 
 @pytest.fixture(scope="module")
-def bs():
-    spec = importlib.util.spec_from_file_location(
-        "buildable_scheduled_gap", ROOT / "experiments" / "buildable_scheduled.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def bs(experiment):
+    return experiment("buildable_scheduled")
 
 
 @pytest.fixture(scope="module")
