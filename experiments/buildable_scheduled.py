@@ -812,7 +812,9 @@ def _gap_section(c, chs, gap: dict) -> list[str]:
             L.append(
                 f"On the worst held-out road (means over the masses): rollouts {wr:.3f}; without the force limit "
                 f"{wu:.3f} ({wu - wr:+.3f}); with a linear car too {wc:.3f} ({wc - wu:+.3f}); the median of fresh "
-                f"samples of that road {wf:.3f} ({wf - wc:+.3f}: this one sample's draw); the stationary linear "
+                f"samples of that road {wf:.3f} ({wf - wc:+.3f}: this one sample's draw, as for the other designs: "
+                "[how much of the worst case is the road]"
+                "(buildable_design.md#how-much-of-the-worst-case-is-the-road)); the stationary linear "
                 f"loop {wl:.3f}; the bound there {wb:.3f}. The rule's linear ratios hardly depend on the road "
                 f"(rows 6 and 12 differ by at most {d:.1e}: the sensor noise that passes its filter is a "
                 "negligible part of its Wk), while the bound improves on a rougher road: a filter designed for "
