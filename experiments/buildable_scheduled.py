@@ -118,6 +118,12 @@ def bank_index(s: dict, m_hat: np.ndarray, bias_steps: int) -> np.ndarray:
     return j
 
 
+def rule_mass(s: dict, ch: dict, ms: float, e: float) -> float:
+    """The design mass of the bank entry the rule ``ch`` uses for a body of ``ms`` kg whose load
+    estimate is off by ``e`` (relative)."""
+    return float(bank_masses(s)[bank_index(s, ms * (1 + e), ch["bias_steps"])])
+
+
 def design_kwargs(c: dict, bounds: dict, s: dict, rf: float, ns: float, qs: float, qt, delay: bool) -> dict:
     """The keyword arguments of h2bound.sampled_controller (all but the car) of a bank (JSON-able)."""
     b = bd._bound_row(bounds, s["sensors"], rf)
@@ -392,20 +398,17 @@ def load_error_step(c, cache, s, banks) -> dict:
         ch = chosen(c, s_e, {k: v for k, v in done.items() if k.startswith(prefix) and k != hk})
         if ch is None or (hk in done and done[hk]["tag"] == tag(ch)):
             continue
-        rows = {}
+        bank, w = bank_of(banks, ch, False), []
         for e in (-float(err), float(err)):
             es = np.full(len(masses), e)
-            bank = bank_of(banks, ch, False)
             r = run_costs(c, s_e, bank, ch["bias_steps"], False, masses, es, zr, keys, c["evaluation"]["t_start"])
-            rows[f"{e:+g}"] = bd._pack(r, labels)
-        wk = {(e, lab): rows[e][lab]["wk_rms_acc"] / held_pas[lab]["wk_rms_acc"] for e in rows for lab in labels}
-        w = [_worst({"passive": held_pas, "rows": rows[e]}, "rows", labels) for e in rows]
+            w.append(_worst({"passive": held_pas, "rows": bd._pack(r, labels)}, "rows", labels))
         done[hk] = {
             "tag": tag(ch),
             "chosen": ch,
             "worst": {k: max(x[k] for x in w) for k in ("wk", "tyre", "travel", "saturated")},
             "stable": all(x["stable"] for x in w),
-            "worst_road": max(wk, key=wk.get)[1],
+            "worst_road": max(w, key=lambda x: x["wk"])["wk_road"],
         }
         cache.put("schedule_load_error", done)
     return done
@@ -550,14 +553,13 @@ def gap_linear(c, s, bounds, ch: dict, delay: bool, ms: float) -> dict:
     """:func:`gap_step`'s linear rows at body mass ``ms`` for the chosen schedule ``ch``: each of
     :data:`GAP_ROWS` ({"wk", "tyre", "q_tyre", "design_ms"}), ``shipped`` (the rule with its own q_tyre,
     at the worse load error ``e``) and ``tyre_target`` (the shipped rule's tyre ratio, at most 1)."""
-    bm = bank_masses(s)
     kw = design_kwargs(c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay)
     q_travel0 = bd._bound_row(bounds, s["sensors"], ch["r_force"])["q_travel"]
     car = NOMINAL.replace(ms=float(ms))
     pas = hb.passive_sensor_rms(car, tuple(kw["band"]), kw["w_road"])
     per_e = {}
     for e in (-s["error"], s["error"]):
-        dm = float(bm[bank_index(s, ms * (1 + e), ch["bias_steps"])])
+        dm = rule_mass(s, ch, ms, e)
         per_e[f"{e:+g}"] = _linear_ratios(car, pas, kw, dm) | {"design_ms": dm}
     e_worst = max(per_e, key=lambda k: per_e[k]["wk"])
     shipped = per_e[e_worst] | {"e": e_worst, "q_tyre": kw["q_tyre"]}
@@ -567,8 +569,8 @@ def gap_linear(c, s, bounds, ch: dict, delay: bool, ms: float) -> dict:
         "bound": (one, ms),
         "travel": (one | {"q_travel": kw["q_travel"]}, ms),
         "noise": (kw, ms),
-        "grid": (kw, float(bm[bank_index(s, ms, 0)])),
-        "bias": (kw, float(bm[bank_index(s, ms, ch["bias_steps"])])),
+        "grid": (kw, rule_mass(s, ch | {"bias_steps": 0}, ms, 0.0)),
+        "bias": (kw, rule_mass(s, ch, ms, 0.0)),
         "error": (kw, shipped["design_ms"]),
     }
     iters = int(c["bound"]["iters"])
@@ -584,6 +586,7 @@ def gap_step(c, cache, s, chs, bounds, banks) -> dict:
     an equal tyre load (:func:`gap_linear`). Then the shipped rule in rollouts on the design road,
     the worse of e = -err and +err at each mass (``design road``)."""
     done = cache.get("schedule_gap")
+    held = cache.get("schedule_heldout") | {"passive": cache.get("heldout")["passive"]}
     for delay in (False, True):
         ch = chs[delay]
         for ms in tqdm(c["evaluation"]["masses"], desc=f"gap to the bound, delay={delay}", disable=None):
@@ -603,7 +606,6 @@ def gap_step(c, cache, s, chs, bounds, banks) -> dict:
             }
             cache.put("schedule_gap", done)
         # the worst held-out road at each mass: the shipped rule's linear loop there, and the bound there
-        held = cache.get("schedule_heldout") | {"passive": cache.get("heldout")["passive"]}
         for ms in c["evaluation"]["masses"]:
             key = f"{tag(ch)}|{delay}|{float(ms):g}|worst road"
             if key not in done or "fresh" not in done[key]:
@@ -653,11 +655,7 @@ def gap_worst_road(c, s, bounds, ch: dict, delay: bool, ms: float, held: dict, b
     kw = design_kwargs(c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay)
     car = NOMINAL.replace(ms=ms)
     pas = hb.passive_sensor_rms(car, rd[0], rd[1])
-    bm = bank_masses(s)
-    per_e = [
-        _linear_ratios(car, pas, kw, float(bm[bank_index(s, ms * (1 + e), ch["bias_steps"])]), rd)
-        for e in (-s["error"], s["error"])
-    ]
+    per_e = [_linear_ratios(car, pas, kw, rule_mass(s, ch, ms, e), rd) for e in (-s["error"], s["error"])]
     lin = max(per_e, key=lambda r: r["wk"])
     sensors, _ = _linear_setting(kw)
     b = hb.sampled_bound(
@@ -691,6 +689,7 @@ def _worst(held: dict, key: str, labels: list[str]) -> dict:
     ty = [r["rms_tyre"] / pas[lab]["rms_tyre"] for r, lab in zip(rows, labels, strict=True)]
     return {
         "wk": max(wk),
+        "wk_road": labels[int(np.argmax(wk))],  # where the worst Wk is (class|speed|mass)
         "tyre": max(ty),
         "travel": max(r["peak_travel"] for r in rows),
         "stable": all(r["stable"] for r in rows),
