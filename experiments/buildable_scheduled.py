@@ -1,7 +1,7 @@
 """The load-scheduled design of issue 17: the S2 sampled-data LQG chosen by a load estimate.
 
     python experiments/buildable_scheduled.py [--config configs/buildable.toml] [--out runs/buildable]
-        [--mc-n N] [--only select,heldout,stress,montecarlo,gap,load_error,report]
+        [--mc-n N] [--only select,heldout,stress,montecarlo,gap,load_error,roughness,report]
 
 Why: trusting its accelerometer, the S2 LQG designed for one body mass is stable only for plants
 between about 0.6 and 1.05 times that mass (qcar_jax.h2bound.sampled_controller, 1 kHz, 20 Hz
@@ -29,7 +29,8 @@ and the Monte Carlo (ms ~ U(150, 400) and e ~ U(-err, err) per sample). Last, wh
 (``gap``): from the sampled bound with the mass known, one departure at a time to the shipped rule,
 mass by mass, on the exact linear sampled loop, then in rollouts; and what a better load estimate
 buys (``load_error``: the choice and the held-out roads again for each error bound of
-``whatif_errors``, without the delay). Cached per step in
+``whatif_errors``, without the delay), and what a filter scheduled on road roughness would buy
+(``roughness``: the linear loop on each held-out road with the bank designed for that road). Cached per step in
 ``--out`` (schedule_*.json); the report section goes to docs/buildable_design.md's companion
 ``docs/buildable_scheduled.md``.
 """
@@ -58,7 +59,7 @@ from qcar_jax.io import provenance, write_text  # noqa: E402
 from qcar_jax.sampling import replace_unchecked  # noqa: E402
 
 NOMINAL = bd.NOMINAL
-STEPS = ("select", "heldout", "stress", "montecarlo", "gap", "load_error", "report")
+STEPS = ("select", "heldout", "stress", "montecarlo", "gap", "load_error", "roughness", "report")
 
 
 def sched_cfg(c: dict) -> dict:
@@ -411,6 +412,57 @@ def load_error_step(c, cache, s, banks) -> dict:
             "worst_road": max(w, key=lambda x: x["wk"])["wk_road"],
         }
         cache.put("schedule_load_error", done)
+    return done
+
+
+def road_scheduled(c, s, bounds, ch: dict, err: float, ms: float, road: tuple[str, float]) -> dict:
+    """At body mass ``ms`` on the road ``road`` (class, speed; its band and intensity), in the exact
+    linear sampled loop (no delay): the rule ``ch`` as it is (its bank designed for the bound's road)
+    and the same rule with its bank designed for that road (the road known exactly), q_tyre bisected
+    to the rule's tyre ratio there; the worse of e = -err and +err for each ("shipped", "scheduled":
+    {"wk", "tyre"}; inf where no stable q_tyre reaches that tyre ratio)."""
+    cl, v = road
+    rd = (bd.band(float(v)), hb.iso_road_intensity(cl, float(v)))
+    kw = design_kwargs(c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), False)
+    own = kw | {"band": list(rd[0]), "w_road": float(rd[1])}
+    car = NOMINAL.replace(ms=float(ms))
+    pas = hb.passive_sensor_rms(car, rd[0], rd[1])
+    shipped, sched = [], []
+    for e in sorted({-float(err), float(err)}):
+        dm = rule_mass(s, ch, ms, e)
+        shipped.append(_linear_ratios(car, pas, kw, dm, rd))
+        try:
+            sched.append(_at_tyre(car, pas, own, dm, min(shipped[-1]["tyre"], 1.0), int(c["bound"]["iters"])))
+        except ValueError:  # no stable q_tyre within x30 of the rule's reaches that tyre ratio
+            sched.append({"wk": math.inf, "tyre": math.inf})
+    worse = {k: max(rows, key=lambda r: r["wk"]) for k, rows in (("shipped", shipped), ("scheduled", sched))}
+    return {k: {"wk": float(r["wk"]), "tyre": float(r["tyre"])} for k, r in worse.items()}
+
+
+def roughness_step(c, cache, s, ch: dict, bounds, whatif: dict) -> dict:
+    """What scheduling the filter on road roughness would buy (no delay): on every held-out road's
+    class and speed and at every target mass, :func:`road_scheduled` for the shipped rule ``ch``
+    (load error +-err) and for the load-error what-if's choice with the mass known (error 0, if it ran).
+    An upper bound on what such a schedule could buy: the road is known exactly, and stability is
+    checked at these masses and errors only."""
+    done = cache.get("schedule_roughness")
+    ev = c["evaluation"]
+    rules = [(ch, float(s["error"]))]
+    e0 = whatif.get("e0|heldout")
+    if e0 is not None:
+        rules.append((e0["chosen"], 0.0))
+    cases = [
+        (r, e, cl, float(v), float(m))
+        for r, e in rules
+        for cl in ev["classes"]
+        for v in ev["speeds"]
+        for m in ev["masses"]
+    ]
+    for r, e, cl, v, m in tqdm(cases, desc="filter scheduled on the road", disable=None):
+        key = f"{tag(r)}|e{e:g}|{cl}|{v:g}|{m:g}"
+        if key not in done:
+            done[key] = road_scheduled(c, s | {"error": e}, bounds, r, e, m, (cl, v))
+            cache.put("schedule_roughness", done)
     return done
 
 
@@ -891,7 +943,97 @@ def _load_error_section(c, s, whatif: dict, shipped: dict | None) -> list[str]:
     return L
 
 
-def report(c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict, gap=None, whatif=None) -> dict | None:
+def _roughness_section(c, s, ch: dict, whatif: dict, rough: dict) -> list[str]:
+    """The report's table of :func:`roughness_step`."""
+    ev = c["evaluation"]
+    masses = [float(m) for m in ev["masses"]]
+    rules = [(ch, float(s["error"]), f"the shipped rule (load error +-{100 * s['error']:g} %)")]
+    if "e0|heldout" in whatif:
+        rules.append((whatif["e0|heldout"]["chosen"], 0.0, "the mass known (the load-error what-if's choice at +-0 %)"))
+    L = [
+        "## What scheduling the filter on road roughness would buy (without the delay)",
+        "",
+        "From `roughness_step`, in the exact linear sampled loop on each held-out road's class and speed (its",
+        "band and intensity, no saturation): the rule as it is, its bank designed for the bound's road, then",
+        "the same rule with its bank designed for that road, the road known exactly, q_tyre bisected to the",
+        "rule's tyre ratio there; the worse load error of each. An upper bound on what a roughness schedule",
+        "could buy: a real one needs a roughness estimate (a measurement with its own error and delay), and",
+        "the stability of every bank over 150-400 kg is checked here only at these masses and errors",
+        "(inf: no stable q_tyre within x30 of the rule's reaches that tyre ratio). Wk x passive, as it is ->",
+        "scheduled:",
+        "",
+    ]
+    summary = []
+    for r, e, text in rules:
+        rows = {
+            (cl, float(v), m): rough.get(f"{tag(r)}|e{e:g}|{cl}|{float(v):g}|{m:g}")
+            for cl in ev["classes"]
+            for v in ev["speeds"]
+            for m in masses
+        }
+        if any(x is None for x in rows.values()):
+            L += [f"({text}: the roughness step has not run for it)", ""]
+            continue
+        L += [
+            f"**{text[0].upper() + text[1:]}** (noise x{r['noise_scale']:g}, q_tyre x{r['q_tyre_scale']:g}, bias "
+            f"{r['bias_steps']} steps)",
+            "",
+            "| road | " + " | ".join(f"{m:g} kg" for m in masses) + " | worst over the masses |",
+            "|---" * (len(masses) + 2) + "|",
+        ]
+        worst, labels = {"shipped": [], "scheduled": []}, []
+        for cl in ev["classes"]:
+            for v in ev["speeds"]:
+                cells = [rows[(cl, float(v), m)] for m in masses]
+                w = {k: max(x[k]["wk"] for x in cells) for k in worst}
+                for k in worst:
+                    worst[k].append(w[k])
+                labels.append(f"{cl} {float(v):g} m/s")
+                L.append(
+                    f"| ISO {cl}, {float(v):g} m/s | "
+                    + " | ".join(f"{x['shipped']['wk']:.3f} -> {x['scheduled']['wk']:.3f}" for x in cells)
+                    + f" | {w['shipped']:.3f} -> {w['scheduled']:.3f} |"
+                )
+        n_roads = len(worst["shipped"])
+        unstable = [lab for lab, x in zip(labels, worst["scheduled"], strict=True) if not math.isfinite(x)]
+        best = [min(a, b) for a, b in zip(worst["shipped"], worst["scheduled"], strict=True)]
+        L += [
+            "",
+            f"Worst over the {n_roads} roads: {max(worst['shipped']):.3f} as it is. Scheduled: "
+            + (f"on {len(unstable)} roads ({', '.join(unstable)}) no stable bank at some mass; " if unstable else "")
+            + f"the better of the two designs on each road, the worst over the roads: {max(best):.3f} "
+            f"({max(best) - max(worst['shipped']):+.3f}).",
+            "",
+        ]
+        w = max(worst["shipped"])
+        summary.append(
+            (
+                text,
+                w,
+                ", ".join(lab for lab, x in zip(labels, worst["shipped"], strict=True) if x > w - 5e-4),
+                max(best),
+            )
+        )
+    if summary:
+        target = bd.TARGET_WK[s["sensors"]]
+        L += [
+            "Against the target (held-out Wk <= "
+            + f"{target:g}), in the stationary linear loop, before any road sample's draw and without the "
+            "nonlinear car: "
+            + "; ".join(
+                f"{text}: worst {w:.3f} ({lab}), with the better design per road {b:.3f}"
+                + (" (misses it)" if b > target else " (meets it)")
+                for text, w, lab, b in summary
+            )
+            + ".",
+            "",
+        ]
+    return L
+
+
+def report(
+    c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict, gap=None, whatif=None, rough=None
+) -> dict | None:
     ch = None if chs is None else chs[False]
     ev = c["evaluation"]
     L = [
@@ -1014,6 +1156,8 @@ def report(c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict, 
         L += _gap_section(c, chs, gap)
     if whatif and s["whatif_errors"]:
         L += _load_error_section(c, s, whatif, {"chosen": chs[False], "heldout": results["S2 scheduled"]["heldout"]})
+    if rough:
+        L += _roughness_section(c, s, chs[False], whatif or {}, rough)
     L += [
         "Provenance: " + ", ".join(f"{k} {v}" for k, v in provenance(config=s)["versions"].items()),
     ]
@@ -1094,8 +1238,9 @@ def main(argv=None) -> int:
     mc = montecarlo_step(c, cache, s, chs, banks, n) if "montecarlo" in steps else cache.get("schedule_montecarlo")
     gap = gap_step(c, cache, s, chs, bounds, banks) if "gap" in steps else cache.get("schedule_gap")
     whatif = load_error_step(c, cache, s, banks) if "load_error" in steps else cache.get("schedule_load_error")
+    rough = roughness_step(c, cache, s, ch, bounds, whatif) if "roughness" in steps else cache.get("schedule_roughness")
     if "report" in steps:
-        res = report(c, s, select, chs, held, stress, mc, n, Path(args.report), mc["passive"], gap, whatif)
+        res = report(c, s, select, chs, held, stress, mc, n, Path(args.report), mc["passive"], gap, whatif, rough)
         write_schedule_json(c, s, bounds, chs, res, Path(args.designs_json))
         print(res)
     return 0

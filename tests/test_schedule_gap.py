@@ -137,3 +137,65 @@ def test_rollouts_take_another_plant_and_force_limit(bs, setting):
     a, b = run(smooth), run(smooth, umax=bs.UNLIMITED)
     assert a["saturated"][0] == 0.0
     assert a["wk_rms_acc"][0] == b["wk_rms_acc"][0]
+
+
+# ------------------------------------------------------------ the filter scheduled on road roughness
+
+
+def test_on_the_bound_road_the_road_scheduled_bank_is_the_shipped_one(bs, setting):
+    """Designed for the bound's own road, the 'scheduled' bank is the rule's bank: re-bisecting its
+    q_tyre to the rule's tyre ratio finds the rule's Wk again; on a rougher road the rule's bank is
+    unchanged (the same Wk ratio within the sensor noise's share) while the scheduled one differs."""
+    c, s = setting
+    B = c["bound"]
+    on = bs.road_scheduled(c, s, BOUNDS, CHOICE, s["error"], 260.0, (B["road_class"], B["speed"]))
+    assert abs(on["scheduled"]["wk"] - on["shipped"]["wk"]) < 2e-3
+    assert on["scheduled"]["tyre"] <= on["shipped"]["tyre"] + 1e-12
+    rough = bs.road_scheduled(c, s, BOUNDS, CHOICE, s["error"], 260.0, ("D", B["speed"]))
+    assert abs(rough["shipped"]["wk"] - on["shipped"]["wk"]) < 1e-3
+    assert abs(rough["scheduled"]["wk"] - rough["shipped"]["wk"]) > 2e-3
+
+
+def _rough_cache(bs, c, s, ch, err, cell):
+    ev = c["evaluation"]
+    return {
+        f"{bs.tag(ch)}|e{err:g}|{cl}|{float(v):g}|{float(m):g}": cell(cl, float(v), float(m))
+        for cl in ev["classes"]
+        for v in ev["speeds"]
+        for m in ev["masses"]
+    }
+
+
+def test_the_roughness_summary_takes_the_better_design_per_road(bs, setting):
+    """Synthetic rows: on ISO D the scheduled bank is better, on ISO B unstable at one mass; the
+    summary's per-road choice keeps the better design and names the unstable roads."""
+    c, s = setting
+
+    def cell(cl, v, m):
+        sched = {"D": 0.80, "C": 0.87, "B": math.inf if m == 180.0 and v == 10.0 else 0.88}[cl]
+        return {"shipped": {"wk": 0.85 + v / 1000, "tyre": 0.99}, "scheduled": {"wk": sched, "tyre": 0.99}}
+
+    rough = _rough_cache(bs, c, s, CHOICE, s["error"], cell)
+    text = "\n".join(bs._roughness_section(c, s, CHOICE, {}, rough))
+    assert "Worst over the 9 roads: 0.880 as it is" in text
+    assert "on 1 roads (B 10 m/s) no stable bank" in text
+    # the better per road: B and C keep the rule (0.86-0.88), D takes 0.80: the worst is the rule's 0.880
+    assert "the worst over the roads: 0.880 (+0.000)" in text
+    assert "| ISO D, 30 m/s | 0.880 -> 0.800 |" in text
+    assert "worst 0.880 (B 30 m/s, C 30 m/s, D 30 m/s), with the better design per road 0.880 (misses it)" in text
+
+
+def test_the_roughness_step_resumes_from_its_cache(bs, setting, monkeypatch):
+    c, s = setting
+    rough = _rough_cache(bs, c, s, CHOICE, s["error"], lambda *a: {"shipped": {}, "scheduled": {}})
+
+    class Cache:
+        def get(self, step):
+            assert step == "schedule_roughness"
+            return dict(rough)
+
+        def put(self, step, data):
+            raise AssertionError("nothing to compute")
+
+    monkeypatch.setattr(bs, "road_scheduled", lambda *a: pytest.fail("recomputed a cached case"))
+    assert bs.roughness_step(c, Cache(), s, CHOICE, BOUNDS, {}) == rough
