@@ -71,6 +71,7 @@ def sched_cfg(c: dict) -> dict:
         grid_step=0.02,
         r_force=[0.1, 1.0],
         noise_scale=[1.0, 3.0],
+        force_noise=[0.0],  # [N^2/s] h2bound.sampled_controller's force_noise (0: none)
         q_tyre_scale=[1.0, 1.3, 1.6],
         bias_steps=[0, 2, 4, 6],
         q_travel=[None],  # None: the bound's travel weight for that r_force
@@ -81,6 +82,7 @@ def sched_cfg(c: dict) -> dict:
         delay_grid={},  # overrides of the candidate lists for the delayed loop
         whatif_errors=[],  # load-estimate error bounds of the what-if study (load_error_step)
         whatif_grid={},  # its overrides of the candidate lists
+        more_grids=[],  # further grids (tables of overrides) whose candidates join the no-delay choice
     )
     given = c.get("schedule", {})
     unknown = sorted(set(given) - set(s))
@@ -97,9 +99,13 @@ def sched_cfg(c: dict) -> dict:
     errs = s["whatif_errors"]
     if not isinstance(errs, list) or not all(isinstance(e, (int, float)) and 0 <= e < 0.5 for e in errs):
         raise SystemExit(f"schedule.whatif_errors = {errs!r}: allowed a list of numbers in [0, 0.5)")
-    lists = ("r_force", "noise_scale", "q_tyre_scale", "q_travel", "bias_steps")
-    for name in ("delay_grid", "whatif_grid"):
-        bad = sorted(set(s[name]) - set(lists)) if isinstance(s[name], dict) else [repr(s[name])]
+    lists = ("r_force", "noise_scale", "force_noise", "q_tyre_scale", "q_travel", "bias_steps")
+    grids = [("delay_grid", s["delay_grid"]), ("whatif_grid", s["whatif_grid"])]
+    if not isinstance(s["more_grids"], list):
+        raise SystemExit(f"schedule.more_grids = {s['more_grids']!r}: allowed a list of tables of {', '.join(lists)}")
+    grids += [(f"more_grids[{i}]", g) for i, g in enumerate(s["more_grids"])]
+    for name, g in grids:
+        bad = sorted(set(g) - set(lists)) if isinstance(g, dict) else [repr(g)]
         if bad:
             raise SystemExit(f"schedule.{name}: unknown key {bad[0]} (allowed: a table of {', '.join(lists)})")
     return s
@@ -125,8 +131,11 @@ def rule_mass(s: dict, ch: dict, ms: float, e: float) -> float:
     return float(bank_masses(s)[bank_index(s, ms * (1 + e), ch["bias_steps"])])
 
 
-def design_kwargs(c: dict, bounds: dict, s: dict, rf: float, ns: float, qs: float, qt, delay: bool) -> dict:
-    """The keyword arguments of h2bound.sampled_controller (all but the car) of a bank (JSON-able)."""
+def design_kwargs(
+    c: dict, bounds: dict, s: dict, rf: float, ns: float, qs: float, qt, delay: bool, fn: float = 0.0
+) -> dict:
+    """The keyword arguments of h2bound.sampled_controller (all but the car) of a bank (JSON-able;
+    ``force_noise`` only where ``fn`` > 0)."""
     b = bd._bound_row(bounds, s["sensors"], rf)
     B = c["bound"]
     return dict(
@@ -141,6 +150,21 @@ def design_kwargs(c: dict, bounds: dict, s: dict, rf: float, ns: float, qs: floa
         q_travel=float(b["q_travel"] if qt is None else qt),
         quant_step=float(c["spec"]["quant_step"]),
         noise_scale=float(ns),
+    ) | ({"force_noise": float(fn)} if fn else {})
+
+
+def rule_kwargs(c: dict, bounds: dict, s: dict, ch: dict, delay: bool) -> dict:
+    """:func:`design_kwargs` of the bank of schedule ``ch`` (a candidate's row)."""
+    return design_kwargs(
+        c,
+        bounds,
+        s,
+        ch["r_force"],
+        ch["noise_scale"],
+        ch["q_tyre_scale"],
+        ch.get("q_travel"),
+        delay,
+        ch.get("force_noise", 0.0),
     )
 
 
@@ -153,9 +177,9 @@ def bank_entry(kw: dict, ms: float):
     return hb.sampled_controller(NOMINAL.replace(ms=float(ms)), sensors, q_tyre, r_force, **kw).replace(label="")
 
 
-def build_bank(c: dict, bounds: dict, s: dict, rf: float, ns: float, qs: float, qt, delay: bool):
+def build_bank(c: dict, bounds: dict, s: dict, rf: float, ns: float, qs: float, qt, delay: bool, fn: float = 0.0):
     """The bank's controllers, stacked into one pytree (leading axis: the bank entry)."""
-    kw = design_kwargs(c, bounds, s, rf, ns, qs, qt, delay)
+    kw = design_kwargs(c, bounds, s, rf, ns, qs, qt, delay, fn)
     ctrls = [bank_entry(kw, m) for m in bank_masses(s)]
     return jax.tree.map(lambda *a: jnp.stack(a), *ctrls)
 
@@ -215,20 +239,31 @@ def stability(c, s, bank, bias_steps, delay) -> dict:
     return {"max_radius": float(r.max()), "worst_ms": float(M.ravel()[np.argmax(r)]), "radius_by_ms": r.max(1).tolist()}
 
 
-def cand_key(rf, ns, qs, b, delay, qt=None) -> str:
-    return f"{delay}|{rf:g}|{ns:g}|{qs:g}|{b}" + ("" if qt is None else f"|qt{qt:g}")
+def cand_key(rf, ns, qs, b, delay, qt=None, fn=0.0) -> str:
+    return f"{delay}|{rf:g}|{ns:g}|{qs:g}|{b}" + ("" if qt is None else f"|qt{qt:g}") + (f"|fn{fn:g}" if fn else "")
+
+
+def margins(ch: dict) -> str:
+    """The filter's robustness margins of schedule ``ch``, as the report writes them."""
+    fn = ch.get("force_noise", 0.0)
+    return f"noise x{ch['noise_scale']:g}" + (f", force noise {fn:g} N^2/s" if fn else "")
 
 
 def tag(ch: dict) -> str:
     """The cache key part of a chosen schedule (a different choice is evaluated afresh)."""
     qt = ch.get("q_travel")
-    return f"{ch['r_force']:g}|{ch['noise_scale']:g}|{ch['q_tyre_scale']:g}|{ch['bias_steps']}" + (
-        "" if qt is None else f"|qt{qt:g}"
+    fn = ch.get("force_noise", 0.0)
+    return (
+        f"{ch['r_force']:g}|{ch['noise_scale']:g}|{ch['q_tyre_scale']:g}|{ch['bias_steps']}"
+        + ("" if qt is None else f"|qt{qt:g}")
+        + (f"|fn{fn:g}" if fn else "")
     )
 
 
 def bank_of(banks, ch: dict, delay: bool):
-    return banks(ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay)
+    return banks(
+        ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay, ch.get("force_noise", 0.0)
+    )
 
 
 def _pm_cases(c, s, road: dict, seed_offset: int, masses) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -252,21 +287,28 @@ def _design_road_cases(c, s, cache) -> tuple:
     return masses, errors, zr, keys, pw, pt
 
 
+def whatif_setting(s: dict, err: float) -> dict:
+    """The schedule settings of the load-error what-if at error bound ``err``: its own grid only."""
+    return s | {"error": float(err)} | s["whatif_grid"] | {"more_grids": []}
+
+
 def _candidates(s: dict, delays=(False, True)) -> list[tuple]:
-    """(r_force, noise_scale, q_tyre_scale, q_travel, bias_steps, delay) over the grid of ``s`` (the
-    delayed loop's own candidates from ``delay_grid``)."""
+    """(r_force, noise_scale, q_tyre_scale, q_travel, bias_steps, force_noise, delay) over the grid of ``s`` and,
+    without the delay, each of ``more_grids`` (the delayed loop's own candidates from ``delay_grid``);
+    each candidate once."""
     grid_ = []
     for delay in delays:
-        g = s | (s["delay_grid"] if delay else {})
-        grid_ += [
-            (rf, ns, qs, qt, b, delay)
-            for rf in g["r_force"]
-            for ns in g["noise_scale"]
-            for qs in g["q_tyre_scale"]
-            for qt in g["q_travel"]
-            for b in g["bias_steps"]
-        ]
-    return grid_
+        for g in [s | s["delay_grid"]] if delay else [s] + [s | g for g in s["more_grids"]]:
+            grid_ += [
+                (rf, ns, qs, qt, b, fn, delay)
+                for rf in g["r_force"]
+                for ns in g["noise_scale"]
+                for qs in g["q_tyre_scale"]
+                for qt in g["q_travel"]
+                for b in g["bias_steps"]
+                for fn in g["force_noise"]
+            ]
+    return list(dict.fromkeys(grid_))
 
 
 def _evaluate(c, cache, s, banks, grid_, done: dict, save, prefix: str = "", desc: str = "schedule candidates"):
@@ -277,12 +319,13 @@ def _evaluate(c, cache, s, banks, grid_, done: dict, save, prefix: str = "", des
     # a rough design road (not held out): the peak travel and the time at the force limit
     r_masses, r_errors, zr_r = _pm_cases(c, s, s["rough_road"], 102, s["rough_masses"])
     r_keys = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 103), len(r_masses))
-    for rf, ns, qs, qt, b, delay in tqdm(grid_, desc=desc, disable=None):
-        key = prefix + cand_key(rf, ns, qs, b, delay, qt)
+    for rf, ns, qs, qt, b, fn, delay in tqdm(grid_, desc=desc, disable=None):
+        key = prefix + cand_key(rf, ns, qs, b, delay, qt, fn)
         if key in done and (done[key]["max_radius"] >= 1.0 or "rough_travel" in done[key]):
             continue
-        bank = banks(rf, ns, qs, qt, delay)
+        bank = banks(rf, ns, qs, qt, delay, fn)
         row = {"r_force": rf, "noise_scale": ns, "q_tyre_scale": qs, "q_travel": qt, "bias_steps": b, "delay": delay}
+        row |= {"force_noise": fn} if fn else {}
         row |= stability(c, s, bank, b, delay)
         row.pop("radius_by_ms")
         if row["max_radius"] < 1.0:
@@ -382,7 +425,7 @@ def load_error_step(c, cache, s, banks) -> dict:
     held_pas = cache.get("heldout")["passive"]
     masses, zr, keys, labels = _heldout_cases(c)
     for err in s["whatif_errors"]:
-        s_e = s | {"error": float(err)} | s["whatif_grid"]
+        s_e = whatif_setting(s, err)
         prefix = f"e{err:g}|"
         _evaluate(
             c,
@@ -423,7 +466,7 @@ def road_scheduled(c, s, bounds, ch: dict, err: float, ms: float, road: tuple[st
     {"wk", "tyre"}; inf where no stable q_tyre reaches that tyre ratio)."""
     cl, v = road
     rd = (bd.band(float(v)), hb.iso_road_intensity(cl, float(v)))
-    kw = design_kwargs(c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), False)
+    kw = rule_kwargs(c, bounds, s, ch, False)
     own = kw | {"band": list(rd[0]), "w_road": float(rd[1])}
     car = NOMINAL.replace(ms=float(ms))
     pas = hb.passive_sensor_rms(car, rd[0], rd[1])
@@ -551,7 +594,7 @@ def montecarlo_step(c, cache, s, chs, banks, n: int) -> dict:
 GAP_ROWS = (
     ("bound", "sampled bound: the mass known, the bound's travel weight, noise x1"),
     ("travel", "+ the bank's travel weight q_travel (rough-road travel)"),
-    ("noise", "+ the filter trusting its sensors less (noise_scale)"),
+    ("noise", "+ the filter's margins: trusting its sensors (noise_scale) or actuator (force_noise) less"),
     ("grid", "+ the bank's grid: the nearest entry's design mass"),
     ("bias", "+ bias_steps heavier"),
     ("error", "+ the load estimate's error (e = -err or +err, the worse): the shipped rule"),
@@ -605,7 +648,7 @@ def gap_linear(c, s, bounds, ch: dict, delay: bool, ms: float) -> dict:
     """:func:`gap_step`'s linear rows at body mass ``ms`` for the chosen schedule ``ch``: each of
     :data:`GAP_ROWS` ({"wk", "tyre", "q_tyre", "design_ms"}), ``shipped`` (the rule with its own q_tyre,
     at the worse load error ``e``) and ``tyre_target`` (the shipped rule's tyre ratio, at most 1)."""
-    kw = design_kwargs(c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay)
+    kw = rule_kwargs(c, bounds, s, ch, delay)
     q_travel0 = bd._bound_row(bounds, s["sensors"], ch["r_force"])["q_travel"]
     car = NOMINAL.replace(ms=float(ms))
     pas = hb.passive_sensor_rms(car, tuple(kw["band"]), kw["w_road"])
@@ -616,7 +659,7 @@ def gap_linear(c, s, bounds, ch: dict, delay: bool, ms: float) -> dict:
     e_worst = max(per_e, key=lambda k: per_e[k]["wk"])
     shipped = per_e[e_worst] | {"e": e_worst, "q_tyre": kw["q_tyre"]}
     tyre = min(shipped["tyre"], 1.0)
-    one = kw | {"noise_scale": 1.0, "q_travel": float(q_travel0)}
+    one = {k: v for k, v in kw.items() if k != "force_noise"} | {"noise_scale": 1.0, "q_travel": float(q_travel0)}
     designs = {
         "bound": (one, ms),
         "travel": (one | {"q_travel": kw["q_travel"]}, ms),
@@ -704,7 +747,7 @@ def gap_worst_road(c, s, bounds, ch: dict, delay: bool, ms: float, held: dict, b
     nk = jax.random.split(jax.random.PRNGKey(c["spec"]["seed"] + 901), FRESH_ROADS)
     fresh = _worst_road_rollouts(c, s, ch, delay, ms, fz, nk, bank, base=lin_car)
     rd = (bd.band(float(v)), hb.iso_road_intensity(cl, float(v)))
-    kw = design_kwargs(c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay)
+    kw = rule_kwargs(c, bounds, s, ch, delay)
     car = NOMINAL.replace(ms=ms)
     pas = hb.passive_sensor_rms(car, rd[0], rd[1])
     per_e = [_linear_ratios(car, pas, kw, rule_mass(s, ch, ms, e), rd) for e in (-s["error"], s["error"])]
@@ -792,8 +835,8 @@ def _gap_section(c, chs, gap: dict) -> list[str]:
             L += [f"(delay {delay}: the gap step has not run for this design)", ""]
             continue
         L += [
-            f"**{'With' if delay else 'Without'} the one-sample delay** (r_force {ch['r_force']:g}, noise x"
-            f"{ch['noise_scale']:g}, q_tyre x{ch['q_tyre_scale']:g}, q_travel {ch.get('q_travel')}, bias "
+            f"**{'With' if delay else 'Without'} the one-sample delay** (r_force {ch['r_force']:g}, "
+            f"{margins(ch)}, q_tyre x{ch['q_tyre_scale']:g}, q_travel {ch.get('q_travel')}, bias "
             f"{ch['bias_steps']} steps): Wk x passive",
             "",
             "| | " + " | ".join(f"{m:g} kg" for m in masses) + " |",
@@ -887,7 +930,7 @@ def _load_error_section(c, s, whatif: dict, shipped: dict | None) -> list[str]:
         + ", then the chosen schedule on the held-out roads at e = -err and +err. Error 0: the mass known",
         "exactly, the bank's 2 % grid still in use.",
         "",
-        "| load error | candidates stable / eligible | chosen: noise x, bias steps, q_tyre x | max radius "
+        "| load error | candidates stable / eligible | chosen: margins, bias steps, q_tyre x | max radius "
         "| design road worst Wk / tyre | held-out worst Wk / tyre / peak travel [m] (worst road) | held-out: most "
         "time at 3 kN |",
         "|---|---|---|---|---|---|---|",
@@ -897,7 +940,7 @@ def _load_error_section(c, s, whatif: dict, shipped: dict | None) -> list[str]:
         hk = f"{prefix}heldout"
         cands = {k: v for k, v in whatif.items() if k.startswith(prefix) and k != hk}
         n_stable = sum(1 for r in cands.values() if r["max_radius"] < 1.0)
-        s_e = s | {"error": float(err)} | g
+        s_e = whatif_setting(s, err)
         ch, n_ok = chosen(c, s_e, cands), len(eligible(c, s_e, cands))
         if ch is None or hk not in whatif:
             L.append(f"| +-{100 * err:g} % | {n_stable} / 0 | none eligible | | | | |")
@@ -905,7 +948,7 @@ def _load_error_section(c, s, whatif: dict, shipped: dict | None) -> list[str]:
         h = whatif[hk]
         w = h["worst"]
         L.append(
-            f"| +-{100 * err:g} % | {n_stable} / {n_ok} | {ch['noise_scale']:g}, {ch['bias_steps']}, "
+            f"| +-{100 * err:g} % | {n_stable} / {n_ok} | {margins(ch)}, {ch['bias_steps']}, "
             f"{ch['q_tyre_scale']:g} | {ch['max_radius']:.6f} | {ch['wk']:.3f} / {ch['tyre']:.3f} | "
             f"{w['wk']:.3f} / {w['tyre']:.3f} / {w['travel']:.3f} ({h['worst_road'].replace('|', ', ')} kg) | "
             f"{100 * w['saturated']:.1f} % |"
@@ -913,7 +956,7 @@ def _load_error_section(c, s, whatif: dict, shipped: dict | None) -> list[str]:
     if shipped is not None:
         ch, hw = shipped["chosen"], shipped["heldout"]
         L.append(
-            f"| +-{100 * s['error']:g} % (the shipped schedule, its own grid) | | {ch['noise_scale']:g}, "
+            f"| +-{100 * s['error']:g} % (the shipped schedule, its own grid) | | {margins(ch)}, "
             f"{ch['bias_steps']}, {ch['q_tyre_scale']:g} | {ch['max_radius']:.6f} | {ch['wk']:.3f} / "
             f"{ch['tyre']:.3f} | {hw['wk']:.3f} / {hw['tyre']:.3f} / {hw['travel']:.3f} | "
             f"{100 * hw['saturated']:.1f} % |"
@@ -924,7 +967,7 @@ def _load_error_section(c, s, whatif: dict, shipped: dict | None) -> list[str]:
         road = best["worst_road"].split("|")
         prefix = f"e{e0:g}|"
         cands = [v for k, v in whatif.items() if k.startswith(prefix) and k != f"{prefix}heldout"]
-        s_e = s | {"error": float(e0)} | g
+        s_e = whatif_setting(s, e0)
         better = [r for r in cands if "wk" in r and r["wk"] < best["chosen"]["wk"]]
         why: dict[str, int] = {}
         for r in better:
@@ -975,7 +1018,7 @@ def _roughness_section(c, s, ch: dict, whatif: dict, rough: dict) -> list[str]:
             L += [f"({text}: the roughness step has not run for it)", ""]
             continue
         L += [
-            f"**{text[0].upper() + text[1:]}** (noise x{r['noise_scale']:g}, q_tyre x{r['q_tyre_scale']:g}, bias "
+            f"**{text[0].upper() + text[1:]}** ({margins(r)}, q_tyre x{r['q_tyre_scale']:g}, bias "
             f"{r['bias_steps']} steps)",
             "",
             "| road | " + " | ".join(f"{m:g} kg" for m in masses) + " | worst over the masses |",
@@ -1031,6 +1074,51 @@ def _roughness_section(c, s, ch: dict, whatif: dict, rough: dict) -> list[str]:
     return L
 
 
+def _force_noise_section(c, s, select: dict, ch: dict) -> list[str]:
+    """The report's lines on the candidates whose filter trusts its actuator model less (force_noise
+    > 0, no delay): how many are stable and eligible, and the best of them against the choice."""
+    rows = [r for r in select.values() if r.get("force_noise", 0.0) > 0 and not r.get("delay", False)]
+    if not rows:
+        return []
+    ok = eligible(c, s, {str(i): r for i, r in enumerate(rows)})
+    stable = [r for r in rows if r["max_radius"] < 1.0]
+    why: dict[str, int] = {}
+    for r in stable:
+        for f in failures(c, s, r):
+            why[f] = why.get(f, 0) + 1
+    L = [
+        "## A filter trusting its actuator model less (force_noise)",
+        "",
+        "`h2bound.sampled_controller(..., force_noise=q)`: the filter assumes a white disturbance of "
+        "intensity q [N^2/s] on the applied force's rate, so it estimates the force from the sensors and "
+        "absorbs the force a body of another mass seems to feel. "
+        f"{len(rows)} candidates (noise_scale {sorted({r['noise_scale'] for r in rows})}, force_noise "
+        f"{sorted({r['force_noise'] for r in rows})} N^2/s, q_tyre x {sorted({r['q_tyre_scale'] for r in rows})}, "
+        f"bias steps {sorted({r['bias_steps'] for r in rows})}): {len(stable)} stable for every (ms, e), "
+        f"with the filter trusting its sensors (noise x1) and a lighter lean than the choice's; "
+        f"{len(ok)} eligible"
+        + (": " + ", ".join(f"{n} miss {k}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])) if why else "")
+        + ".",
+    ]
+    if ok:
+        b = min(ok, key=lambda r: r["wk"])
+        L.append(
+            f"The best of them: {margins(b)}, q_tyre x {b['q_tyre_scale']:g}, bias {b['bias_steps']} steps: design "
+            f"road worst Wk {b['wk']:.3f}, tyre {b['tyre']:.3f}, against the choice's {ch['wk']:.3f} and "
+            f"{ch['tyre']:.3f}" + (" (chosen)" if b is ch else "") + "."
+        )
+    tyre_ok = [r for r in stable if "tyre" in r]
+    if tyre_ok:
+        lo = min(tyre_ok, key=lambda r: r["wk"])
+        L.append(
+            f"The most comfortable stable one: Wk {lo['wk']:.3f} at tyre {lo['tyre']:.3f} x passive ({margins(lo)}, "
+            f"q_tyre x {lo['q_tyre_scale']:g}, bias {lo['bias_steps']}; each the worst over the target masses and "
+            "both load errors)."
+        )
+    L.append("")
+    return L
+
+
 def report(
     c, s, select, chs, held, stress, mc, n, out: Path, mc_passive: dict, gap=None, whatif=None, rough=None
 ) -> dict | None:
@@ -1058,9 +1146,11 @@ def report(
     n_c = len(select)
     n_stable = sum(1 for r in select.values() if r["max_radius"] < 1)
     L.append(
-        f"**Choice** ({n_c} candidates over r_force {s['r_force']}, noise_scale {s['noise_scale']}, q_tyre scale "
-        f"{s['q_tyre_scale']}, q_travel {s['q_travel']}, bias steps {s['bias_steps']} (earlier grids' candidates "
-        "kept in the cache count too); "
+        f"**Choice** ({n_c} candidates over r_force {s['r_force']}, noise_scale {s['noise_scale']}, force_noise "
+        f"{s['force_noise']} N^2/s, q_tyre scale "
+        f"{s['q_tyre_scale']}, q_travel {s['q_travel']}, bias steps {s['bias_steps']}"
+        + "".join(f"; and over {', '.join(f'{k} {v}' for k, v in g.items())}" for g in s["more_grids"])
+        + " (earlier grids' candidates kept in the cache count too); "
         f"{n_stable} stable for every ms in 150-400 kg on the 2.5-kg grid and every e on {s['errors_checked']} "
         f"points of [-{s['error']:g}, {s['error']:g}]; eligible: tyre <= {c['lqg']['tyre_max']:g} x passive and peak "
         f"travel <= {c['lqg']['travel_max']:g} m on the design road, peak travel <= "
@@ -1075,7 +1165,7 @@ def report(
         return
     qt_text = "the bound's" if ch.get("q_travel") is None else f"{ch['q_travel']:g}"
     L.append(
-        f"r_force = {ch['r_force']:g}, noise_scale = {ch['noise_scale']:g}, q_tyre x {ch['q_tyre_scale']:g}, "
+        f"r_force = {ch['r_force']:g}, {margins(ch)}, q_tyre x {ch['q_tyre_scale']:g}, "
         f"q_travel = {qt_text}, "
         f"rough-road peak travel {ch['rough_travel']:.3f} m, "
         f"bias = {ch['bias_steps']} steps ({100 * ((1 + s['grid_step']) ** ch['bias_steps'] - 1):.0f} % heavier); "
@@ -1092,7 +1182,7 @@ def report(
     else:
         L.append(
             f"With the one-sample delay, its own choice (grid {s['delay_grid'] or 'the same'}): r_force = "
-            f"{d['r_force']:g}, noise_scale = {d['noise_scale']:g}, q_tyre x {d['q_tyre_scale']:g}, q_travel = "
+            f"{d['r_force']:g}, {margins(d)}, q_tyre x {d['q_tyre_scale']:g}, q_travel = "
             f"{d.get('q_travel')}, bias = {d['bias_steps']} steps; max radius {d['max_radius']:.6f}; design road worst "
             f"Wk {d['wk']:.3f}, tyre {d['tyre']:.3f}; rough-road peak travel {d['rough_travel']:.3f} m."
         )
@@ -1158,6 +1248,7 @@ def report(
         L += _load_error_section(c, s, whatif, {"chosen": chs[False], "heldout": results["S2 scheduled"]["heldout"]})
     if rough:
         L += _roughness_section(c, s, chs[False], whatif or {}, rough)
+    L += _force_noise_section(c, s, select, chs[False])
     L += [
         "Provenance: " + ", ".join(f"{k} {v}" for k, v in provenance(config=s)["versions"].items()),
     ]
@@ -1181,9 +1272,7 @@ def write_schedule_json(c, s, bounds, chs, results, path: Path) -> None:
                 "grid_low": s["grid_low"],
                 "grid_step": s["grid_step"],
                 "n": len(bank_masses(s)),
-                "sampled_controller": design_kwargs(
-                    c, bounds, s, ch["r_force"], ch["noise_scale"], ch["q_tyre_scale"], ch.get("q_travel"), delay
-                ),
+                "sampled_controller": rule_kwargs(c, bounds, s, ch, delay),
             },
             "rule": {
                 "load_estimate": f"m_hat = ms (1 + e), |e| <= {s['error']:g}",
@@ -1215,11 +1304,11 @@ def main(argv=None) -> int:
         raise SystemExit("run experiments/buildable_design.py first (bounds, select, heldout, montecarlo)")
     memo: dict = {}
 
-    def banks(rf, ns, qs, qt, delay):
-        k = (rf, ns, qs, qt, delay)
+    def banks(rf, ns, qs, qt, delay, fn=0.0):
+        k = (rf, ns, qs, qt, delay, fn)
         if k not in memo:
             memo.clear()  # one bank at a time in memory
-            memo[k] = build_bank(c, bounds, s, rf, ns, qs, qt, delay)
+            memo[k] = build_bank(c, bounds, s, rf, ns, qs, qt, delay, fn)
         return memo[k]
 
     select = select_step(c, cache, bounds, s, banks) if "select" in steps else cache.get("schedule_select")

@@ -628,6 +628,7 @@ def sampled_controller(
     quant_step: float = 0.0,
     noise_scale: float = 1.0,
     estimator: str = "model",
+    force_noise: float = 0.0,
     label: str = "",
 ):
     """The sampled-data LQG of :func:`sensor_design`'s problem as a
@@ -643,6 +644,11 @@ def sampled_controller(
     stores its last command), so the loop is optimal for the delayed implementation too.
     ``noise_scale`` multiplies the sensor noise RMS the filter assumes (> 1: trust the sensors less,
     a robustness margin for a body mass the model does not know).
+    ``force_noise`` [N^2/s]: the intensity of a white disturbance on the applied force's rate that
+    the filter assumes (F' = wa (u - F) + w_F; needs ``actuator_hz``), another such margin: the
+    filter then estimates the force from the sensors instead of trusting the actuator model, and the
+    force a body of another mass seems to feel, (ms_design / ms - 1)(F + suspension forces), is what
+    it absorbs. No such disturbance is in the loop's cost: the regulator is unchanged.
     ``estimator = "kinematic"`` (sensor sets with the accelerometer ``acc`` and a position channel):
     the filter does not use the body mass. The measured zs'' drives the body's states (zs' and the
     Wk filter) as a known input, its trapezoid over each period, its noise as process noise, and the
@@ -674,6 +680,15 @@ def sampled_controller(
     Phi, Gam, M = _van_loan_cost(A, B[:, None], Zm.T @ Zm, Ts)
     Qd, Nd, Rd = M[:n, :n], M[:n, n:], M[n:, n:]
     Wd = _van_loan_noise(A, w * np.outer(E, E), Ts)
+    check_range("force_noise", force_noise, low=0.0, low_inclusive=True, unit="N^2/s")
+    if force_noise > 0:
+        if actuator_hz is None:
+            raise ValueError("force_noise > 0: needs the actuator model (actuator_hz), whose force state it drives")
+        if estimator != "model":
+            raise ValueError(f"force_noise > 0: allowed only with estimator = 'model' (got {estimator!r})")
+        eF = np.zeros(n)
+        eF[-1] = 1.0 / s[-1]  # the applied force, in the scaled state
+        Wd = Wd + _van_loan_noise(A, float(force_noise) * np.outer(eF, eF), Ts)
     rms = np.array([r for _, r in chans])
     if np.any(rms <= 0):
         raise ValueError("sensors: noise rms must be > 0")

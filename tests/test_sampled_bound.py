@@ -332,3 +332,61 @@ def test_the_mass_information_page_is_what_the_code_gives():
         assert 0.97 < r["tyre"] <= 0.98
         wk[est] = r["wk"]
     assert wk["kinematic"] > wk["model"] + 0.01
+
+
+def test_the_force_noise_filter_is_the_kalman_filter_of_its_noise_model():
+    """force_noise: the filter's gain (the controller's By = Phi Mk without the delay) against SciPy's
+    discrete Riccati solution for the physical model with the road's noise and a white disturbance of
+    that intensity on the applied force's rate (its Van Loan covariance from scipy.linalg.expm)."""
+    fn = 3e4
+    ctrl = hb.sampled_controller(CAR, "S2", 25.0, 0.1, band=BAND, quant_step=QUANT, force_noise=fn)
+    p = hb.sensor_plant(CAR, BAND, 20.0)
+    A, B, E, rows = p["A"], p["B"][:, None], p["E"][:, None], p["rows"]
+    n, h = A.shape[0], ctrl.Ts
+    eF = np.zeros((n, 1))
+    eF[-1, 0] = 1.0  # the applied force is the last state
+    Wc = W * E @ E.T + fn * eF @ eF.T
+    H = np.block([[-A, Wc], [np.zeros((n, n)), A.T]])
+    eH = sl.expm(H * h)
+    Wd = eH[n:, n:].T @ eH[:n, n:]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n:] = A, B
+    Phi = sl.expm(M * h)[:n, :n]
+    chans = hb.SENSOR_SETS["S2"]
+    Cm = np.stack([rows[name][0] for name, _ in chans])
+    V = np.diag([r**2 + (QUANT**2 / 12 if name in ("zs", "zu", "travel") else 0.0) for name, r in chans])
+    P = sl.solve_discrete_are(Phi.T, Cm.T, Wd, V)
+    Mk = P @ Cm.T @ np.linalg.inv(Cm @ P @ Cm.T + V)
+    want = Phi @ Mk
+    got = np.asarray(ctrl.By)
+    assert np.max(np.abs(got - want)) <= 1e-6 * np.max(np.abs(want))
+    plain = hb.sampled_controller(CAR, "S2", 25.0, 0.1, band=BAND, quant_step=QUANT)
+    assert np.max(np.abs(np.asarray(plain.By) - want)) > 1e-2 * np.max(np.abs(want))  # it is another filter
+
+
+def test_the_force_noise_margin_holds_a_heavier_body_the_plain_filter_cannot():
+    """A filter that does not trust its actuator model absorbs a body mass it was not designed for: at
+    3 % above the design mass the plain S2 filter's loop is unstable and the force-noise one's is not;
+    at 15 % below it the force-noise loop is the more comfortable (measured 1.450 vs 1.564 m/s^2)."""
+    kw = dict(band=BAND, quant_step=QUANT)
+    plain = hb.sampled_controller(CAR, "S2", 25.0, 0.1, **kw)
+    margin = hb.sampled_controller(CAR, "S2", 25.0, 0.1, force_noise=3e4, **kw)
+    heavy, light = CAR.replace(ms=1.03 * CAR.ms), CAR.replace(ms=0.85 * CAR.ms)
+    with pytest.raises(ValueError, match="unstable"):
+        hb.sampled_loop_rms(heavy, plain, "S2", **kw)
+    assert hb.sampled_loop_rms(heavy, margin, "S2", **kw)["radius"] < 1.0
+    a_plain = hb.sampled_loop_rms(light, plain, "S2", **kw)["aw"]
+    assert hb.sampled_loop_rms(light, margin, "S2", **kw)["aw"] < 0.95 * a_plain
+
+
+def test_force_noise_says_what_it_needs():
+    with pytest.raises(ValueError, match=r"force_noise .*\[0, inf\] N\^2/s"):
+        hb.sampled_controller(CAR, "S2", 20.0, 0.1, band=BAND, force_noise=-1.0)
+    with pytest.raises(ValueError, match="force_noise > 0: needs the actuator model"):
+        hb.sampled_controller(CAR, "S2", 20.0, 0.1, band=BAND, actuator_hz=None, force_noise=1e4)
+    with pytest.raises(ValueError, match="force_noise > 0: allowed only with estimator = 'model'"):
+        hb.sampled_controller(CAR, "S2", 20.0, 0.1, band=BAND, estimator="kinematic", force_noise=1e4)
+    a = hb.sampled_controller(CAR, "S2", 20.0, 0.1, band=BAND)
+    b = hb.sampled_controller(CAR, "S2", 20.0, 0.1, band=BAND, force_noise=0.0)
+    for k in ("Ad", "Bu", "By", "C", "D"):
+        assert np.array_equal(np.asarray(getattr(a, k)), np.asarray(getattr(b, k))), k

@@ -80,6 +80,11 @@ def test_the_last_row_is_the_shipped_rule(bs, setting, row):
         ({"whatif_errors": 0.02}, "schedule.whatif_errors"),
         ({"whatif_grid": {"noise": [1.0]}}, "schedule.whatif_grid"),
         ({"delay_grid": {"bias": [4]}}, "schedule.delay_grid"),
+        ({"more_grids": {"noise_scale": [1.0]}}, "schedule.more_grids"),
+        (
+            {"more_grids": [{"noise_scale": [1.0]}, {"forcenoise": [1e4]}]},
+            r"schedule.more_grids\[1\]: unknown key forcenoise",
+        ),
     ],
 )
 def test_bad_what_if_settings_name_the_field(bs, setting, given, field):
@@ -106,8 +111,8 @@ def test_the_choice_is_the_best_eligible_candidate(bs, setting):
     assert bs.chosen(c, s, rows, delay=True)["wk"] == 0.70
     assert bs.failures(c, s, rows["c"]) == ["rough-road travel"]
     assert bs.failures(c, s, rows["d"]) == bs.failures(c, s, rows["a"] | {"max_radius": 1.0}) == ["unstable"]
-    g = s | s["whatif_grid"]
-    sizes = [len(g[k]) for k in ("r_force", "noise_scale", "q_tyre_scale", "q_travel", "bias_steps")]
+    g = bs.whatif_setting(s, 0.0)
+    sizes = [len(g[k]) for k in ("r_force", "noise_scale", "force_noise", "q_tyre_scale", "q_travel", "bias_steps")]
     cands = bs._candidates(g, (False,))
     assert len(cands) == len(set(cands)) == math.prod(sizes) and not any(x[-1] for x in cands)
 
@@ -199,3 +204,55 @@ def test_the_roughness_step_resumes_from_its_cache(bs, setting, monkeypatch):
 
     monkeypatch.setattr(bs, "road_scheduled", lambda *a: pytest.fail("recomputed a cached case"))
     assert bs.roughness_step(c, Cache(), s, CHOICE, BOUNDS, {}) == rough
+
+
+# ------------------------------------------------ the filter trusting its actuator model less
+
+
+def test_a_force_noise_schedule_keeps_the_old_keys_and_carries_its_margin(bs, setting):
+    """Candidates without force noise keep the cache keys and design arguments they had (the cached
+    results stay valid); with it, the key, the tag and the bank's arguments carry it."""
+    c, s = setting
+    assert bs.cand_key(0.1, 2.0, 1.25, 4, False, 3.0) == bs.cand_key(0.1, 2.0, 1.25, 4, False, 3.0, 0.0)
+    assert bs.cand_key(0.1, 2.0, 1.25, 4, False, 3.0) == "False|0.1|2|1.25|4|qt3"
+    assert bs.tag(CHOICE) == "0.1|2|1.25|4|qt3"
+    fn = CHOICE | {"noise_scale": 1.0, "force_noise": 1.5e4}
+    assert bs.tag(fn) == "0.1|1|1.25|4|qt3|fn15000"
+    assert "force_noise" not in bs.rule_kwargs(c, BOUNDS, s, CHOICE, False)
+    kw = bs.rule_kwargs(c, BOUNDS, s, fn, False)
+    assert kw["force_noise"] == 1.5e4
+    assert bs.margins(fn) == "noise x1, force noise 15000 N^2/s" and bs.margins(CHOICE) == "noise x2"
+    a, b = (
+        bs.bank_entry(kw, 216.75),
+        bs.bank_entry(bs.rule_kwargs(c, BOUNDS, s, fn | {"force_noise": 0.0}, False), 216.75),
+    )
+    assert float(abs(a.By - b.By).max()) > 1e-3 * float(abs(b.By).max())
+    cands = bs._candidates(s | {"force_noise": [0.0, 1e4], "more_grids": []}, (False,))
+    assert {x[5] for x in cands} == {0.0, 1e4}
+
+
+def test_more_grids_join_the_no_delay_choice_once(bs, setting):
+    """The candidates: the main grid and each of more_grids without the delay (a candidate in two grids
+    once), delay_grid's with it; the what-if keeps its own grid only."""
+    c, s = setting
+    main = s | {"more_grids": []}
+    extra = {"noise_scale": [1.0, 2.0], "force_noise": [1e4], "bias_steps": [2]}
+    both = bs._candidates(s | {"more_grids": [extra, extra]}, (False, True))
+    n_main, n_delay = len(bs._candidates(main, (False,))), len(bs._candidates(main, (True,)))
+    n_extra = len(bs._candidates(main | extra, (False,)))
+    assert len(both) == len(set(both)) == n_main + n_extra + n_delay
+    assert all(not x[-1] for x in both if x[5] > 0)  # force noise only where a no-delay grid has it
+    assert bs.whatif_setting(s | {"more_grids": [extra]}, 0.01)["more_grids"] == []
+
+
+def test_the_gap_rows_start_from_the_bound_without_the_force_noise(bs, setting):
+    """The bound rows (1-2) are the LQG with the true noise model: no force noise; the margins row
+    (3) has it, and costs comfort at an equal tyre load."""
+    c, s = setting
+    fn = CHOICE | {"noise_scale": 1.0, "force_noise": 1.5e4, "bias_steps": 3, "q_tyre_scale": 1.15}
+    row = bs.gap_linear(c, s, BOUNDS, fn, False, 216.75)
+    plain = bs.gap_linear(c, s, BOUNDS, CHOICE | {"bias_steps": 3, "q_tyre_scale": 1.15}, False, 216.75)
+    assert row["tyre_target"] != plain["tyre_target"]  # another rule, another tyre ratio to match
+    assert row["bound"]["wk"] < row["noise"]["wk"]
+    for name, _ in bs.GAP_ROWS[1:]:
+        assert row["bound"]["wk"] <= row[name]["wk"] + 1e-3, name
