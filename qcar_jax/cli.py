@@ -128,6 +128,27 @@ tune and sweep continue an interrupted run with --resume. Errors in the input pr
 "qcar-jax: error: ..." and exit with status 2."""
 
 
+CACHE_HELP = (
+    "keep XLA's compiled programs in DIR (JAX's persistent compilation cache, created if missing): a "
+    "rerun of the same study skips most of its compilation, with the same results bit for bit"
+)
+
+
+def _add_compile_cache(sp: argparse.ArgumentParser) -> None:
+    sp.add_argument("--compile-cache", metavar="DIR", default=None, help=CACHE_HELP)
+
+
+def _use_compile_cache(path: str) -> None:
+    """JAX's persistent compilation cache in ``path`` (programs that took >= 1 s to compile)."""
+    p = Path(path).expanduser()
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"--compile-cache {path}: exists and is not a directory")
+    p.mkdir(parents=True, exist_ok=True)
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(p))
+
+
 def _version() -> str:
     from importlib import metadata
 
@@ -152,11 +173,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="results/paper", help="output directory (default: results/paper)")
     r.add_argument("--config", default=None, help="TOML config (default: the built-in paper case)")
     r.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP.format(verb="reproduce"))
+    _add_compile_cache(r)
     r.set_defaults(func=_reproduce)
     s = sub.add_parser("simulate", help="simulate a configured case, write trajectories and figures")
     s.add_argument("--config", required=True, help="TOML config, e.g. configs/paper.toml")
     s.add_argument("--out", required=True, help="output directory (must not exist yet, or be empty)")
     s.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP.format(verb="simulate"))
+    _add_compile_cache(s)
     s.set_defaults(func=_simulate)
     t = sub.add_parser("tune", help="tune the poles by gradient descent over batches of scenarios")
     t.add_argument("--config", required=True, help="TOML tuning config, e.g. configs/tune.toml")
@@ -171,6 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="TABLE.KEY=VALUE",
         help="override a config value (TOML syntax), e.g. --set tuning.scheme='\"lumped\"' (repeatable)",
     )
+    _add_compile_cache(t)
     t.set_defaults(func=_tune)
     w = sub.add_parser("sweep", help="robustness sweep / Monte Carlo study over plants and roads")
     w.add_argument("--config", required=True, help="TOML sweep config, e.g. configs/mc_sprung_mass.toml")
@@ -189,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--coordinator", default=None, help="with --distributed: host:port of process 0")
     w.add_argument("--num-processes", type=int, default=None, help="with --coordinator: number of processes")
     w.add_argument("--process-id", type=int, default=None, help="with --coordinator: this process's index")
+    _add_compile_cache(w)
     w.set_defaults(func=_sweep)
     b = sub.add_parser("bench", help="benchmark against SciPy, python-control, diffrax and derivative-free tuning")
     from .bench.harness import add_arguments
@@ -202,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "compile_cache", None):
+            _use_compile_cache(args.compile_cache)
         return args.func(args)
     except ValueError as e:
         print(f"qcar-jax: error: {e}", file=sys.stderr)

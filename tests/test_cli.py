@@ -116,3 +116,35 @@ def test_version_and_plain_help(capsys):
     assert "``" not in text and "--overwrite" in text  # plain text, not reStructuredText
     git = provenance()["git"]  # this test runs from a checkout
     assert git is None or (len(git["commit"]) == 40 and isinstance(git["dirty"], bool))
+
+
+def test_compile_cache_reruns_from_the_cache_with_the_same_results(tmp_path):
+    """--compile-cache DIR: the first run writes XLA's compiled programs into DIR, a second run (a
+    fresh process, as a user reruns a study) reads them back and writes the same trajectory bit for
+    bit; a path that is a file is refused with the field named, nothing written."""
+    import os
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "case.toml"
+    cfg.write_text(CONFIG)
+    cache = tmp_path / "xla"
+    env = os.environ | {"PYTHONPATH": os.pathsep.join(sys.path)}
+
+    def run(out):
+        cmd = [sys.executable, "-m", "qcar_jax.cli", "simulate", "--config", str(cfg), "--out", str(out)]
+        subprocess.run(cmd + ["--compile-cache", str(cache)], check=True, env=env, capture_output=True)
+        return np.load(out / "model.npz")
+
+    first = run(tmp_path / "a")
+    entries = sorted(p.name for p in cache.iterdir())
+    assert entries  # at least the closed-loop rollout took >= 1 s to compile
+    second = run(tmp_path / "b")
+    assert sorted(first.files) == sorted(second.files)
+    for k in first.files:
+        assert np.array_equal(first[k], second[k]), k
+    not_dir = tmp_path / "file"
+    not_dir.write_text("x")
+    out = tmp_path / "c"
+    rc = main(["simulate", "--config", str(cfg), "--out", str(out), "--compile-cache", str(not_dir)])
+    assert rc == 2 and not out.exists() and not_dir.read_text() == "x"
