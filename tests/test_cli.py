@@ -133,13 +133,16 @@ def test_compile_cache_reruns_from_the_cache_with_the_same_results(tmp_path):
 
     def run(out):
         cmd = [sys.executable, "-m", "qcar_jax.cli", "simulate", "--config", str(cfg), "--out", str(out)]
-        subprocess.run(cmd + ["--compile-cache", str(cache)], check=True, env=env, capture_output=True)
-        return np.load(out / "model.npz")
+        cmd += ["--compile-cache", str(cache)]
+        p = subprocess.run(cmd, check=True, env=env, capture_output=True, text=True)
+        return np.load(out / "model.npz"), p.stderr.count("Persistent compilation cache hit")
 
-    first = run(tmp_path / "a")
-    entries = sorted(p.name for p in cache.iterdir())
-    assert entries  # at least the closed-loop rollout took >= 1 s to compile
-    second = run(tmp_path / "b")
+    env["JAX_LOG_COMPILES"] = "1"  # JAX then logs each hit of its persistent cache (as a warning)
+    first, hits = run(tmp_path / "a")
+    entries = sorted(p.name for p in cache.iterdir() if p.name.endswith("-cache"))  # one per program
+    assert entries and hits == 0  # at least the closed-loop rollout took >= 1 s to compile
+    second, hits = run(tmp_path / "b")
+    assert hits >= len(entries)  # every kept program read back
     assert sorted(first.files) == sorted(second.files)
     for k in first.files:
         assert np.array_equal(first[k], second[k]), k
