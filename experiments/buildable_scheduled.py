@@ -1094,9 +1094,15 @@ def _force_noise_section(c, s, select: dict, ch: dict) -> list[str]:
         "absorbs the force a body of another mass seems to feel. "
         f"{len(rows)} candidates (noise_scale {sorted({r['noise_scale'] for r in rows})}, force_noise "
         f"{sorted({r['force_noise'] for r in rows})} N^2/s, q_tyre x {sorted({r['q_tyre_scale'] for r in rows})}, "
-        f"bias steps {sorted({r['bias_steps'] for r in rows})}): {len(stable)} stable for every (ms, e), "
-        f"with the filter trusting its sensors (noise x1) and a lighter lean than the choice's; "
-        f"{len(ok)} eligible"
+        f"bias steps {sorted({r['bias_steps'] for r in rows})}): {len(stable)} stable for every (ms, e)"
+        + (
+            ", with the filter trusting its sensors (noise x1) and a lighter lean than the choice's"
+            if stable
+            and all(r["noise_scale"] == 1.0 for r in stable)
+            and max(r["bias_steps"] for r in stable) < ch["bias_steps"]
+            else ""
+        )
+        + f"; {len(ok)} eligible"
         + (": " + ", ".join(f"{n} miss {k}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])) if why else "")
         + ".",
     ]

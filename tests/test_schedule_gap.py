@@ -256,3 +256,25 @@ def test_the_gap_rows_start_from_the_bound_without_the_force_noise(bs, setting):
     assert row["bound"]["wk"] < row["noise"]["wk"]
     for name, _ in bs.GAP_ROWS[1:]:
         assert row["bound"]["wk"] <= row[name]["wk"] + 1e-3, name
+
+
+def test_the_force_noise_section_counts_and_compares_with_the_choice(bs, setting):
+    """Synthetic select rows: the section counts the force-noise candidates, the stable and the
+    eligible ones, names the best eligible against the choice, and is empty without such rows."""
+    c, s = setting
+    base = dict(delay=False, max_radius=0.9, stable=True, tyre=0.98, travel=0.03, saturated=0.0)
+    base |= dict(rough_travel=0.09, rough_saturated=0.0, r_force=0.1, q_travel=3.0, q_tyre_scale=1.2)
+    fn = dict(noise_scale=1.0, force_noise=2e4, bias_steps=2)
+    ch = base | {"wk": 0.878, "noise_scale": 2.0, "bias_steps": 4}
+    rows = {
+        "chosen": ch,
+        "a": base | fn | {"wk": 0.881},
+        "b": base | fn | {"wk": 0.870, "tyre": 1.01},  # over the tyre limit
+        "c": base | fn | {"max_radius": 1.01},  # unstable
+    }
+    text = "\n".join(bs._force_noise_section(c, s, rows, ch))
+    assert "3 candidates" in text and "2 stable for every (ms, e), with the filter trusting its sensors" in text
+    assert "1 eligible: 1 miss tyre" in text
+    assert "design road worst Wk 0.881, tyre 0.980, against the choice's 0.878 and 0.980" in text
+    assert "The most comfortable stable one: Wk 0.870 at tyre 1.010" in text
+    assert bs._force_noise_section(c, s, {"chosen": ch}, ch) == []
