@@ -504,7 +504,7 @@ def roughness_step(c, cache, s, ch: dict, bounds, whatif: dict) -> dict:
     for r, e, cl, v, m in tqdm(cases, desc="filter scheduled on the road", disable=None):
         key = f"{tag(r)}|e{e:g}|{cl}|{v:g}|{m:g}"
         if key not in done:
-            done[key] = road_scheduled(c, s | {"error": e}, bounds, r, e, m, (cl, v))
+            done[key] = road_scheduled(c, s, bounds, r, e, m, (cl, v))
             cache.put("schedule_roughness", done)
     return done
 
@@ -1080,7 +1080,7 @@ def _force_noise_section(c, s, select: dict, ch: dict) -> list[str]:
     rows = [r for r in select.values() if r.get("force_noise", 0.0) > 0 and not r.get("delay", False)]
     if not rows:
         return []
-    ok = eligible(c, s, {str(i): r for i, r in enumerate(rows)})
+    ok = [r for r in rows if not failures(c, s, r)]
     stable = [r for r in rows if r["max_radius"] < 1.0]
     why: dict[str, int] = {}
     for r in stable:

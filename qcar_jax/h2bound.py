@@ -679,8 +679,8 @@ def sampled_controller(
     Zm = np.stack(Z)
     Phi, Gam, M = _van_loan_cost(A, B[:, None], Zm.T @ Zm, Ts)
     Qd, Nd, Rd = M[:n, :n], M[:n, n:], M[n:, n:]
-    Wd = _van_loan_noise(A, w * np.outer(E, E), Ts)
     check_range("force_noise", force_noise, low=0.0, low_inclusive=True, unit="N^2/s")
+    Wc = w * np.outer(E, E)  # the process noise's intensity: the road's white velocity
     if force_noise > 0:
         if actuator_hz is None:
             raise ValueError("force_noise > 0: needs the actuator model (actuator_hz), whose force state it drives")
@@ -688,7 +688,8 @@ def sampled_controller(
             raise ValueError(f"force_noise > 0: allowed only with estimator = 'model' (got {estimator!r})")
         eF = np.zeros(n)
         eF[-1] = 1.0 / s[-1]  # the applied force, in the scaled state
-        Wd = Wd + _van_loan_noise(A, float(force_noise) * np.outer(eF, eF), Ts)
+        Wc = Wc + float(force_noise) * np.outer(eF, eF)
+    Wd = _van_loan_noise(A, Wc, Ts)
     rms = np.array([r for _, r in chans])
     if np.any(rms <= 0):
         raise ValueError("sensors: noise rms must be > 0")
